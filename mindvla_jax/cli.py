@@ -1,0 +1,47 @@
+"""The ``mindvla`` command (also ``python -m mindvla_jax``): one entry point, one subcommand per job.
+
+Subcommands are imported lazily so that ``mindvla --help`` is instant. Each subcommand module exposes
+``cli(argv) -> int`` and writes its JSON results into its work directory.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("mindvla_jax.train.trainer", "train a preset (synth-tiny trains on the embedded synthetic data)"),
+    "eval": ("mindvla_jax.evaluation", "evaluate a trained work directory: RFS, ADE, language, intent"),
+    "data": ("mindvla_jax.data.cli", "synthetic data (`data synth`) and frame inspection (`data inspect`)"),
+    "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`"),
+    "config": ("mindvla_jax.config_cli", "print a model or training preset"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: mindvla <command> [options]", "", "commands:"]
+    width = max(len(c) for c in COMMANDS)
+    for name, (_, help_) in COMMANDS.items():
+        lines.append(f"  {name:<{width}}  {help_}")
+    lines += ["", "Run `mindvla <command> --help` for the options of one command."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"mindvla: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    code = module.cli(rest)
+    if __name__ != "__main__":
+        sys.exit(code or 0)
+    return code or 0
+
+
+if __name__ == "__main__":
+    main()

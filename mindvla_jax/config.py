@@ -1,0 +1,342 @@
+"""The one config system: frozen dataclasses composed from small pieces, with named presets.
+
+Every module reads its own piece (``cfg.text``, ``cfg.vision``, ``cfg.action``...). Configs are hashable, so
+they can be static arguments of ``jax.jit``. ``validate()`` runs on construction of a :class:`ModelConfig`
+and raises ``ConfigError`` with the field name and the offending value.
+
+Presets (``get_model_config(name)``):
+  * ``tiny``       -- unit tests; compiles in seconds.
+  * ``synth-tiny`` -- the CPU main job on the embedded synthetic driving data.
+  * ``qwen3vl-2b`` -- the paper's dimensions (Qwen3-VL-2B text and vision sizes, 128 memory tokens, 20x6
+                      action, action FFN width 1024, 4 action heads).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, replace
+
+ORDERINGS = ("vqa_first", "vqa_only", "action_first", "action_only")
+INTENT_SOURCES = ("none", "trajectory", "gt", "predicted")
+# Modality letters used by the MoT grouping, as in the paper's "(V, L) + (M, S, A)":
+#   M memory, V vision, S ego-state, L language (question and answer), A action.
+MODALITIES = "MVSLA"
+
+
+class ConfigError(ValueError):
+    """A config field holds a value the model cannot run with."""
+
+
+def _check(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"config field `{name}`: {msg}")
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    """Qwen3-VL text decoder (names follow Hugging Face ``Qwen3VLTextConfig``)."""
+
+    vocab_size: int = 151936
+    hidden_size: int = 2048
+    intermediate_size: int = 6144
+    num_layers: int = 28
+    num_heads: int = 16
+    num_kv_heads: int = 8
+    head_dim: int = 128
+    rms_norm_eps: float = 1e-6
+    rope_theta: float = 5_000_000.0
+    # Interleaved M-RoPE: frequencies are split into (temporal, height, width) sections; must sum to head_dim/2.
+    mrope_section: tuple[int, int, int] = (24, 20, 20)
+    mrope_interleaved: bool = True
+    tie_word_embeddings: bool = True
+    attention_bias: bool = False
+
+    def validate(self) -> None:
+        for f in ("vocab_size", "hidden_size", "intermediate_size", "num_layers", "num_heads", "num_kv_heads",
+                  "head_dim"):
+            _check(getattr(self, f) > 0, f"text.{f}", f"must be positive, got {getattr(self, f)}")
+        _check(self.num_heads % self.num_kv_heads == 0, "text.num_kv_heads",
+               f"num_heads={self.num_heads} must be a multiple of num_kv_heads={self.num_kv_heads}")
+        _check(self.head_dim % 2 == 0, "text.head_dim", f"must be even for RoPE, got {self.head_dim}")
+        _check(len(self.mrope_section) == 3 and sum(self.mrope_section) == self.head_dim // 2,
+               "text.mrope_section",
+               f"must have 3 entries summing to head_dim/2={self.head_dim // 2}, got {self.mrope_section}")
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """Qwen3-VL vision tower (names follow Hugging Face ``Qwen3VLVisionConfig``)."""
+
+    depth: int = 24
+    hidden_size: int = 1024
+    intermediate_size: int = 4096
+    num_heads: int = 16
+    in_channels: int = 3
+    patch_size: int = 16
+    temporal_patch_size: int = 2
+    spatial_merge_size: int = 2
+    out_hidden_size: int = 2048
+    num_position_embeddings: int = 2304
+    deepstack_visual_indexes: tuple[int, ...] = (5, 11, 17)
+    hidden_act: str = "gelu_pytorch_tanh"
+    layer_norm_eps: float = 1e-6
+    # Frozen in training (pretrained backbones); the CPU presets have no pretrained weights and train it.
+    frozen: bool = True
+
+    def validate(self) -> None:
+        for f in ("depth", "hidden_size", "intermediate_size", "num_heads", "patch_size", "spatial_merge_size"):
+            _check(getattr(self, f) > 0, f"vision.{f}", f"must be positive, got {getattr(self, f)}")
+        _check(self.hidden_size % self.num_heads == 0, "vision.num_heads",
+               f"hidden_size={self.hidden_size} not divisible by num_heads={self.num_heads}")
+        _check((self.hidden_size // self.num_heads) % 4 == 0, "vision.num_heads",
+               "head dim must be a multiple of 4 for the 2-D rotary embedding")
+        side = int(round(self.num_position_embeddings ** 0.5))
+        _check(side * side == self.num_position_embeddings, "vision.num_position_embeddings",
+               f"must be a perfect square, got {self.num_position_embeddings}")
+        for i in self.deepstack_visual_indexes:
+            _check(0 <= i < self.depth, "vision.deepstack_visual_indexes",
+                   f"index {i} outside the {self.depth} vision blocks")
+
+
+@dataclass(frozen=True)
+class MoTConfig:
+    """Mixture-of-Transformers grouping.
+
+    ``groups`` lists modality strings; every modality letter of ``MODALITIES`` appears in exactly one group.
+    Group 0 is the context group: it is the (pretrained) dense layer and inherits its widths. Other groups may
+    be narrower: ``num_heads[g]`` query heads and ``intermediate_size[g]`` FFN width (``None`` = inherit).
+    Dense is the special case of one group.
+    """
+
+    groups: tuple[str, ...] = ("VLMSA",)
+    num_heads: tuple[int | None, ...] = (None,)
+    intermediate_size: tuple[int | None, ...] = (None,)
+
+    def validate(self, text: TextConfig) -> None:
+        letters = "".join(self.groups)
+        _check(sorted(letters) == sorted(MODALITIES), "mot.groups",
+               f"every modality of {MODALITIES!r} must appear exactly once, got {self.groups}")
+        _check(len(self.num_heads) == len(self.groups), "mot.num_heads",
+               f"needs one entry per group ({len(self.groups)}), got {self.num_heads}")
+        _check(len(self.intermediate_size) == len(self.groups), "mot.intermediate_size",
+               f"needs one entry per group ({len(self.groups)}), got {self.intermediate_size}")
+        for g in range(len(self.groups)):
+            nq = self.group_heads(g, text)
+            nkv = text.num_kv_heads
+            _check(nq % nkv == 0 or nkv % nq == 0, f"mot.num_heads[{g}]",
+                   f"{nq} query heads cannot share the {nkv} key/value heads (one must divide the other)")
+
+    def group_of(self, modality: str) -> int:
+        for g, letters in enumerate(self.groups):
+            if modality in letters:
+                return g
+        raise ConfigError(f"config field `mot.groups`: modality {modality!r} is in no group")
+
+    def group_heads(self, g: int, text: TextConfig) -> int:
+        return self.num_heads[g] or text.num_heads
+
+    def group_ffn(self, g: int, text: TextConfig) -> int:
+        return self.intermediate_size[g] or text.intermediate_size
+
+
+@dataclass(frozen=True)
+class ActionConfig:
+    """Flow-matching action head (paper: 20 waypoints x (x, y, vx, vy, ax, ay) at 4 Hz, 2 Euler steps)."""
+
+    horizon: int = 20
+    dim: int = 6
+    num_past: int = 16
+    num_intents: int = 3  # WOD-E2E: straight / left / right; 20 for the extended MindLabel vocabulary
+    loss_weights: tuple[float, float, float] = (1.0, 0.5, 0.5)  # position, velocity, acceleration
+    time_beta: tuple[float, float] = (1.5, 1.0)
+    intent_dropout: float = 0.15
+    euler_steps: int = 2
+    cfg_scale: float = 1.5
+    head_hidden: int = 0  # 0 = text hidden size
+
+    def validate(self) -> None:
+        _check(self.dim == 6, "action.dim", f"the action is (x, y, vx, vy, ax, ay); got dim={self.dim}")
+        _check(self.horizon > 0 and self.num_past > 0, "action.horizon", "horizon and num_past must be positive")
+        _check(self.num_intents >= 1, "action.num_intents", f"must be >= 1, got {self.num_intents}")
+        _check(0.0 <= self.intent_dropout < 1.0, "action.intent_dropout", f"must be in [0, 1), got {self.intent_dropout}")
+        _check(self.euler_steps >= 1, "action.euler_steps", f"must be >= 1, got {self.euler_steps}")
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """Streaming memory channel and propagation transformer (paper appendix, DESIGN.md section 3)."""
+
+    enabled: bool = True
+    num_entries: int = 2        # N_g
+    num_tokens: int = 128       # N_m
+    num_layers: int = 6         # Q-Former cross-attention layers
+    num_heads: int = 16
+    mlp_ratio: int = 4
+    dt_scale: float = 1.0       # seconds; the normalised time offset is dt / dt_scale
+    # Ablation switches of the paper's streaming table.
+    mode: str = "stream"        # "stream" | "no_memory" (streaming schedule, empty channel) | "single_frame"
+
+    def validate(self, hidden: int) -> None:
+        _check(self.num_entries >= 1 and self.num_tokens >= 1, "memory.num_tokens", "must be positive")
+        _check(hidden % self.num_heads == 0, "memory.num_heads",
+               f"hidden size {hidden} not divisible by {self.num_heads} heads")
+        _check(self.mode in ("stream", "no_memory", "single_frame"), "memory.mode",
+               f"must be stream, no_memory or single_frame, got {self.mode!r}")
+
+
+@dataclass(frozen=True)
+class TokenConfig:
+    """Sizes of the per-frame token segments and the special token ids the prompt format needs."""
+
+    num_views: int = 8
+    image_size: tuple[int, int] = (224, 256)  # (height, width) after resizing; multiple of patch * merge
+    question_len: int = 48
+    answer_len: int = 32
+    num_state_tokens: int = 3  # position, velocity, acceleration MLPs
+    # Special ids (Qwen3-VL defaults; the synthetic tokenizer overrides them).
+    vision_start_id: int = 151652
+    vision_end_id: int = 151653
+    image_pad_id: int = 151655
+    answer_start_id: int = 151644  # <|im_start|>: the answer segment's first slot, predicts the intent token
+    eos_id: int = 151645  # <|im_end|>
+    pad_id: int = 151643
+    intent_token_ids: tuple[int, ...] = ()  # token id of each intent class, in class order
+
+    def validate(self, vision: VisionConfig) -> None:
+        unit = vision.patch_size * vision.spatial_merge_size
+        h, w = self.image_size
+        _check(h % unit == 0 and w % unit == 0, "tokens.image_size",
+               f"{self.image_size} must be a multiple of patch_size*spatial_merge_size={unit}")
+        _check(self.num_views >= 1, "tokens.num_views", f"must be >= 1, got {self.num_views}")
+        _check(self.answer_len >= 2, "tokens.answer_len", "needs room for the answer-start token and one more")
+
+    def tokens_per_view(self, vision: VisionConfig) -> int:
+        unit = vision.patch_size * vision.spatial_merge_size
+        return (self.image_size[0] // unit) * (self.image_size[1] // unit)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    text: TextConfig = field(default_factory=TextConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    mot: MoTConfig = field(default_factory=MoTConfig)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    tokens: TokenConfig = field(default_factory=TokenConfig)
+    # Compute dtype for activations and matmuls; parameters stay in `param_dtype` (fp32 master weights).
+    dtype: str = "float32"
+    param_dtype: str = "float32"
+    remat: str = "none"  # "none" | "full" | "dots" (see mindvla_jax.model.backbone.REMAT_POLICIES)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        self.text.validate()
+        self.vision.validate()
+        self.mot.validate(self.text)
+        self.action.validate()
+        self.memory.validate(self.text.hidden_size)
+        self.tokens.validate(self.vision)
+        _check(self.vision.out_hidden_size == self.text.hidden_size, "vision.out_hidden_size",
+               f"must equal text.hidden_size={self.text.hidden_size}, got {self.vision.out_hidden_size}")
+        _check(self.dtype in ("float32", "bfloat16"), "dtype", f"float32 or bfloat16, got {self.dtype!r}")
+        _check(self.param_dtype in ("float32", "bfloat16"), "param_dtype",
+               f"float32 or bfloat16, got {self.param_dtype!r}")
+        _check(self.remat in ("none", "full", "dots"), "remat", f"none, full or dots, got {self.remat!r}")
+        if self.tokens.intent_token_ids:
+            _check(len(self.tokens.intent_token_ids) == self.action.num_intents, "tokens.intent_token_ids",
+                   f"needs one id per intent class ({self.action.num_intents}), got {self.tokens.intent_token_ids}")
+
+    @property
+    def hidden(self) -> int:
+        return self.text.hidden_size
+
+    def replace(self, **kw) -> "ModelConfig":
+        return replace(self, **kw)
+
+
+def _tiny() -> ModelConfig:
+    text = TextConfig(vocab_size=128, hidden_size=64, intermediate_size=128, num_layers=2, num_heads=4,
+                      num_kv_heads=2, head_dim=16, rope_theta=10000.0, mrope_section=(4, 2, 2))
+    vision = VisionConfig(depth=2, hidden_size=32, intermediate_size=64, num_heads=2, patch_size=8,
+                          out_hidden_size=64, num_position_embeddings=16, deepstack_visual_indexes=(0,),
+                          frozen=False)
+    tokens = TokenConfig(num_views=2, image_size=(32, 32), question_len=6, answer_len=5,
+                         vision_start_id=120, vision_end_id=121, image_pad_id=122, answer_start_id=123,
+                         eos_id=124, pad_id=0, intent_token_ids=(125, 126, 127))
+    return ModelConfig(
+        text=text, vision=vision, tokens=tokens,
+        mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 64)),
+        action=ActionConfig(),
+        memory=MemoryConfig(num_entries=2, num_tokens=4, num_layers=2, num_heads=4),
+    )
+
+
+def _synth_tiny() -> ModelConfig:
+    # Sized so that a few thousand steps train in ~10 minutes on two CPU cores. Vocab matches the synthetic
+    # tokenizer's size cap (mindvla_jax.data.synthetic), special ids are filled in from the tokenizer.
+    text = TextConfig(vocab_size=512, hidden_size=128, intermediate_size=256, num_layers=3, num_heads=4,
+                      num_kv_heads=2, head_dim=32, rope_theta=10000.0, mrope_section=(8, 4, 4))
+    vision = VisionConfig(depth=2, hidden_size=64, intermediate_size=128, num_heads=2, patch_size=8,
+                          out_hidden_size=128, num_position_embeddings=64, deepstack_visual_indexes=(0,),
+                          frozen=False)
+    tokens = TokenConfig(num_views=3, image_size=(48, 64), question_len=16, answer_len=12,
+                         vision_start_id=1, vision_end_id=2, image_pad_id=3, answer_start_id=4, eos_id=5,
+                         pad_id=0, intent_token_ids=(6, 7, 8))
+    return ModelConfig(
+        text=text, vision=vision, tokens=tokens,
+        mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 128)),
+        action=ActionConfig(),
+        memory=MemoryConfig(num_entries=2, num_tokens=8, num_layers=2, num_heads=4),
+    )
+
+
+def _qwen3vl_2b() -> ModelConfig:
+    # Qwen3-VL-2B: text 2048 wide, 28 layers, 16 q / 8 kv heads of 128; vision 24 blocks of 1024.
+    return ModelConfig(
+        text=TextConfig(),
+        vision=VisionConfig(),
+        mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 4), intermediate_size=(None, 1024)),
+        action=ActionConfig(),
+        memory=MemoryConfig(),
+        tokens=TokenConfig(),
+        dtype="bfloat16",
+        remat="full",
+    )
+
+
+MODEL_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "qwen3vl-2b": _qwen3vl_2b}
+
+
+def get_model_config(name: str, **overrides) -> ModelConfig:
+    """Return a named preset, optionally with top-level fields replaced."""
+    if name not in MODEL_PRESETS:
+        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(MODEL_PRESETS)}")
+    cfg = MODEL_PRESETS[name]()
+    return replace(cfg, **overrides) if overrides else cfg
+
+
+def to_dict(cfg) -> dict:
+    """Plain-dict form of any config dataclass (for JSON assets)."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls, d: dict):
+    """Inverse of :func:`to_dict` for nested config dataclasses; unknown keys are an error."""
+    kwargs = {}
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(names)
+    if unknown:
+        raise ConfigError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
+    for k, v in d.items():
+        sub = names[k].type
+        sub_cls = {"TextConfig": TextConfig, "VisionConfig": VisionConfig, "MoTConfig": MoTConfig,
+                   "ActionConfig": ActionConfig, "MemoryConfig": MemoryConfig,
+                   "TokenConfig": TokenConfig}.get(sub if isinstance(sub, str) else getattr(sub, "__name__", ""))
+        if sub_cls is not None and isinstance(v, dict):
+            v = from_dict(sub_cls, v)
+        elif isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        kwargs[k] = v
+    return cls(**kwargs)
