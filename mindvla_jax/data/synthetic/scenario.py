@@ -1,0 +1,250 @@
+"""Scenario clusters: how one sequence's world and road users are drawn (the analogue of WOD-E2E's clusters).
+
+Every sequence has speed zones (the first sign is seen in the first frames), at least one intersection, oncoming
+traffic, parked cars and, at signalised boxes, cross traffic. Its cluster adds the situation it is named after:
+
+==========================  ===================================================================================
+cluster                     what it adds
+==========================  ===================================================================================
+``intersection``            2-3 signalised boxes, mostly crossings, turns preferred
+``pedestrian``              2-3 crosswalks, pedestrians stepping out when the ego approaches
+``cut_in``                  a car changing into the ego's lane from the adjacent lane (2 lanes) and one pulling
+                            out from the kerb
+``multi_lane_maneuver``     2 lanes per direction, left turns (lane change to the left lane first)
+``single_lane_maneuver``    1 lane, curves, a lead vehicle that brakes hard to a standstill (1-2 times)
+``construction``            2 lanes, the right lane closed by barriers: merge left and back
+==========================  ===================================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mindvla_jax.data.synthetic.agents import PED_COLOURS, VEHICLE_COLOURS, Agent, Pedestrian
+from mindvla_jax.data.synthetic.planner import DriverParams, LaneShift, MoverState, Route, route_for
+from mindvla_jax.data.synthetic.road import (ARM_LENGTH, GO_LEFT, LANE_WIDTH, SHOULDER, STOP_OFFSET, Closure,
+                                             Crosswalk, RoadStyle, World, arms, build_world, draw_limits,
+                                             free_spot, kmh_to_ms, left_normal, path_from_points, right_normal)
+
+CLUSTERS = ("intersection", "pedestrian", "cut_in", "multi_lane_maneuver", "single_lane_maneuver", "construction")
+EGO_START_S = 40.0
+
+_STYLES = {
+    "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(35.0, 70.0), stretch=(70.0, 120.0),
+                              p_cross=0.85, p_signal=1.0, turn_weights=(1.0, 1.5, 1.5)),
+    "pedestrian": RoadStyle(n_intersections=(1, 2), first_stretch=(90.0, 140.0)),
+    "cut_in": RoadStyle(n_intersections=(1, 2), first_stretch=(90.0, 140.0)),
+    "multi_lane_maneuver": RoadStyle(n_intersections=(2, 2), first_stretch=(60.0, 100.0), p_cross=0.8,
+                                     turn_weights=(0.6, 3.0, 1.0)),
+    "single_lane_maneuver": RoadStyle(n_intersections=(1, 2), first_stretch=(80.0, 130.0)),
+    "construction": RoadStyle(n_intersections=(1, 2), first_stretch=(200.0, 240.0)),
+}
+
+
+@dataclass
+class Scenario:
+    cluster: str
+    world: World
+    route: Route
+    ego: MoverState
+    ego_params: DriverParams
+    agents: list[Agent]
+    peds: list[Pedestrian]
+    duration: float
+    signs: list = field(default_factory=list)
+
+
+def build_scenario(rng: np.random.Generator, cluster: str, duration: float) -> Scenario:
+    """Draw one sequence's world, ego and road users for ``cluster``, simulated for ``duration`` s."""
+    if cluster not in CLUSTERS:
+        raise ValueError(f"unknown cluster {cluster!r}; choose one of {CLUSTERS}")
+    lanes = {"intersection": int(rng.integers(1, 3)), "pedestrian": 1, "cut_in": int(rng.integers(1, 3)),
+             "multi_lane_maneuver": 2, "single_lane_maneuver": 1, "construction": 2}[cluster]
+    ego_params = DriverParams(a_max=rng.uniform(1.2, 1.8), headway=rng.uniform(1.2, 1.7),
+                              speed_factor=rng.uniform(0.93, 1.0))
+    limits = draw_limits(rng, 3)
+    v_init = kmh_to_ms(limits[0]) * ego_params.speed_factor
+    first_sign = EGO_START_S + 4.0 * v_init + rng.uniform(20.0, 45.0)
+    length = 17.0 * duration + 120.0
+    world = build_world(rng, lanes, length, _STYLES[cluster], limits, first_sign, EGO_START_S)
+    travel = v_init * duration          # a rough reach of the ego, for placing furniture
+    _add_furniture(rng, world, cluster, v_init, travel)
+    route = route_for(world)
+    d0 = world.lane_plan(EGO_START_S) * LANE_WIDTH
+    x0, y0 = world.route.point(EGO_START_S, d0)
+    ego = MoverState(float(x0), float(y0), float(world.route.heading_at(EGO_START_S)), v_init, 0.0, EGO_START_S,
+                     LaneShift(0.0, d0, d0, 1.0))
+    agents = _vehicles(rng, world, route, cluster, duration, v_init)
+    peds = _pedestrians(rng, world)
+    return Scenario(cluster, world, route, ego, ego_params, agents, peds, duration)
+
+
+def _signs_s(world: World) -> list[float]:
+    return [z.s_start for z in world.zones if z.sign_xy is not None]
+
+
+def _add_furniture(rng, world: World, cluster: str, v0: float, travel: float) -> None:
+    """Crosswalks and lane closures, on straight parts of stretches away from boxes and signs."""
+    lo = EGO_START_S + 4.0 * v0 + 25.0
+    n_cw = {"pedestrian": int(rng.integers(2, 4))}.get(cluster, int(rng.uniform() < 0.3))
+    taken = _signs_s(world)
+    for k in range(n_cw):
+        s = free_spot(world, lo + rng.uniform(0.0, max(travel * 0.5, 30.0)) * (k + 1) / n_cw,
+                      margin=25.0, avoid=taken, avoid_margin=25.0)
+        if s is not None:
+            world.crosswalks.append(Crosswalk(s, world.route.point(s), float(world.route.heading_at(s))))
+            taken.append(s)
+    if cluster == "construction":
+        s = lo + rng.uniform(10.0, 40.0)
+        for _ in range(80):
+            s = free_spot(world, s, margin=70.0, avoid=taken, avoid_margin=20.0, straight=None)
+            if s is None:
+                break
+            nxt = world.next_intersection(s)
+            if nxt is None or nxt.s_entry - (s + 50.0) > 60.0:
+                world.closures.append(Closure(s, s + rng.uniform(35.0, 50.0), world.lanes - 1))
+                break
+            s = nxt.s_exit + 70.0
+
+
+def _route_agent(aid, kind, route: Route, s, d, v, params, rng, **kw) -> Agent:
+    colour = VEHICLE_COLOURS[int(rng.integers(len(VEHICLE_COLOURS)))]
+    big = rng.uniform() < 0.15 and kind in ("lead", "follower", "parked", "oncoming", "cross")
+    size = dict(length=7.0, width=2.4, height=2.8) if big else {}
+    st = MoverState(0.0, 0.0, 0.0, v, 0.0, s, LaneShift(0.0, d, d, 1.0))
+    ag = Agent(aid, kind, route, st, colour=colour, params=params, **size, **kw)
+    ag.st.x, ag.st.y, ag.st.yaw = ag.pose()
+    return ag
+
+
+def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0: float) -> list[Agent]:
+    agents: list[Agent] = []
+    nid = lambda: len(agents) + 1
+    right_lane = (world.lanes - 1) * LANE_WIDTH
+    park_d = world.half_width - LANE_WIDTH / 2 + SHOULDER / 2
+    # leads (the ego's lane at the start) and a follower
+    n_lead = {"single_lane_maneuver": 1, "multi_lane_maneuver": 2}.get(cluster, int(rng.integers(0, 2)))
+    s = EGO_START_S + rng.uniform(30.0, 70.0)
+    for _ in range(n_lead):
+        p = DriverParams(speed_factor=rng.uniform(0.88, 1.05), headway=rng.uniform(1.2, 1.8))
+        events = []
+        if cluster == "single_lane_maneuver" or rng.uniform() < 0.3:
+            for _ in range(int(rng.integers(1, 3))):
+                events.append([rng.uniform(5.0, max(6.0, duration - 9.0)), rng.uniform(3.0, 5.0), rng.uniform(1.0, 3.0)])
+            events.sort()
+        d = world.lane_plan(s) * LANE_WIDTH
+        agents.append(_route_agent(nid(), "lead", route, s, d, v0 * p.speed_factor, p, rng, brake_events=events))
+        s += rng.uniform(30.0, 45.0)
+    if rng.uniform() < 0.5:
+        p = DriverParams(speed_factor=rng.uniform(1.0, 1.05))
+        agents.append(_route_agent(nid(), "follower", route, EGO_START_S - rng.uniform(20.0, 35.0),
+                                   world.lane_plan(EGO_START_S) * LANE_WIDTH, v0, p, rng))
+    # parked cars and pull-outs on the shoulder
+    taken = _signs_s(world) + [c.s for c in world.crosswalks]
+    n_pull = 1 if cluster == "cut_in" else int(rng.uniform() < 0.15)
+    n_park = int(rng.integers(1, 4))
+    s = EGO_START_S + 4.0 * v0 + rng.uniform(10.0, 40.0)
+    for k in range(n_pull + n_park):
+        s = free_spot(world, s, margin=20.0, avoid=taken, avoid_margin=15.0)
+        if s is None or any(c.s_start - 30.0 < s < c.s_end + 10.0 for c in world.closures):
+            break
+        taken.append(s)
+        if k < n_pull:
+            p = DriverParams(a_max=2.5, speed_factor=0.7)
+            agents.append(_route_agent(nid(), "pullout", route, s, park_d, 0.0, p, rng,
+                                       trigger=rng.uniform(40.0, 55.0), d_after=right_lane))
+        else:
+            agents.append(_route_agent(nid(), "parked", route, s, park_d, 0.0, DriverParams(), rng))
+        s += rng.uniform(25.0, 80.0)
+    # a car cutting in from the adjacent lane
+    if cluster == "cut_in" and world.lanes == 2:
+        p = DriverParams(speed_factor=1.12)
+        agents.append(_route_agent(nid(), "cutin", route, EGO_START_S - rng.uniform(5.0, 15.0), 0.0, v0 * 1.1, p,
+                                   rng, trigger=rng.uniform(8.0, 14.0), d_after=right_lane, factor_after=0.75))
+    agents += _oncoming(rng, world, duration, nid())
+    agents += _cross(rng, world, duration, len(agents) + 1)
+    return agents
+
+
+def _oncoming(rng, world: World, duration: float, first_id: int) -> list[Agent]:
+    """Opposite-direction traffic on each stretch, 1-2 cars per 80 m and lane over the sequence."""
+    out = []
+    for s0, s1 in world.stretches:
+        if s1 - s0 < 40.0:
+            continue
+        s = np.arange(s1, s0, -1.0)
+        for lane in range(world.lanes):
+            path = path_from_points(world.route.point(s, -LANE_WIDTH * (lane + 1)))
+            limit = (lambda s1_: (lambda u: world.limit_at(s1_ - u)))(s1)
+            r = Route(path, [], limit)
+            n = int(rng.poisson(duration / 12.0 * (s1 - s0) / 120.0)) + 1
+            for _ in range(n):
+                p = DriverParams(speed_factor=rng.uniform(0.85, 1.0))
+                start = rng.uniform(0.0, path.length) if rng.uniform() < 0.4 else 0.0
+                st = MoverState(0.0, 0.0, 0.0, world.limit_at(s1) * p.speed_factor, 0.0, start,
+                                LaneShift(0.0, 0.0, 0.0, 1.0))
+                colour = VEHICLE_COLOURS[int(rng.integers(len(VEHICLE_COLOURS)))]
+                ag = Agent(first_id + len(out), "oncoming", r, st, colour=colour, params=p, alive=False,
+                           spawn_t=0.0 if start > 0.0 else rng.uniform(0.0, duration))
+                ag.st.x, ag.st.y, ag.st.yaw = ag.pose()
+                out.append(ag)
+    # keep oncoming cars that share a lane apart: drop ones that would start too close to another
+    kept: list[Agent] = []
+    for ag in sorted(out, key=lambda a: (id(a.route), a.spawn_t, -a.st.s)):
+        clash = any(k.route is ag.route and abs(k.spawn_t - ag.spawn_t) < 3.0 and abs(k.st.s - ag.st.s) < 25.0
+                    for k in kept)
+        if not clash:
+            kept.append(ag)
+    for k, ag in enumerate(kept):
+        ag.id = first_id + k
+    return kept
+
+
+def _cross(rng, world: World, duration: float, first_id: int) -> list[Agent]:
+    """Cross traffic of signalised boxes: from each side arm through the box, 20 m into the far road."""
+    out = []
+    by_index = {it.index: it for it in world.intersections}
+    for idx, start, h in arms(world):
+        it = by_index[idx]
+        heads = list(it.arm_headings().values())
+        far = h + math.pi
+        if it.light is None or not any(abs(math.remainder(far - g, 2 * math.pi)) < 1e-6 for g in heads):
+            continue
+        u = np.array([math.cos(h), math.sin(h)])
+        entry = start + (LANE_WIDTH / 2) * right_normal(far)
+        length_in = ARM_LENGTH - 10.0
+        a = entry + length_in * u
+        b = entry - (2 * it.half_size + 20.0) * u
+        pts = a + np.linspace(0.0, 1.0, int((length_in + 2 * it.half_size + 20.0) / 0.5))[:, None] * (b - a)
+        path = path_from_points(pts)
+        lim = world.limit_at(it.s_entry)
+        r = Route(path, [(length_in - STOP_OFFSET, it, True)], lambda s, lim=lim: lim)
+        times = np.sort(rng.uniform(0.0, duration, int(rng.poisson(duration / 8.0)) + 1))
+        for t in times:
+            p = DriverParams(speed_factor=rng.uniform(0.85, 1.0))
+            st = MoverState(0.0, 0.0, 0.0, lim * p.speed_factor, 0.0, 0.0, LaneShift(0.0, 0.0, 0.0, 1.0))
+            colour = VEHICLE_COLOURS[int(rng.integers(len(VEHICLE_COLOURS)))]
+            ag = Agent(first_id + len(out), "cross", r, st, colour=colour, params=p, alive=False, spawn_t=float(t))
+            ag.st.x, ag.st.y, ag.st.yaw = ag.pose()
+            out.append(ag)
+    return out
+
+
+def _pedestrians(rng, world: World) -> list[Pedestrian]:
+    peds = []
+    left_edge = -LANE_WIDTH / 2 - world.half_width
+    right_edge = world.half_width - LANE_WIDTH / 2
+    for k, cw in enumerate(world.crosswalks):
+        for j in range(1 if rng.uniform() < 0.5 else 2):
+            from_left = bool(rng.uniform() < 0.5) if j == 0 else not peds[-1].from_left
+            d_start = left_edge - 1.5 if from_left else right_edge + 1.5
+            start = world.route.point(cw.s + rng.uniform(-1.0, 1.0), d_start)
+            direction = right_normal(cw.heading) * (1.0 if from_left else -1.0)
+            ped = Pedestrian(len(peds), start, direction, rng.uniform(1.2, 1.6), right_edge - left_edge + 3.0,
+                             cw.s - rng.uniform(30.0, 50.0), k, PED_COLOURS[int(rng.integers(len(PED_COLOURS)))],
+                             from_left=from_left)
+            peds.append(ped)
+    return peds
