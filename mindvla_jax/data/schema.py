@@ -71,4 +71,20 @@ SAMPLE_FIELDS = {
     "pose": ("float32", (3,)),                     # x, y, yaw of this frame in the sequence's global frame
     "time": ("float32", ()),                       # seconds since the sequence start
     "valid": ("bool", ()),                         # False for padding frames of a short window
+    "intrinsics": ("float32", ("V", 9)),           # f_u, f_v, c_u, c_v (rescaled to the resized image), k1..k3
+    "extrinsics": ("float32", ("V", 4, 4)),        # camera -> vehicle
+    "frame_index": ("int32", ()),                  # from context.name "<sequence id>-<frame index>"
+    "intent20": ("int32", ()),                     # extended 20-class intent from the label sidecar, -1 if none
+}
+
+# Per-frame metadata carried next to SAMPLE_FIELDS for evaluation and reporting; not model inputs (strings
+# cannot enter jit). ``P`` is the number of probe names of the data source (sorted union over its labels).
+META_FIELDS = {
+    "frame_name": ("str", ()),                     # context.name; "" for padding frames
+    "sequence_id": ("str", ()),
+    "cluster": ("str", ()),                        # scenario cluster from the label sidecar, "" if none
+    "question": ("str", ()),
+    "answer": ("str", ()),
+    "probes": ("bool", ("P",)),                    # probe flags from the label sidecar
+    "probe_known": ("bool", ("P",)),               # whether the frame's labels set that probe
 }

@@ -1,0 +1,348 @@
+"""WOD-E2E frames: ``DrivingFrame`` <-> serialized ``waymo.open_dataset.E2EDFrame`` <-> numpy sample.
+
+The same code reads the real WOD-E2E shards and the shards this project writes (the synthetic world calls
+:func:`write_shard`). Layout of one record (DESIGN.md section 4): ``frame`` (context.name, calibrations,
+timestamp, one JPEG per camera, optionally ``pose``), ``past_states`` (16 x [x, y, vx, vy, ax, ay] over
+(-4 s, 0] at 4 Hz), ``future_states`` (20 x [x, y] over (0, 5 s], absent on test frames), ``intent`` and up to
+three ``preference_trajectories`` (20 x [x, y] + a score in [0, 10], -1 meaning "no rating").
+
+Decoding validates everything the model relies on -- required fields present, state arrays of the right
+length, finite numbers, known camera names, JPEG payloads -- and raises :class:`FrameFormatError` naming the
+source (``"<shard>:<byte offset>"``) and the field. Repeated scalars are accepted packed or unpacked (the
+protobuf runtime handles both wire encodings).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from mindvla_jax.data.protos import end_to_end_driving_data_pb2 as e2e_pb2
+from mindvla_jax.data.schema import (CAMERA_NAMES, INTENT_NAMES, NUM_FUTURE, NUM_PAST, NUM_RATERS, CameraCalibration,
+                                     DrivingFrame)
+from mindvla_jax.data.tfrecord import ReadStats, TFRecordWriter, _check_policy, iter_tfrecord
+
+_STATE_FIELDS = ("pos_x", "pos_y", "vel_x", "vel_y", "accel_x", "accel_y")
+_CAMERA_IDS = frozenset(CAMERA_NAMES.values())
+_CAMERA_BY_ID = {v: k for k, v in CAMERA_NAMES.items()}
+
+
+class FrameFormatError(ValueError):
+    """A frame is missing a required field or holds a value of the wrong shape, range or kind."""
+
+    def __init__(self, source: str, field: str, msg: str):
+        self.source, self.field = source, field
+        super().__init__(f"{source}: field `{field}`: {msg}")
+
+
+def parse_frame_name(name: str, source: str = "<frame>") -> tuple[str, int]:
+    """``"<sequence id>-<frame index>"`` -> (sequence id, frame index)."""
+    seq, sep, idx = name.rpartition("-")
+    if not sep or not seq or not idx.isdigit():
+        raise FrameFormatError(source, "frame.context.name",
+                               f"{name!r} is not of the form '<sequence id>-<frame index>'")
+    return seq, int(idx)
+
+
+# ----------------------------------------------------------------------------------------------------- encode
+
+
+def _finite(source: str, field: str, a: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(a)):
+        raise FrameFormatError(source, field, "contains NaN or infinite values")
+    return a
+
+
+def _shaped(source: str, field: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    if value is None:
+        raise FrameFormatError(source, field, f"missing (expected shape {list(shape)})")
+    a = np.asarray(value, np.float64)
+    if a.shape != shape:
+        raise FrameFormatError(source, field, f"shape {list(a.shape)}, expected {list(shape)}")
+    return _finite(source, field, a)
+
+
+def _set_xy(states, xy: np.ndarray) -> None:
+    states.pos_x.extend(xy[:, 0].tolist())
+    states.pos_y.extend(xy[:, 1].tolist())
+
+
+def frame_to_proto(frame: DrivingFrame) -> e2e_pb2.E2EDFrame:
+    """Validate a :class:`DrivingFrame` and build its ``E2EDFrame`` message."""
+    src = f"frame {frame.name!r}"
+    parse_frame_name(frame.name, src)
+    msg = e2e_pb2.E2EDFrame()
+    f = msg.frame
+    f.context.name = frame.name
+    f.timestamp_micros = int(frame.timestamp_micros)
+    for cal in frame.calibrations:
+        if int(cal.name) not in _CAMERA_IDS:
+            raise FrameFormatError(src, "calibrations.name", f"unknown camera {cal.name}")
+        c = f.context.camera_calibrations.add()
+        c.name = int(cal.name)
+        c.intrinsic.extend(_shaped(src, f"calibrations[{cal.name}].intrinsic", cal.intrinsic, (9,)).tolist())
+        c.extrinsic.transform.extend(
+            _shaped(src, f"calibrations[{cal.name}].extrinsic", cal.extrinsic, (4, 4)).reshape(-1).tolist())
+        c.width, c.height = int(cal.width), int(cal.height)
+    for cam in sorted(frame.images):
+        if int(cam) not in _CAMERA_IDS:
+            raise FrameFormatError(src, "images", f"unknown camera {cam}")
+        img = f.images.add()
+        img.name = int(cam)
+        img.image = bytes(frame.images[cam])
+    if frame.pose is not None:
+        f.pose.transform.extend(_shaped(src, "pose", frame.pose, (4, 4)).reshape(-1).tolist())
+    past = _shaped(src, "past_states", frame.past_states, (NUM_PAST, 6))
+    for k, name in enumerate(_STATE_FIELDS):
+        getattr(msg.past_states, name).extend(past[:, k].tolist())
+    if frame.future_states is not None:
+        _set_xy(msg.future_states, _shaped(src, "future_states", frame.future_states, (NUM_FUTURE, 2)))
+    if int(frame.intent) not in INTENT_NAMES:
+        raise FrameFormatError(src, "intent", f"{frame.intent} is not an EgoIntent.Intent {sorted(INTENT_NAMES)}")
+    msg.intent = int(frame.intent)
+    if len(frame.preference_trajectories) > NUM_RATERS:
+        raise FrameFormatError(src, "preference_trajectories",
+                               f"{len(frame.preference_trajectories)} trajectories, at most {NUM_RATERS}")
+    for r, (xy, score) in enumerate(frame.preference_trajectories):
+        t = msg.preference_trajectories.add()
+        _set_xy(t, _shaped(src, f"preference_trajectories[{r}]", xy, (NUM_FUTURE, 2)))
+        t.preference_score = _check_score(src, r, float(score))
+    return msg
+
+
+def _check_score(source: str, r: int, score: float) -> float:
+    if not (score == -1.0 or 0.0 <= score <= 10.0):
+        raise FrameFormatError(source, f"preference_trajectories[{r}].preference_score",
+                               f"{score} is neither in [0, 10] nor -1 (no rating)")
+    return score
+
+
+def encode_frame(frame: DrivingFrame) -> bytes:
+    """Serialize a :class:`DrivingFrame` as an ``E2EDFrame`` (repeated floats packed, as upstream)."""
+    return frame_to_proto(frame).SerializeToString(deterministic=True)
+
+
+# ----------------------------------------------------------------------------------------------------- decode
+
+
+def _required(source: str, msg, field: str, path: str):
+    if not msg.HasField(field):
+        raise FrameFormatError(source, path, "missing")
+    return getattr(msg, field)
+
+
+def _array(source: str, path: str, values, n: int) -> np.ndarray:
+    a = np.asarray(values, np.float32)
+    if a.shape != (n,):
+        raise FrameFormatError(source, path, f"has {a.size} values, expected {n}")
+    return _finite(source, path, a)
+
+
+def _xy(source: str, path: str, states, n: int) -> np.ndarray:
+    return np.stack([_array(source, f"{path}.pos_x", states.pos_x, n),
+                     _array(source, f"{path}.pos_y", states.pos_y, n)], -1)
+
+
+def decode_frame(data: bytes, source: str = "<bytes>") -> DrivingFrame:
+    """Parse and validate one serialized ``E2EDFrame``; ``source`` (e.g. ``"shard:offset"``) goes into errors."""
+    msg = e2e_pb2.E2EDFrame()
+    try:
+        msg.ParseFromString(data)
+    except DecodeError as e:
+        raise FrameFormatError(source, "E2EDFrame", f"not a valid serialized E2EDFrame ({e})") from None
+    f = _required(source, msg, "frame", "frame")
+    ctx = _required(source, f, "context", "frame.context")
+    name = _required(source, ctx, "name", "frame.context.name")
+    parse_frame_name(name, source)
+    timestamp = _required(source, f, "timestamp_micros", "frame.timestamp_micros")
+
+    images: dict[int, bytes] = {}
+    for k, img in enumerate(f.images):
+        cam = _required(source, img, "name", f"frame.images[{k}].name")
+        if cam not in _CAMERA_IDS:
+            raise FrameFormatError(source, f"frame.images[{k}].name", f"unknown camera {cam}")
+        if cam in images:
+            raise FrameFormatError(source, f"frame.images[{k}].name", f"camera {_CAMERA_BY_ID[cam]} appears twice")
+        jpeg = _required(source, img, "image", f"frame.images[{k}].image")
+        if not jpeg.startswith(b"\xff\xd8"):
+            raise FrameFormatError(source, f"frame.images[{k}].image", "is not a JPEG (no SOI marker)")
+        images[cam] = jpeg
+
+    calibrations = []
+    for k, c in enumerate(ctx.camera_calibrations):
+        p = f"frame.context.camera_calibrations[{k}]"
+        cam = _required(source, c, "name", f"{p}.name")
+        if cam not in _CAMERA_IDS:
+            raise FrameFormatError(source, f"{p}.name", f"unknown camera {cam}")
+        intrinsic = np.asarray(c.intrinsic, np.float64)
+        if intrinsic.shape != (9,):
+            raise FrameFormatError(source, f"{p}.intrinsic", f"has {intrinsic.size} values, expected 9")
+        ext = _required(source, c, "extrinsic", f"{p}.extrinsic")
+        extrinsic = np.asarray(ext.transform, np.float64)
+        if extrinsic.shape != (16,):
+            raise FrameFormatError(source, f"{p}.extrinsic.transform", f"has {extrinsic.size} values, expected 16")
+        width = _required(source, c, "width", f"{p}.width")
+        height = _required(source, c, "height", f"{p}.height")
+        if width <= 0 or height <= 0:
+            raise FrameFormatError(source, f"{p}.width", f"image size {width}x{height} must be positive")
+        calibrations.append(CameraCalibration(int(cam), _finite(source, f"{p}.intrinsic", intrinsic),
+                                              _finite(source, f"{p}.extrinsic", extrinsic.reshape(4, 4)),
+                                              int(width), int(height)))
+
+    pose = None
+    if f.HasField("pose"):
+        pose = np.asarray(f.pose.transform, np.float64)
+        if pose.shape != (16,):
+            raise FrameFormatError(source, "frame.pose.transform", f"has {pose.size} values, expected 16")
+        pose = _finite(source, "frame.pose", pose.reshape(4, 4))
+
+    past_msg = _required(source, msg, "past_states", "past_states")
+    past = np.stack([_array(source, f"past_states.{n}", getattr(past_msg, n), NUM_PAST) for n in _STATE_FIELDS], -1)
+    future = _xy(source, "future_states", msg.future_states, NUM_FUTURE) if msg.HasField("future_states") else None
+    if not msg.HasField("intent"):
+        raise FrameFormatError(source, "intent", "missing (or not a valid EgoIntent.Intent value)")
+
+    prefs = []
+    for r, t in enumerate(msg.preference_trajectories):
+        p = f"preference_trajectories[{r}]"
+        if r >= NUM_RATERS:
+            raise FrameFormatError(source, "preference_trajectories",
+                                   f"{len(msg.preference_trajectories)} trajectories, at most {NUM_RATERS}")
+        score = float(_required(source, t, "preference_score", f"{p}.preference_score"))
+        prefs.append((_xy(source, p, t, NUM_FUTURE), _check_score(source, r, score)))
+
+    return DrivingFrame(name=name, timestamp_micros=int(timestamp), images=images, calibrations=calibrations,
+                        past_states=past, future_states=future, intent=int(msg.intent),
+                        preference_trajectories=prefs, pose=pose)
+
+
+# ----------------------------------------------------------------------------------------------------- shards
+
+
+def write_shard(path: str | os.PathLike, frames: Iterable[DrivingFrame]) -> int:
+    """Write frames to one TFRecord shard (atomically, with its ``.idx`` index); returns the number written."""
+    with TFRecordWriter(path) as w:
+        for frame in frames:
+            w.write(encode_frame(frame))
+        return len(w.offsets)
+
+
+def read_shard(path: str | os.PathLike, on_corrupt: str = "raise",
+               stats: ReadStats | None = None) -> Iterator[DrivingFrame]:
+    """Iterate the frames of one shard in file order.
+
+    ``on_corrupt="raise"`` raises :class:`~mindvla_jax.data.tfrecord.CorruptRecordError` on a damaged record
+    and :class:`FrameFormatError` on an invalid frame. ``on_corrupt="skip"`` drops both and records
+    ``(offset, reason)`` in ``stats.corrupt``.
+    """
+    _check_policy(on_corrupt)
+    stats = stats if stats is not None else ReadStats()
+    for offset, data in iter_tfrecord(path, on_corrupt, stats):
+        try:
+            yield decode_frame(data, f"{path}:{offset}")
+        except FrameFormatError as e:
+            if on_corrupt == "raise":
+                raise
+            stats.records -= 1
+            stats.corrupt.append((offset, str(e)))
+
+
+# ----------------------------------------------------------------------------------------------------- samples
+
+
+def camera_ids(cameras: Sequence[str | int]) -> tuple[int, ...]:
+    """Camera names ("FRONT", ...) or ids -> ids, validated."""
+    out = []
+    for c in cameras:
+        cid = CAMERA_NAMES.get(c) if isinstance(c, str) else int(c)
+        if cid not in _CAMERA_IDS:
+            raise ValueError(f"unknown camera {c!r}; choose from {list(CAMERA_NAMES)}")
+        out.append(cid)
+    if len(set(out)) != len(out):
+        raise ValueError(f"cameras {list(cameras)} contain duplicates")
+    return tuple(out)
+
+
+def decode_jpeg(jpeg: bytes, size: tuple[int, int], source: str = "<jpeg>", field: str = "image") -> np.ndarray:
+    """JPEG bytes -> uint8 [H, W, 3] RGB resized (bilinear) to ``size = (H, W)``."""
+    from PIL import Image
+
+    h, w = size
+    try:
+        img = Image.open(io.BytesIO(jpeg))
+        img.draft("RGB", (w, h))  # let the JPEG decoder downscale by a power of two first (much faster)
+        img = img.convert("RGB")
+        if img.size != (w, h):
+            img = img.resize((w, h), Image.BILINEAR)
+        return np.asarray(img, np.uint8)
+    except (OSError, ValueError, SyntaxError) as e:
+        raise FrameFormatError(source, field, f"cannot decode JPEG ({e})") from None
+
+
+def frame_to_sample(frame: DrivingFrame, cameras: Sequence[int], image_size: tuple[int, int],
+                    source: str | None = None) -> dict[str, np.ndarray]:
+    """The per-frame numeric fields of ``SAMPLE_FIELDS`` (pose, time, valid and text are added by the pipeline).
+
+    ``images`` [V, H, W, 3] uint8 in ``cameras`` order; ``intrinsics`` [V, 9] rescaled to the resized image
+    (f_u, c_u by W'/width, f_v, c_v by H'/height; distortion unchanged); ``extrinsics`` [V, 4, 4] camera to
+    vehicle. Rated trajectories with score -1 are dropped; the rest are padded to 3 with score -1.
+    """
+    source = source or f"frame {frame.name!r}"
+    h, w = image_size
+    cals = {c.name: c for c in frame.calibrations}
+    images, intrinsics, extrinsics = [], [], []
+    for cam in cameras:
+        if cam not in frame.images:
+            raise FrameFormatError(source, "frame.images", f"camera {_CAMERA_BY_ID[cam]} missing")
+        if cam not in cals:
+            raise FrameFormatError(source, "frame.context.camera_calibrations",
+                                   f"camera {_CAMERA_BY_ID[cam]} has no calibration")
+        images.append(decode_jpeg(frame.images[cam], (h, w), source, f"frame.images[{_CAMERA_BY_ID[cam]}]"))
+        c = cals[cam]
+        k = np.asarray(c.intrinsic, np.float64).copy()
+        k[[0, 2]] *= w / c.width
+        k[[1, 3]] *= h / c.height
+        intrinsics.append(k)
+        extrinsics.append(np.asarray(c.extrinsic, np.float64))
+    rated = [(np.asarray(xy), s) for xy, s in frame.preference_trajectories if s >= 0]
+    rater_xy = np.zeros((NUM_RATERS, NUM_FUTURE, 2), np.float32)
+    rater_scores = np.full((NUM_RATERS,), -1.0, np.float32)
+    for r, (xy, s) in enumerate(rated):
+        rater_xy[r], rater_scores[r] = xy, s
+    has_future = frame.future_states is not None
+    return {
+        "images": np.stack(images).astype(np.uint8),
+        "past_states": np.asarray(frame.past_states, np.float32),
+        "future_xy": (np.asarray(frame.future_states, np.float32) if has_future
+                      else np.zeros((NUM_FUTURE, 2), np.float32)),
+        "has_future": np.bool_(has_future),
+        "intent": np.int32(frame.intent),
+        "rater_xy": rater_xy,
+        "rater_scores": rater_scores,
+        "intrinsics": np.stack(intrinsics).astype(np.float32),
+        "extrinsics": np.stack(extrinsics).astype(np.float32),
+        "frame_index": np.int32(frame.frame_index),
+    }
+
+
+def shard_paths(data: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
+    """A directory (every ``*.tfrecord*`` file in it that is not an index or temp file), or a list of files."""
+    if isinstance(data, (str, os.PathLike)):
+        p = Path(data)
+        if p.is_dir():
+            paths = sorted(x for x in p.glob("*.tfrecord*")
+                           if x.is_file() and not any(t in x.name for t in (".idx", ".tmp", ".frames.npz")))
+            if not paths:
+                raise FileNotFoundError(f"{p}: no *.tfrecord* shards found")
+            return paths
+        data = [p]
+    paths = [Path(x) for x in data]
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: shard not found")
+    return paths

@@ -1,0 +1,168 @@
+import dataclasses
+import filecmp
+import importlib.util
+
+import numpy as np
+import pytest
+
+from _wod_fixtures import assert_frames_equal, float32_frame, make_frame, make_sequence, repack, wire_types
+from mindvla_jax.data import tfrecord as tfr
+from mindvla_jax.data import wod
+from mindvla_jax.data.protos import end_to_end_driving_data_pb2 as e2e_pb2
+from mindvla_jax.data.protos import end_to_end_driving_submission_pb2 as sub_pb2
+
+E2E = e2e_pb2.E2EDFrame.DESCRIPTOR
+
+
+def wod_protos_dir():
+    from mindvla_jax.data import protos
+    return protos.PROTO_DIR
+
+
+def test_official_field_numbers():
+    f = E2E.fields_by_name
+    assert E2E.full_name == "waymo.open_dataset.E2EDFrame" and E2E.file.package == "waymo.open_dataset"
+    assert "syntax = \"proto2\"" in (wod_protos_dir() / "end_to_end_driving_data.proto").read_text()
+    assert {n: f[n].number for n in ("frame", "future_states", "past_states", "intent",
+                                      "preference_trajectories")} == {
+        "frame": 1, "future_states": 5, "past_states": 6, "intent": 7, "preference_trajectories": 8}
+    s = e2e_pb2.EgoTrajectoryStates.DESCRIPTOR.fields_by_name
+    assert [s[n].number for n in ("pos_x", "pos_y", "pos_z", "vel_x", "vel_y", "accel_x", "accel_y",
+                                  "preference_score")] == list(range(1, 9))
+    frame = f["frame"].message_type
+    assert [frame.fields_by_name[n].number for n in ("context", "timestamp_micros", "pose", "images")] == [1, 2, 3, 4]
+    cal = frame.fields_by_name["context"].message_type.fields_by_name["camera_calibrations"].message_type
+    assert [cal.fields_by_name[n].number for n in ("name", "intrinsic", "extrinsic", "width", "height")] == [1, 2, 3,
+                                                                                                             4, 5]
+    assert frame.fields_by_name["images"].message_type.fields_by_name["image"].number == 2
+    sub = sub_pb2.E2EDChallengeSubmission.DESCRIPTOR.fields_by_name
+    assert {n: sub[n].number for n in sub} == {
+        "predictions": 1, "submission_type": 2, "account_name": 3, "unique_method_name": 4, "authors": 5,
+        "affiliation": 6, "description": 7, "method_link": 8, "uses_public_model_pretraining": 11,
+        "num_model_parameters": 12, "public_model_names": 13}
+    assert e2e_pb2.EgoIntent.GO_LEFT == 2 and sub_pb2.E2EDChallengeSubmission.E2ED_SUBMISSION == 1
+
+
+@pytest.mark.skipif(importlib.util.find_spec("grpc_tools") is None,
+                    reason="grpcio-tools (the protoc compiler) is not installed; `pip install grpcio-tools`")
+def test_regenerated_protos_are_identical(tmp_path):
+    from mindvla_jax.data import protos
+
+    for new in protos.generate(tmp_path):
+        committed = protos.PROTO_DIR / new.name
+        assert filecmp.cmp(new, committed, shallow=False), (
+            f"{committed.name} is stale: run `python -m mindvla_jax.data.protos` and commit the result")
+
+
+@pytest.mark.parametrize("kind", ["train", "test", "posed"])
+def test_roundtrip_every_field(tmp_path, kind):
+    frames = make_sequence("seqA", 3, 0.5, with_future=kind != "test", with_pose=kind == "posed")
+    path = tmp_path / "s.tfrecord"
+    assert wod.write_shard(path, frames) == 3
+    got = list(wod.read_shard(path))
+    for a, b in zip(frames, got):
+        assert_frames_equal(float32_frame(a), b)
+        assert b.sequence_id == "seqA"
+    assert [g.frame_index for g in got] == [0, 1, 2]
+    if kind == "test":
+        assert got[0].future_states is None and got[0].preference_trajectories == []
+    else:
+        assert [s for _, s in got[0].preference_trajectories] == [7.5, 3.0, -1.0]
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_repeated_scalars_packed_or_not(packed):
+    frame = float32_frame(make_frame("seqB", 4, 1.0, with_pose=True))
+    data = wod.encode_frame(frame)
+    other = repack(data, E2E, packed=packed)
+    assert other != data
+    types = wire_types(other, E2E)
+    # Floats: 5 = fixed32 (unpacked), 2 = length-delimited (packed); doubles: 1 = fixed64 (unpacked).
+    if packed:
+        assert ("past_states.pos_x", 2) in types and ("frame.pose.transform", 2) in types
+        assert ("frame.context.camera_calibrations.intrinsic", 1) not in types
+    else:
+        assert ("past_states.pos_x", 5) in types and ("past_states.pos_x", 2) not in types
+        assert ("frame.pose.transform", 1) in types
+        assert ("preference_trajectories.pos_y", 5) in types
+    assert_frames_equal(frame, wod.decode_frame(other, "x"))
+
+
+def _mutated(mutate) -> bytes:
+    msg = wod.frame_to_proto(make_frame("seqC", 7, 2.0))
+    mutate(msg)
+    return msg.SerializeToString()
+
+
+@pytest.mark.parametrize("mutate, field, what", [
+    (lambda m: m.ClearField("past_states"), "past_states", "missing"),
+    (lambda m: m.past_states.vel_x.pop(), "past_states.vel_x", "15 values, expected 16"),
+    (lambda m: m.future_states.pos_y.append(1.0), "future_states.pos_y", "21 values"),
+    (lambda m: m.past_states.pos_x.__setitem__(3, float("nan")), "past_states.pos_x", "NaN"),
+    (lambda m: m.frame.context.ClearField("name"), "frame.context.name", "missing"),
+    (lambda m: setattr(m.frame.context, "name", "noindex"), "frame.context.name", "not of the form"),
+    (lambda m: m.frame.ClearField("timestamp_micros"), "frame.timestamp_micros", "missing"),
+    (lambda m: m.ClearField("intent"), "intent", "missing"),
+    (lambda m: setattr(m.frame.images[0], "image", b"PNG..."), "frame.images[0].image", "not a JPEG"),
+    (lambda m: m.frame.images.add(name=1, image=b"\xff\xd8"), "frame.images[3].name", "appears twice"),
+    (lambda m: m.frame.context.camera_calibrations[1].intrinsic.pop(), "camera_calibrations[1].intrinsic",
+     "expected 9"),
+    (lambda m: m.preference_trajectories[0].ClearField("preference_score"),
+     "preference_trajectories[0].preference_score", "missing"),
+    (lambda m: setattr(m.preference_trajectories[1], "preference_score", 11.0),
+     "preference_trajectories[1].preference_score", "neither in [0, 10]"),
+])
+def test_invalid_frames_name_source_and_field(mutate, field, what):
+    with pytest.raises(wod.FrameFormatError) as e:
+        wod.decode_frame(_mutated(mutate), source="shard-7:1234")
+    msg = str(e.value)
+    assert msg.startswith("shard-7:1234: field `") and field in msg and what in msg
+
+
+def test_garbage_bytes_and_shard_offsets(tmp_path):
+    with pytest.raises(wod.FrameFormatError, match="not a valid serialized E2EDFrame"):
+        wod.decode_frame(b"\x0a\xff\xff", "here")
+    # An invalid frame inside a shard names the shard and the record's byte offset; skip drops and counts it.
+    good = [wod.encode_frame(f) for f in make_sequence("seqD", 3, 0.5)]
+    bad = _mutated(lambda m: m.past_states.ClearField("accel_y"))
+    p = tmp_path / "d.tfrecord"
+    tfr.write_tfrecord(p, [good[0], bad, good[2]])
+    off = 16 + len(good[0])
+    with pytest.raises(wod.FrameFormatError, match=rf"d.tfrecord:{off}: field `past_states.accel_y`"):
+        list(wod.read_shard(p))
+    stats = tfr.ReadStats()
+    assert [f.frame_index for f in wod.read_shard(p, on_corrupt="skip", stats=stats)] == [0, 2]
+    assert stats.corrupt[0][0] == off and stats.records == 2
+
+
+def test_writer_validates(tmp_path):
+    f = make_frame("seqE", 0, 0.0)
+    with pytest.raises(wod.FrameFormatError, match="past_states.*shape \\[15, 6\\]"):
+        wod.write_shard(tmp_path / "w.tfrecord", [dataclasses.replace(f, past_states=f.past_states[1:])])
+    with pytest.raises(wod.FrameFormatError, match="intent"):
+        wod.encode_frame(dataclasses.replace(f, intent=9))
+    assert not (tmp_path / "w.tfrecord").exists()
+
+
+def test_frame_to_sample():
+    f = float32_frame(make_frame("seqF", 2, 1.0, cameras=(1, 2, 3, 4)))
+    s = wod.frame_to_sample(f, wod.camera_ids(["FRONT", "SIDE_LEFT"]), (8, 12))
+    assert s["images"].shape == (2, 8, 12, 3) and s["images"].dtype == np.uint8
+    assert s["images"][0].mean() != s["images"][1].mean()
+    np.testing.assert_array_equal(s["past_states"], f.past_states)
+    assert s["has_future"] and s["intent"] == f.intent and s["frame_index"] == 2
+    # The -1 rating is dropped, the two rated ones kept in order, padded with score -1.
+    np.testing.assert_array_equal(s["rater_scores"], [7.5, 3.0, -1.0])
+    np.testing.assert_array_equal(s["rater_xy"][1], f.preference_trajectories[1][0])
+    np.testing.assert_array_equal(s["rater_xy"][2], 0)
+    cal = f.calibrations[3]  # SIDE_LEFT
+    np.testing.assert_allclose(s["intrinsics"][1, :4], [cal.intrinsic[0] * 12 / 16, cal.intrinsic[1] * 8 / 16,
+                                                        cal.intrinsic[2] * 12 / 16, cal.intrinsic[3] * 8 / 16],
+                               rtol=1e-6)
+    np.testing.assert_allclose(s["extrinsics"][1], cal.extrinsic, rtol=1e-6)
+    test = wod.frame_to_sample(dataclasses.replace(f, future_states=None), (1,), (8, 8))
+    assert not test["has_future"] and not test["future_xy"].any()
+    with pytest.raises(wod.FrameFormatError, match="REAR missing"):
+        wod.frame_to_sample(f, (7,), (8, 8))
+    with pytest.raises(ValueError, match="unknown camera"):
+        wod.camera_ids(["TOP"])
