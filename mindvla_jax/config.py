@@ -216,6 +216,44 @@ class TokenConfig:
 
 
 @dataclass(frozen=True)
+class DataConfig:
+    """Input pipeline (``mindvla_jax.data.pipeline``): windows of consecutive frames of WOD-E2E format shards.
+
+    A window is ``window`` frames ``frame_step`` apart (positions in the index-sorted sequence), one window every
+    ``stride`` positions; image size and number of views come from :class:`TokenConfig`.
+    """
+
+    cameras: tuple[str, ...] = ()  # WOD camera names in model order; () = the first tokens.num_views of CAMERA_NAMES
+    window: int = 4
+    stride: int = 4
+    frame_step: int = 1
+    pad_short: bool = True         # a sequence shorter than one window gives one padded window
+    batch_size: int = 8
+    drop_remainder: bool = True
+    shuffle: bool = True
+    seed: int = 0
+    num_epochs: int | None = None  # None = repeat forever
+    qa_mode: str = "driving"       # "driving" (driving question) | "random" (any sidecar QA pair, seeded)
+    on_corrupt: str = "raise"      # "raise" | "skip" (drop and count corrupt records)
+    worker_count: int = 0
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        for f in ("window", "stride", "frame_step", "batch_size"):
+            _check(getattr(self, f) >= 1, f"data.{f}", f"must be >= 1, got {getattr(self, f)}")
+        _check(self.worker_count >= 0, "data.worker_count", f"must be >= 0, got {self.worker_count}")
+        _check(self.num_epochs is None or self.num_epochs >= 1, "data.num_epochs",
+               f"must be None or >= 1, got {self.num_epochs}")
+        _check(self.qa_mode in ("driving", "random"), "data.qa_mode",
+               f"must be 'driving' or 'random', got {self.qa_mode!r}")
+        _check(self.on_corrupt in ("raise", "skip"), "data.on_corrupt",
+               f"must be 'raise' or 'skip', got {self.on_corrupt!r}")
+        _check(len(set(self.cameras)) == len(self.cameras), "data.cameras", f"duplicates in {self.cameras}")
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     text: TextConfig = field(default_factory=TextConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)

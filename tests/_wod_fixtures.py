@@ -218,3 +218,28 @@ def wire_types(data: bytes, desc, path=()) -> set[tuple[str, int]]:
                 found |= wire_types(data[i:i + n], field.message_type, path + (field.name,))
             i += n
     return found
+
+
+# ------------------------------------------------------------------------------------------------ tiny tokenizer
+
+WORDS = ("what should the ego vehicle do next ? turn left right go straight at intersection slow down stop "
+         "is there a pedestrian yes no light red green").split()
+
+
+def tiny_tokenizer(tmp_dir):
+    """A WordLevel tokenizer over WORDS + the project's special tokens, saved and reloaded via AutoTokenizer."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+    from transformers import AutoTokenizer, PreTrainedTokenizerFast
+
+    from mindvla_jax.data.prompt import SPECIAL_TOKENS
+
+    vocab = {t: i for i, t in enumerate(list(SPECIAL_TOKENS) + ["<|unk|>"] + list(WORDS))}
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<|unk|>"))
+    tok.pre_tokenizer = pre_tokenizers.Whitespace()
+    tok.decoder = decoders.WordPiece(prefix="##")
+    fast = PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<|unk|>", pad_token="<|pad|>",
+                                   eos_token="<|eos|>",
+                                   additional_special_tokens=[t for t in SPECIAL_TOKENS if t not in
+                                                              ("<|pad|>", "<|eos|>")])
+    fast.save_pretrained(str(tmp_dir))
+    return AutoTokenizer.from_pretrained(str(tmp_dir))

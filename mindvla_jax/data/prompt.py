@@ -9,6 +9,8 @@ trajectory in ``action_first``.
 
 from __future__ import annotations
 
+import numpy as np
+
 # Order matters: the synthetic tokenizer assigns ids 0.. in this order, and the synth presets hard-code them.
 SPECIAL_TOKENS = (
     "<|pad|>",            # 0
@@ -27,3 +29,110 @@ INTENT_TOKENS = SPECIAL_TOKENS[6:9]
 def wod_intent_to_class(intent: int) -> int:
     """WOD EgoIntent (1 straight, 2 left, 3 right; 0 unknown) -> model intent class (0..2), -1 for unknown."""
     return {1: 0, 2: 1, 3: 2}.get(int(intent), -1)
+
+
+# ------------------------------------------------------------------------------------------ prompt encoding
+
+DRIVING_QUESTION = "What should the ego vehicle do next?"
+# Templated answer to the driving question when the label sidecar has none, by model intent class.
+DRIVING_ANSWERS = ("go straight", "turn left", "turn right")
+
+
+def driving_answer(intent: int) -> str | None:
+    """The templated answer for a WOD intent (``"<|intent_left|> turn left"``); None for UNKNOWN."""
+    c = wod_intent_to_class(intent)
+    return None if c < 0 else f"{INTENT_TOKENS[c]} {DRIVING_ANSWERS[c]}"
+
+
+class PromptEncoder:
+    """Turns (question, answer) strings into the fixed-length id arrays of ``SAMPLE_FIELDS`` and back.
+
+    ``tokenizer`` is a Hugging Face fast tokenizer (``AutoTokenizer.from_pretrained(local_dir)``) whose vocab
+    holds the intent tokens; ``tokens`` is the model's :class:`~mindvla_jax.config.TokenConfig`, which fixes
+    the lengths and the special ids (answer start, eos, pad). The intent ids come from
+    ``tokens.intent_token_ids`` when set (and must then match the tokenizer), else from the tokenizer.
+
+    * question -> ``question_ids/question_mask`` [Lq]: the question's tokens, truncated, padded with pad_id.
+    * answer -> ``answer_ids/answer_mask`` [La]: ``[answer_start, intent, answer tokens..., eos]``, padded;
+      when too long the answer tokens are cut and the eos kept. The answer text must begin with an intent token
+      string (``"<|intent_left|> turn left ..."``); ``None`` (no answer, e.g. unknown intent) gives an
+      all-False mask, so the frame carries no language supervision.
+    """
+
+    def __init__(self, tokenizer, tokens):
+        self.tokenizer = tokenizer
+        self.tokens = tokens
+        vocab_ids = [tokenizer.convert_tokens_to_ids(t) for t in INTENT_TOKENS]
+        unk = getattr(tokenizer, "unk_token_id", None)
+        if any(i is None or i == unk for i in vocab_ids):
+            raise ValueError(f"tokenizer lacks the intent tokens {INTENT_TOKENS} (got ids {vocab_ids})")
+        if tokens.intent_token_ids:
+            if tuple(tokens.intent_token_ids) != tuple(vocab_ids[:len(tokens.intent_token_ids)]):
+                raise ValueError(f"TokenConfig.intent_token_ids={tokens.intent_token_ids} disagree with the "
+                                 f"tokenizer's ids {vocab_ids} for {INTENT_TOKENS}")
+            self.intent_ids = tuple(tokens.intent_token_ids)
+        else:
+            self.intent_ids = tuple(vocab_ids)
+        self._intent_of_token = {t: c for c, t in enumerate(INTENT_TOKENS[:len(self.intent_ids)])}
+
+    def _ids(self, text: str) -> list[int]:
+        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def encode_question(self, question: str) -> tuple[np.ndarray, np.ndarray]:
+        n = self.tokens.question_len
+        ids = self._ids(question)[:n]
+        out = np.full((n,), self.tokens.pad_id, np.int32)
+        out[:len(ids)] = ids
+        return out, np.arange(n) < len(ids)
+
+    def split_intent(self, answer: str) -> tuple[int, str]:
+        """``"<|intent_left|> turn left"`` -> (1, "turn left"); ValueError when no intent token leads."""
+        head, _, rest = answer.strip().partition(" ")
+        if head not in self._intent_of_token:
+            for tok, c in self._intent_of_token.items():  # intent token glued to the text
+                if head.startswith(tok):
+                    return c, (head[len(tok):] + " " + rest).strip()
+            raise ValueError(f"answer {answer!r} does not begin with an intent token {INTENT_TOKENS}")
+        return self._intent_of_token[head], rest.strip()
+
+    def encode_answer(self, answer: str | None) -> tuple[np.ndarray, np.ndarray]:
+        n = self.tokens.answer_len
+        out = np.full((n,), self.tokens.pad_id, np.int32)
+        if answer is None:
+            return out, np.zeros((n,), bool)
+        intent, rest = self.split_intent(answer)
+        body = self._ids(rest) if rest else []
+        ids = [self.tokens.answer_start_id, self.intent_ids[intent]] + body
+        ids = ids[:n - 1] + [self.tokens.eos_id]
+        out[:len(ids)] = ids
+        return out, np.arange(n) < len(ids)
+
+    def encode(self, question: str, answer: str | None) -> dict[str, np.ndarray]:
+        q, qm = self.encode_question(question)
+        a, am = self.encode_answer(answer)
+        return {"question_ids": q, "question_mask": qm, "answer_ids": a, "answer_mask": am}
+
+    def decode_intent(self, ids) -> int:
+        """Model intent class of generated answer ids (leading answer-start optional); -1 if none."""
+        ids = [int(i) for i in np.asarray(ids).reshape(-1)]
+        if ids and ids[0] == self.tokens.answer_start_id:
+            ids = ids[1:]
+        return self.intent_ids.index(ids[0]) if ids and ids[0] in self.intent_ids else -1
+
+    def decode(self, ids) -> str:
+        """Generated answer ids -> text in the answer format (``"<|intent_left|> turn left"``).
+
+        A leading answer-start is dropped, decoding stops at the first eos, and pad ids are skipped.
+        """
+        ids = [int(i) for i in np.asarray(ids).reshape(-1)]
+        if ids and ids[0] == self.tokens.answer_start_id:
+            ids = ids[1:]
+        if self.tokens.eos_id in ids:
+            ids = ids[:ids.index(self.tokens.eos_id)]
+        ids = [i for i in ids if i != self.tokens.pad_id]
+        prefix = ""
+        if ids and ids[0] in self.intent_ids:
+            prefix = INTENT_TOKENS[self.intent_ids.index(ids[0])]
+            ids = ids[1:]
+        text = self.tokenizer.decode(ids, skip_special_tokens=True).strip() if ids else ""
+        return f"{prefix} {text}".strip()

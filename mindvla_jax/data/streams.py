@@ -1,0 +1,349 @@
+"""Frames grouped into sequences, their global poses, and windows of consecutive frames for streaming training.
+
+**Sequences.** Frames are grouped by the sequence id of ``context.name = "<sequence id>-<frame index>"`` across
+all shards and ordered by frame index; timestamps must increase with the index.
+
+**Poses.** Each frame gets a global pose ``(x, y, yaw)`` in the ego frame of its sequence's first frame, and a
+time in seconds since that frame. If every frame of a sequence carries ``Frame.pose`` (a vehicle -> world 4x4),
+the poses are read from it. Otherwise they are recovered by stitching the frames' own state trajectories (paper
+appendix "Full-Sequence Pose Recovery") with :func:`mindvla_jax.geometry.recover_pose_chain`:
+
+* A join links frame j to an earlier *partner* frame p. The shared points are frame j's 16 past states
+  (observed on every frame, test frames included) at absolute times ``t_j + tau``, ``tau = -3.75 .. 0``, that
+  fall inside frame p's trajectory span (its past, plus its future when present: ``[t_p - 3.75, t_p + 5]``).
+  Frame p's positions at those times come from a cubic Hermite interpolant of its trajectory (tangents: its
+  logged velocities on the past, finite differences on the future). When ``t_j - t_p`` is a multiple of the
+  0.25 s state period the query times are knots and the interpolant returns the logged points exactly; off
+  the grid, only points inside p's past (logged velocities: accurate tangents) are used while at least
+  ``min_overlap`` of them remain.
+* The partner is chosen to make joins exact where possible: among earlier frames with at least ``min_overlap``
+  shared points, prefer those on the 0.25 s grid relative to frame j (within 1 ms), then the smallest
+  off-grid offset, then the most recent. At 10 Hz, frame j joins frame j-5 (0.5 s earlier): the frames of one
+  residue class form an exact chain, so the relative pose between any two window frames that are a multiple
+  of 0.25 s apart (frame step 5, 10, ...) is exact, and only the links between classes are interpolated.
+* Each join is solved as a two-clip chain by ``recover_pose_chain`` (rigid least squares) and composed along
+  the partner tree. The join's alignment residual is kept; a residual above ``max_residual`` metres means the
+  frames are inconsistent (wrong order, mixed sequences) and raises :class:`PoseRecoveryError`.
+
+**Windows.** A window is ``W`` frames ``s, s + k, ..., s + (W - 1) k`` of one sequence (``k`` = frame step, in
+positions of the sorted sequence), starting every ``stride`` positions. A sequence shorter than one window gives
+one window padded with invalid frames when ``pad_short`` is set (otherwise none).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from mindvla_jax import geometry
+from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, STATE_HZ
+from mindvla_jax.data.tfrecord import CorruptRecordError, RecordIndex, RecordReader, load_index
+from mindvla_jax.data.wod import FrameFormatError, decode_frame, parse_frame_name, shard_paths
+
+PERIOD = 1.0 / STATE_HZ  # 0.25 s
+PAST_TAU = np.arange(-(NUM_PAST - 1), 1) * PERIOD      # [16] -3.75 .. 0
+FUTURE_TAU = np.arange(1, NUM_FUTURE + 1) * PERIOD     # [20] 0.25 .. 5
+GRID_TOL = 1e-3  # seconds: offsets this close to the 0.25 s grid count as aligned
+TABLE_SUFFIX = ".frames.npz"
+_TABLE_VERSION = 1
+
+
+class PoseRecoveryError(ValueError):
+    """Consecutive frames of a sequence cannot be stitched into one pose chain."""
+
+
+# ------------------------------------------------------------------------------------------------- frame table
+
+
+@dataclasses.dataclass
+class FrameTable:
+    """The small per-frame fields of one shard that grouping and pose recovery need (no images).
+
+    Row i describes record ``record[i]`` of the shard's :class:`RecordIndex`.
+    """
+
+    record: np.ndarray        # [N] int64
+    name: np.ndarray          # [N] str
+    timestamp: np.ndarray     # [N] int64 micros
+    past: np.ndarray          # [N, 16, 6] float64
+    future: np.ndarray        # [N, 20, 2] float64 (zeros where has_future is False)
+    has_future: np.ndarray    # [N] bool
+    world: np.ndarray         # [N, 4, 4] float64 Frame.pose (identity where has_world is False)
+    has_world: np.ndarray     # [N] bool
+
+    def __len__(self) -> int:
+        return len(self.record)
+
+
+def _table_path(path: Path) -> Path:
+    return path.with_name(path.name + TABLE_SUFFIX)
+
+
+def build_frame_table(reader: RecordReader, on_corrupt: str = "raise", skipped: list | None = None) -> FrameTable:
+    """Decode and validate every record of a shard once. Under ``"skip"`` invalid frames are left out (and
+    ``(offset, reason)`` appended to ``skipped``)."""
+    rows = []
+    for i in range(len(reader)):
+        src = f"{reader.path}:{reader.offset(i)}"
+        try:
+            f = decode_frame(reader[i], src)
+        except (FrameFormatError, CorruptRecordError) as e:
+            if on_corrupt == "raise":
+                raise
+            if skipped is not None:
+                skipped.append((reader.offset(i), str(e)))
+            continue
+        rows.append((i, f))
+    n = len(rows)
+    future = np.zeros((n, NUM_FUTURE, 2))
+    world = np.tile(np.eye(4), (n, 1, 1))
+    for k, (_, f) in enumerate(rows):
+        if f.future_states is not None:
+            future[k] = f.future_states
+        if f.pose is not None:
+            world[k] = f.pose
+    return FrameTable(
+        record=np.asarray([i for i, _ in rows], np.int64),
+        name=np.asarray([f.name for _, f in rows], dtype=str),
+        timestamp=np.asarray([f.timestamp_micros for _, f in rows], np.int64),
+        past=np.asarray([f.past_states for _, f in rows], np.float64).reshape(n, NUM_PAST, 6),
+        future=future,
+        has_future=np.asarray([f.future_states is not None for _, f in rows], bool),
+        world=world,
+        has_world=np.asarray([f.pose is not None for _, f in rows], bool),
+    )
+
+
+def load_frame_table(reader: RecordReader, on_corrupt: str = "raise") -> FrameTable:
+    """The shard's :class:`FrameTable`, cached as ``<shard>.frames.npz`` and stamped like the record index."""
+    index: RecordIndex = reader.index
+    cache = _table_path(reader.path)
+    try:
+        with np.load(cache, allow_pickle=False) as z:
+            if (int(z["version"]), int(z["size"]), int(z["mtime_ns"]), int(z["num_records"])) == (
+                    _TABLE_VERSION, index.size, index.mtime_ns, len(index)) and (
+                    on_corrupt == "skip" or not int(z["num_skipped"])):
+                return FrameTable(**{f.name: z[f.name] for f in dataclasses.fields(FrameTable)})
+    except (OSError, KeyError, ValueError):
+        pass
+    skipped: list = []
+    table = build_frame_table(reader, on_corrupt, skipped)
+    buf = io.BytesIO()
+    np.savez(buf, version=_TABLE_VERSION, size=index.size, mtime_ns=index.mtime_ns, num_records=len(index),
+             num_skipped=len(skipped), **dataclasses.asdict(table))
+    tmp = cache.with_name(cache.name + f".tmp{os.getpid()}")
+    try:
+        tmp.write_bytes(buf.getvalue())
+        os.replace(tmp, cache)
+    except OSError:
+        pass  # read-only data directory: the table stays in memory
+    return table
+
+
+# ------------------------------------------------------------------------------------------------------ poses
+
+
+def _hermite(knots: np.ndarray, xy: np.ndarray, tangent: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """Cubic Hermite interpolation of points ``xy`` [T, 2] with tangents [T, 2] at ``knots`` [T]; exact at knots."""
+    k = np.clip(np.searchsorted(knots, tq, side="right") - 1, 0, len(knots) - 2)
+    h = knots[k + 1] - knots[k]
+    s = ((tq - knots[k]) / h)[:, None]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * xy[k] + h10 * h[:, None] * tangent[k] + h01 * xy[k + 1] + h11 * h[:, None] * tangent[k + 1]
+
+
+def _trajectory(past: np.ndarray, future: np.ndarray | None):
+    """Knot times (relative to the frame), positions and tangents of one frame's past (+ future) states."""
+    if future is None:
+        return PAST_TAU, past[:, :2], past[:, 2:4]
+    xy = np.concatenate([past[:, :2], future])
+    fd = np.gradient(xy, PERIOD, axis=0, edge_order=2)
+    return np.concatenate([PAST_TAU, FUTURE_TAU]), xy, np.concatenate([past[:, 2:4], fd[NUM_PAST:]])
+
+
+def _off_grid(dt: float) -> float:
+    return abs(dt - round(dt / PERIOD) * PERIOD)
+
+
+def _se2_from_matrix(m: np.ndarray) -> np.ndarray:
+    return np.array([m[0, 3], m[1, 3], np.arctan2(m[1, 0], m[0, 0])])
+
+
+def sequence_poses(times: np.ndarray, past: np.ndarray, future: Sequence[np.ndarray | None],
+                   world: np.ndarray | None = None, *, min_overlap: int = 4, max_residual: float = 0.25,
+                   max_candidates: int = 64, name: str = "sequence"):
+    """Global poses of one time-ordered sequence.
+
+    times [N] seconds (increasing); past [N, 16, 6]; future: N arrays [20, 2] or None; world [N, 4, 4] or None
+    (then stitching). Returns ``(poses [N, 3], residuals [N], partners [N])``: poses in frame 0's ego frame,
+    the alignment residual (m) of each frame's join and the partner index (-1 for frame 0 and for poses read
+    from ``world``).
+    """
+    n = len(times)
+    times = np.asarray(times, np.float64)
+    if n and np.any(np.diff(times) <= 0):
+        raise PoseRecoveryError(f"{name}: timestamps must increase with the frame index")
+    if world is not None:
+        p = np.stack([_se2_from_matrix(m) for m in world])
+        return geometry.relative_transform(p[:1], p), np.zeros(n), np.full(n, -1)
+    poses = np.zeros((n, 3))
+    residuals = np.zeros(n)
+    partners = np.full(n, -1)
+    trajectories = [_trajectory(past[i], future[i]) for i in range(n)]
+    for j in range(1, n):
+        best = None
+        for p in range(j - 1, max(-1, j - 1 - max_candidates), -1):
+            dt = times[j] - times[p]
+            knots = trajectories[p][0]
+            tq = dt + PAST_TAU
+            shared = (tq >= knots[0] - 1e-9) & (tq <= knots[-1] + 1e-9)
+            if shared.sum() < min_overlap:
+                continue
+            off = round(_off_grid(dt), 6)
+            if off > GRID_TOL and (shared & (tq <= 0)).sum() >= min_overlap:
+                shared = shared & (tq <= 0)  # off the grid: interpolate only where logged velocities exist
+            key = (off > GRID_TOL, off if off > GRID_TOL else 0.0, dt)
+            if best is None or key < best[0]:
+                best = (key, p, shared, tq)
+        if best is None:
+            raise PoseRecoveryError(
+                f"{name}: frame {j} (t = {times[j] - times[0]:.3f} s) shares fewer than {min_overlap} state "
+                f"points with every earlier frame; the sequence has a gap that cannot be stitched")
+        _, p, shared, tq = best
+        knots, xy, tan = trajectories[p]
+        tq = np.clip(tq[shared], knots[0], knots[-1])
+        clip_p = _hermite(knots, xy, tan, tq)       # frame j's past points, in frame p's coordinates
+        clip_j = past[j][shared, :2]                # the same points in frame j's own coordinates
+        chain, res = geometry.recover_pose_chain([clip_p, clip_j], overlap=len(tq))
+        if res[0] > max_residual:
+            raise PoseRecoveryError(
+                f"{name}: joining frame {j} to frame {p} leaves an alignment residual of {res[0]:.3f} m "
+                f"(> max_residual = {max_residual} m); the frames' trajectories are inconsistent")
+        poses[j] = geometry.compose(poses[p], chain[1])
+        residuals[j] = res[0]
+        partners[j] = p
+    return poses, residuals, partners
+
+
+# ---------------------------------------------------------------------------------------------------- windows
+
+
+def window_starts(n: int, window: int, stride: int, frame_step: int, pad_short: bool) -> list[np.ndarray]:
+    """Position arrays [W] (-1 = padding) of every window of an n-frame sequence."""
+    if window < 1 or stride < 1 or frame_step < 1:
+        raise ValueError(f"window={window}, stride={stride}, frame_step={frame_step} must all be >= 1")
+    span = (window - 1) * frame_step
+    if n == 0:
+        return []
+    if n <= span:
+        if not pad_short:
+            return []
+        pos = np.arange(window) * frame_step
+        return [np.where(pos < n, pos, -1)]
+    return [s + np.arange(window) * frame_step for s in range(0, n - span, stride)]
+
+
+@dataclasses.dataclass
+class SequenceInfo:
+    """One sequence, frames sorted by index: where each frame lives and its pose and time."""
+
+    sequence_id: str
+    shard: np.ndarray          # [N] int, index into WindowIndex.readers
+    record: np.ndarray         # [N] int, record index within that shard
+    names: np.ndarray          # [N] str
+    frame_index: np.ndarray    # [N] int
+    time: np.ndarray           # [N] float64 seconds since the first frame
+    pose: np.ndarray           # [N, 3] in the first frame's ego frame
+    residual: np.ndarray       # [N] join residual (m)
+    pose_source: str           # "frame.pose" or "stitched"
+
+
+class WindowIndex:
+    """All sequences of a set of shards and their windows.
+
+    ``index.windows[i] = (sequence number, positions [W])``, read with ``get_window(i)``; ``index.readers[s]`` reads shard s. Picklable.
+    """
+
+    def __init__(self, data: str | os.PathLike | Sequence[str | os.PathLike], *, window: int = 1,
+                 stride: int = 1, frame_step: int = 1, pad_short: bool = True, on_corrupt: str = "raise",
+                 min_overlap: int = 4, max_residual: float = 0.25):
+        self.paths = shard_paths(data)
+        self.window, self.stride, self.frame_step = window, stride, frame_step
+        self.readers = [RecordReader(p, on_corrupt, load_index(p, on_corrupt)) for p in self.paths]
+        tables = [load_frame_table(r, on_corrupt) for r in self.readers]
+        groups: dict[str, list[tuple[int, int, int, int, str]]] = {}
+        for s, t in enumerate(tables):
+            for row in range(len(t)):
+                name = str(t.name[row])
+                seq, idx = parse_frame_name(name, f"{self.paths[s]}:{self.readers[s].offset(int(t.record[row]))}")
+                groups.setdefault(seq, []).append((idx, s, row, int(t.record[row]), name))
+        self.sequences: list[SequenceInfo] = []
+        for seq in sorted(groups):
+            rows = sorted(groups[seq])
+            idxs = [r[0] for r in rows]
+            dup = [i for i, j in zip(idxs, idxs[1:]) if i == j]
+            if dup:
+                where = [f"{self.paths[s]}:{self.readers[s].offset(rec)}" for i, s, _, rec, _ in rows if i == dup[0]]
+                raise FrameFormatError(where[0], "frame.context.name",
+                                       f"frame {seq}-{dup[0]} appears more than once (also at {where[1:]})")
+            ts = np.asarray([tables[s].timestamp[row] for _, s, row, _, _ in rows], np.int64)
+            times = (ts - ts[0]) / 1e6
+            past = np.stack([tables[s].past[row] for _, s, row, _, _ in rows])
+            future = [tables[s].future[row] if tables[s].has_future[row] else None for _, s, row, _, _ in rows]
+            has_world = all(bool(tables[s].has_world[row]) for _, s, row, _, _ in rows)
+            world = np.stack([tables[s].world[row] for _, s, row, _, _ in rows]) if has_world else None
+            pose, residual, _ = sequence_poses(times, past, future, world, min_overlap=min_overlap,
+                                               max_residual=max_residual, name=f"sequence {seq!r}")
+            self.sequences.append(SequenceInfo(
+                sequence_id=seq, shard=np.asarray([r[1] for r in rows]), record=np.asarray([r[3] for r in rows]),
+                names=np.asarray([r[4] for r in rows], dtype=str), frame_index=np.asarray(idxs), time=times,
+                pose=pose, residual=residual, pose_source="frame.pose" if has_world else "stitched"))
+        self.windows: list[tuple[int, np.ndarray]] = [
+            (q, pos) for q, info in enumerate(self.sequences)
+            for pos in window_starts(len(info.names), window, stride, frame_step, pad_short)]
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def frame_bytes(self, seq: int, pos: int) -> tuple[bytes, str]:
+        """Serialized frame at position ``pos`` of sequence ``seq`` and its ``"shard:offset"`` source."""
+        info = self.sequences[seq]
+        reader = self.readers[int(info.shard[pos])]
+        rec = int(info.record[pos])
+        return reader[rec], f"{reader.path}:{reader.offset(rec)}"
+
+    def get_window(self, i: int) -> dict:
+        """Raw window ``i``: serialized frames (``b""`` for padding), sources, pose [W, 3], time [W], valid [W].
+
+        Times are seconds since the sequence's first frame, poses in its ego frame (see the module docstring).
+        """
+        seq, positions = self.windows[i]
+        info = self.sequences[seq]
+        valid = positions >= 0
+        safe = np.where(valid, positions, 0)
+        records, sources = [], []
+        for pos, ok in zip(safe, valid):
+            data, src = self.frame_bytes(seq, int(pos)) if ok else (b"", "")
+            records.append(data)
+            sources.append(src)
+        names = [str(info.names[p]) if ok else "" for p, ok in zip(safe, valid)]
+        return {"records": records, "sources": sources, "names": names, "sequence_id": info.sequence_id,
+                "pose": np.where(valid[:, None], info.pose[safe], 0.0).astype(np.float32),
+                "time": np.where(valid, info.time[safe], 0.0).astype(np.float32),
+                "valid": valid}
+
+    def summary(self) -> dict:
+        res = [float(s.residual.max()) if len(s.residual) else 0.0 for s in self.sequences]
+        return {"shards": len(self.paths), "sequences": len(self.sequences),
+                "frames": int(sum(len(s.names) for s in self.sequences)), "windows": len(self.windows),
+                "max_join_residual_m": max(res, default=0.0)}
+
+
+def frames_dir(data: str | os.PathLike | Sequence[str | os.PathLike]) -> Path:
+    """The directory holding the shards (where ``labels.jsonl`` is looked for)."""
+    return shard_paths(data)[0].parent

@@ -1,0 +1,265 @@
+import dataclasses
+
+import grain
+import numpy as np
+import pytest
+
+from _wod_fixtures import drive_pose, make_frame, make_sequence, tiny_tokenizer
+from mindvla_jax import geometry
+from mindvla_jax.config import DataConfig, TokenConfig
+from mindvla_jax.data import pipeline, streams, wod
+from mindvla_jax.data.labels import FrameLabels, LabelError, read_labels, write_labels
+from mindvla_jax.data.prompt import DRIVING_QUESTION, PromptEncoder
+from mindvla_jax.data.schema import META_FIELDS, SAMPLE_FIELDS
+from mindvla_jax.data.submission import SubmissionError, SubmissionInfo, read_submission, write_submission
+
+TOKENS = TokenConfig(num_views=2, image_size=(8, 8), question_len=8, answer_len=6, vision_start_id=1,
+                     vision_end_id=2, image_pad_id=3, answer_start_id=4, eos_id=5, pad_id=0,
+                     intent_token_ids=(6, 7, 8))
+NO_SHARDING = grain.sharding.NoSharding()
+
+
+def _true_poses(t):
+    p = drive_pose(np.asarray(t))
+    return geometry.relative_transform(p[:1], p)
+
+
+@pytest.fixture(scope="module")
+def tokenizer(tmp_path_factory):
+    return tiny_tokenizer(tmp_path_factory.mktemp("tok"))
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """Two train sequences (one split across two shards, out of order) at 2 Hz, and labels for some frames."""
+    d = tmp_path_factory.mktemp("shards")
+    a = make_sequence("seqA", 9, 0.5, start=2.0)
+    b = make_sequence("seqB", 5, 0.5, start=20.0)
+    wod.write_shard(d / "train.tfrecord-00000-of-00002", a[5:] + b[:2])
+    wod.write_shard(d / "train.tfrecord-00001-of-00002", b[2:] + a[:5])
+    qa = (("is there a pedestrian ?", "<|intent_straight|> no"), (DRIVING_QUESTION, "<|intent_left|> turn left"),
+          ("is the light red ?", "<|intent_straight|> yes"))
+    write_labels(d / "labels.jsonl", {
+        "seqA-001": FrameLabels(cluster="intersection", probes={"ped": True}, intent20=7, qa=qa),
+        "seqA-002": FrameLabels(probes={"light": False}, qa=qa[:1]),
+        "seqB-000": FrameLabels(cluster="cut_in", intent20=3)})
+    return d
+
+
+# --------------------------------------------------------------------------------------------------- streams
+
+
+def test_stitched_poses_recover_known_drive(data_dir):
+    index = streams.WindowIndex(data_dir)
+    assert [s.sequence_id for s in index.sequences] == ["seqA", "seqB"]
+    for info, start, n in ((index.sequences[0], 2.0, 9), (index.sequences[1], 20.0, 5)):
+        assert info.pose_source == "stitched"
+        assert list(info.frame_index) == list(range(n))
+        np.testing.assert_allclose(info.time, np.arange(n) * 0.5, atol=1e-9)
+        true = _true_poses(start + np.arange(n) * 0.5)
+        np.testing.assert_allclose(info.pose[:, :2], true[:, :2], atol=1e-6, rtol=0)
+        np.testing.assert_allclose(info.pose[:, 2], true[:, 2], atol=1e-6, rtol=0)
+        assert info.residual.max() < 1e-5
+    # The table cache is reused: a second index reads `.frames.npz` and agrees.
+    assert (data_dir / "train.tfrecord-00000-of-00002.frames.npz").exists()
+    np.testing.assert_array_equal(streams.WindowIndex(data_dir).sequences[0].pose, index.sequences[0].pose)
+
+
+def test_stitching_at_10hz_test_frames(tmp_path):
+    # Test frames (no future) at 10 Hz: the 0.1 s step is off the 0.25 s grid, so frames 5 apart form exact
+    # chains and only the links between them are interpolated.
+    frames = make_sequence("seqT", 26, 0.1, start=1.0, with_future=False)
+    wod.write_shard(tmp_path / "test.tfrecord", frames)
+    info = streams.WindowIndex(tmp_path, window=3, stride=1, frame_step=5).sequences[0]
+    true = _true_poses(1.0 + np.arange(26) * 0.1)
+    np.testing.assert_allclose(info.pose, true, atol=1e-5, rtol=0)
+    rel = geometry.relative_transform(info.pose[:-5], info.pose[5:])
+    np.testing.assert_allclose(rel, geometry.relative_transform(true[:-5], true[5:]), atol=1e-6, rtol=0)
+
+
+def test_frame_pose_is_used_when_present(tmp_path):
+    frames = make_sequence("seqP", 4, 0.3, start=5.0, with_pose=True)
+    # Corrupt the states: poses must come from Frame.pose, not from stitching.
+    frames = [dataclasses.replace(f, past_states=f.past_states * 0 + i) for i, f in enumerate(frames)]
+    wod.write_shard(tmp_path / "p.tfrecord", frames)
+    info = streams.WindowIndex(tmp_path).sequences[0]
+    assert info.pose_source == "frame.pose"
+    np.testing.assert_allclose(info.pose, _true_poses(5.0 + np.arange(4) * 0.3), atol=1e-9)
+
+
+def test_unstitchable_sequences_raise(tmp_path):
+    gap = [make_frame("seqG", 0, 0.0, with_future=False), make_frame("seqG", 1, 6.0, with_future=False)]
+    with pytest.raises(streams.PoseRecoveryError, match="seqG.*frame 1.*gap"):
+        streams.sequence_poses(np.array([0.0, 6.0]), np.stack([f.past_states for f in gap]), [None, None],
+                               name="seqG")
+    mixed = [make_frame("seqM", 0, 1.0), make_frame("seqM", 1, 40.0)]  # same name, different places
+    with pytest.raises(streams.PoseRecoveryError, match="residual"):
+        streams.sequence_poses(np.array([0.0, 0.5]), np.stack([f.past_states for f in mixed]),
+                               [f.future_states for f in mixed])
+    dup = make_sequence("seqD", 2, 0.5)
+    wod.write_shard(tmp_path / "d.tfrecord", dup + dup[1:])
+    with pytest.raises(wod.FrameFormatError, match="seqD-1 appears more than once"):
+        streams.WindowIndex(tmp_path)
+
+
+def test_window_positions():
+    assert [list(w) for w in streams.window_starts(7, 3, 2, 1, True)] == [[0, 1, 2], [2, 3, 4], [4, 5, 6]]
+    assert [list(w) for w in streams.window_starts(9, 2, 3, 4, True)] == [[0, 4], [3, 7]]
+    assert [list(w) for w in streams.window_starts(2, 3, 1, 1, True)] == [[0, 1, -1]]
+    assert streams.window_starts(2, 3, 1, 1, False) == []
+
+
+# -------------------------------------------------------------------------------------------------- pipeline
+
+
+def _cfg(**kw):
+    base = dict(window=3, stride=2, frame_step=1, batch_size=2, seed=7, shuffle=True, num_epochs=1,
+                cameras=("FRONT", "FRONT_RIGHT"))
+    base.update(kw)
+    return DataConfig(**base)
+
+
+def _loader(data_dir, tokenizer, cfg, shard=NO_SHARDING):
+    return pipeline.make_loader(pipeline.make_source(data_dir, cfg), TOKENS, cfg, PromptEncoder(tokenizer, TOKENS),
+                                shard_options=shard)
+
+
+def _same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_batches_match_sample_fields(data_dir, tokenizer):
+    cfg = _cfg(shuffle=False)
+    batch = next(iter(_loader(data_dir, tokenizer, cfg)))
+    B, W = cfg.batch_size, cfg.window
+    sizes = {"V": TOKENS.num_views, "H": 8, "W": 8, "Lq": TOKENS.question_len, "La": TOKENS.answer_len, "P": 2}
+    for key, (dtype, shape) in {**SAMPLE_FIELDS, **META_FIELDS}.items():
+        want = (B, W) + tuple(sizes.get(s, s) for s in shape)
+        assert batch[key].shape == want, key
+        assert batch[key].dtype.kind == "U" if dtype == "str" else batch[key].dtype == np.dtype(dtype), key
+    # Window 0 of seqA: frames 0, 1, 2 with their stitched poses and sidecar labels.
+    assert list(batch["frame_name"][0]) == ["seqA-000", "seqA-001", "seqA-002"]
+    np.testing.assert_allclose(batch["pose"][0], _true_poses(2.0 + np.arange(3) * 0.5), atol=1e-5)
+    np.testing.assert_allclose(batch["time"][0], [0.0, 0.5, 1.0])
+    assert list(batch["cluster"][0]) == ["", "intersection", ""] and list(batch["intent20"][0]) == [-1, 7, -1]
+    assert list(pipeline.WindowSource(data_dir).probe_names) == ["light", "ped"]
+    assert batch["probes"][0].tolist() == [[False, False], [False, True], [False, False]]
+    assert batch["probe_known"][0].tolist() == [[False, False], [False, True], [True, False]]
+    # Driving QA: the sidecar's driving pair on frame 1, the templated answer from the WOD intent elsewhere.
+    assert list(batch["answer"][0]) == ["<|intent_straight|> go straight",
+                                        "<|intent_left|> turn left", "<|intent_right|> turn right"]
+    assert batch["answer_ids"][0, 1, :2].tolist() == [TOKENS.answer_start_id, 7]
+    assert batch["valid"].all() and batch["has_future"].all()
+    assert batch["images"][0, 0].std() > 0
+
+
+def test_short_sequence_is_padded(data_dir, tokenizer):
+    cfg = _cfg(window=6, stride=6, shuffle=False, batch_size=1)
+    batches = list(_loader(data_dir, tokenizer, cfg))
+    seq_b = [b for b in batches if b["sequence_id"][0, 0] == "seqB"][0]
+    assert seq_b["valid"][0].tolist() == [True] * 5 + [False]
+    assert seq_b["frame_name"][0, 5] == "" and not seq_b["question_mask"][0, 5].any()
+    assert not seq_b["answer_mask"][0, 5].any() and not seq_b["images"][0, 5].any()
+
+
+def test_deterministic_for_a_seed_and_sharded(data_dir, tokenizer):
+    cfg = _cfg(batch_size=1, qa_mode="random")
+    names = lambda loader: [tuple(b["frame_name"][0]) + tuple(b["question"][0]) for b in loader]
+    first = names(_loader(data_dir, tokenizer, cfg))
+    assert first == names(_loader(data_dir, tokenizer, cfg))
+    other = names(_loader(data_dir, tokenizer, dataclasses.replace(cfg, seed=8)))
+    assert sorted(x[:3] for x in other) == sorted(x[:3] for x in first) and other != first
+    shards = [names(_loader(data_dir, tokenizer, cfg, grain.sharding.ShardOptions(i, 2, drop_remainder=False)))
+              for i in range(2)]
+    assert not set(shards[0]) & set(shards[1])
+    assert sorted(x[:3] for x in shards[0] + shards[1]) == sorted(x[:3] for x in first)
+
+
+def test_random_qa_choice_uses_the_seeded_rng(data_dir, tokenizer):
+    cfg = _cfg(batch_size=1, window=1, stride=1, shuffle=False, num_epochs=16, qa_mode="random")
+    seen = {b["question"][0, 0] for b in _loader(data_dir, tokenizer, cfg) if b["frame_name"][0, 0] == "seqA-001"}
+    assert seen == {"is there a pedestrian ?", DRIVING_QUESTION, "is the light red ?"}
+
+
+def test_restored_iterator_resumes_exact_batches(data_dir, tokenizer):
+    cfg = _cfg(batch_size=2, num_epochs=None, stride=1, qa_mode="random")
+    it = iter(_loader(data_dir, tokenizer, cfg))
+    first = [next(it) for _ in range(3)]
+    state = it.get_state()
+    expected = [next(it) for _ in range(4)]
+    resumed = iter(_loader(data_dir, tokenizer, cfg))
+    resumed.set_state(state)
+    for want in expected:
+        _same(want, next(resumed))
+    assert list(expected[0]["frame_name"].ravel()) != list(first[0]["frame_name"].ravel())
+
+
+def test_skip_policy_in_pipeline(tmp_path, tokenizer):
+    frames = make_sequence("seqS", 4, 0.5)
+    path = tmp_path / "s.tfrecord"
+    wod.write_shard(path, frames)
+    data = bytearray(path.read_bytes())
+    data[40] ^= 0xFF  # inside record 0's payload
+    path.write_bytes(bytes(data))
+    with pytest.raises(Exception, match=r"s.tfrecord.*offset 0"):
+        pipeline.make_source(tmp_path, _cfg())
+    src = pipeline.make_source(tmp_path, _cfg(on_corrupt="skip", window=2, stride=1))
+    assert [list(src.index.sequences[0].frame_index)] == [[1, 2, 3]] and len(src) == 2
+
+
+# ------------------------------------------------------------------------------------------- prompt encoding
+
+
+def test_prompt_encoder(tokenizer):
+    enc = PromptEncoder(tokenizer, TOKENS)
+    q, qm = enc.encode_question("is there a pedestrian ?")
+    assert qm.tolist() == [True] * 5 + [False] * 3 and (q[5:] == TOKENS.pad_id).all()
+    a, am = enc.encode_answer("<|intent_right|> turn right")
+    assert a.tolist() == [4, 8, tokenizer.convert_tokens_to_ids("turn"), tokenizer.convert_tokens_to_ids("right"),
+                          5, 0]
+    assert am.tolist() == [True] * 5 + [False]
+    long, lm = enc.encode_answer("<|intent_left|> turn left at the intersection slow down")
+    assert len(long) == TOKENS.answer_len and long[-1] == TOKENS.eos_id and lm.all()
+    assert enc.decode(a) == "<|intent_right|> turn right" and enc.decode_intent(a) == 2
+    assert enc.decode([8, 12, 5, 9, 9]) == "<|intent_right|> " + tokenizer.decode([12])
+    assert not enc.encode_answer(None)[1].any()
+    with pytest.raises(ValueError, match="does not begin with an intent token"):
+        enc.encode_answer("turn left")
+    with pytest.raises(ValueError, match="disagree"):
+        PromptEncoder(tokenizer, dataclasses.replace(TOKENS, intent_token_ids=(7, 6, 8)))
+
+
+# ------------------------------------------------------------------------------------ labels and submissions
+
+
+def test_labels_roundtrip_and_errors(tmp_path):
+    labels = {"s-1": FrameLabels(cluster="c", probes={"x": True}, intent20=4, qa=(("q", "a"),)),
+              "s-2": FrameLabels()}
+    write_labels(tmp_path / "labels.jsonl", labels)
+    assert read_labels(tmp_path / "labels.jsonl") == labels
+    for bad, msg in (('{"frame": "s-1", "colour": 1}', "unknown keys"), ('{"frame": "s-1", "intent20": "x"}',
+                                                                           "intent20"),
+                     ('{"frame": "s-1", "qa": [{"q": "x"}]}', "qa\\[0\\]"), ("[1]", "JSON object")):
+        (tmp_path / "bad.jsonl").write_text('{"frame": "s-0"}\n' + bad + "\n")
+        with pytest.raises(LabelError, match=rf"bad.jsonl:2: .*{msg}"):
+            read_labels(tmp_path / "bad.jsonl")
+
+
+def test_submission_roundtrip(tmp_path):
+    rng = np.random.default_rng(0)
+    preds = {f"seq{i}-{j:03d}": rng.normal(size=(20, 2)).astype(np.float32) for i in range(3) for j in range(4)}
+    info = SubmissionInfo(account_name="me@example.com", unique_method_name="mindvla-jax",
+                          uses_public_model_pretraining=True, num_model_parameters="2B", authors=("A", "B"),
+                          public_model_names=("Qwen3-VL-2B",))
+    members = write_submission(tmp_path / "sub.tar.gz", preds, info, num_shards=3)
+    assert members == [f"sub.binproto-{i:05d}-of-00003" for i in range(3)]
+    got, got_info = read_submission(tmp_path / "sub.tar.gz")
+    assert got_info == info and got.keys() == preds.keys()
+    for k in preds:
+        np.testing.assert_array_equal(got[k], preds[k])
+    with pytest.raises(SubmissionError, match="shape \\[19, 2\\]"):
+        write_submission(tmp_path / "x.tar.gz", {"a-1": np.zeros((19, 2))}, info)
+    with pytest.raises(SubmissionError, match="num_model_parameters"):
+        write_submission(tmp_path / "x.tar.gz", preds, dataclasses.replace(info, num_model_parameters="2 billion"))
