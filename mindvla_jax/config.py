@@ -80,6 +80,10 @@ class VisionConfig:
     deepstack_visual_indexes: tuple[int, ...] = (5, 11, 17)
     hidden_act: str = "gelu_pytorch_tanh"
     layer_norm_eps: float = 1e-6
+    rope_theta: float = 10000.0  # base of the 2-D (axial) rotary embedding over patch rows and columns
+    # Pixel normalisation after rescaling to [0, 1] (the Qwen3-VL checkpoints' preprocessor_config.json).
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
     # Frozen in training (pretrained backbones); the CPU presets have no pretrained weights and train it.
     frozen: bool = True
 
@@ -96,6 +100,12 @@ class VisionConfig:
         for i in self.deepstack_visual_indexes:
             _check(0 <= i < self.depth, "vision.deepstack_visual_indexes",
                    f"index {i} outside the {self.depth} vision blocks")
+        _check(self.hidden_act in ("gelu_pytorch_tanh", "gelu", "silu"), "vision.hidden_act",
+               f"gelu_pytorch_tanh, gelu or silu, got {self.hidden_act!r}")
+        _check(len(self.image_mean) == self.in_channels and len(self.image_std) == self.in_channels
+               and all(s > 0 for s in self.image_std), "vision.image_std",
+               f"image_mean/image_std need {self.in_channels} entries (std > 0), got {self.image_mean}, "
+               f"{self.image_std}")
 
 
 @dataclass(frozen=True)
