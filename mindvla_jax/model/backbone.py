@@ -1,0 +1,218 @@
+"""The Qwen3-VL text decoder as a Mixture-of-Transformers (paper appendix "Mixture-of-Transformers Backbone").
+
+Each layer holds one parameter set per *group* (norms, Q/K/V/O projections, per-head q/k RMSNorm, SwiGLU FFN)
+and runs ONE shared self-attention over all tokens: every group projects its own tokens to queries, keys and
+values, the keys/values of all tokens are put back in sequence order, and every query attends over all of
+them under the mask. Dense is the special case of one group, and group 0 holds the Hugging Face checkpoint's
+weights under the same structure.
+
+Shared key/value layout. All groups emit keys and values in the context group's layout (``num_kv_heads``
+heads of ``head_dim``), so every query head can read every token. A group with ``nq`` query heads reads key/value
+head ``floor(h * num_kv_heads / nq)`` with its head ``h``: for ``nq >= num_kv_heads`` this is ordinary grouped-query
+attention (``h // (nq / num_kv_heads)``, as Hugging Face's ``repeat_kv``); for a narrow group with fewer heads
+(the paper's 4-head action group over 8 key/value heads) each query head reads an evenly strided subset.
+
+Token-to-group routing is static (the token layout of an ordering is fixed), so groups gather their tokens with
+constant indices: a narrow action group really costs less compute.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mindvla_jax import nn
+from mindvla_jax.config import ModelConfig
+from mindvla_jax.model import rope
+from mindvla_jax.sharding import constrain
+
+Groups = tuple[tuple[int, ...], ...] | None
+REMAT_POLICIES = {
+    "none": None,
+    "full": jax.checkpoint_policies.nothing_saveable,
+    "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
+
+
+# ------------------------------------------------------------------------------------------------------- init
+def init_group(key, cfg: ModelConfig, g: int) -> nn.Params:
+    t = cfg.text
+    h, d, nkv = t.hidden_size, t.head_dim, t.num_kv_heads
+    nq, f = cfg.mot.group_heads(g, t), cfg.mot.group_ffn(g, t)
+    k = nn.keys(key, 7)
+    b = t.attention_bias
+    return {
+        "input_norm": nn.init_rms_norm(h),
+        "q_proj": nn.init_dense(k[0], h, nq * d, ("embed", "heads"), bias=b),
+        "k_proj": nn.init_dense(k[1], h, nkv * d, ("embed", "kv_heads"), bias=b),
+        "v_proj": nn.init_dense(k[2], h, nkv * d, ("embed", "kv_heads"), bias=b),
+        "o_proj": nn.init_dense(k[3], nq * d, h, ("heads", "embed"), bias=b),
+        "q_norm": nn.init_rms_norm(d),
+        "k_norm": nn.init_rms_norm(d),
+        "post_attn_norm": nn.init_rms_norm(h),
+        "mlp": {
+            "gate": nn.init_dense(k[4], h, f, ("embed", "mlp")),
+            "up": nn.init_dense(k[5], h, f, ("embed", "mlp")),
+            "down": nn.init_dense(k[6], f, h, ("mlp", "embed")),
+        },
+    }
+
+
+def init_backbone(key, cfg: ModelConfig) -> nn.Params:
+    """Boxed parameters of the text decoder (see module docstring for the tree)."""
+    t = cfg.text
+    n_groups = len(cfg.mot.groups)
+    k_embed, k_head, k_layers = jax.random.split(key, 3)
+    layer_keys = nn.keys(k_layers, t.num_layers * n_groups)
+    p = {
+        "embed": {"embedding": nn.param(k_embed, (t.vocab_size, t.hidden_size), ("vocab", "embed"))},
+        "layers": {
+            f"layer_{i}": {f"group_{g}": init_group(layer_keys[i * n_groups + g], cfg, g) for g in range(n_groups)}
+            for i in range(t.num_layers)
+        },
+        "final_norm": {f"group_{g}": nn.init_rms_norm(t.hidden_size) for g in range(n_groups)},
+    }
+    if not t.tie_word_embeddings:
+        p["lm_head"] = {"kernel": nn.param(k_head, (t.hidden_size, t.vocab_size), ("embed", "vocab"))}
+    return p
+
+
+# ---------------------------------------------------------------------------------------------------- forward
+def embed_tokens(params: nn.Params, ids, dtype=jnp.float32):
+    return jnp.take(params["embed"]["embedding"], ids, axis=0).astype(dtype)
+
+
+def lm_logits(params: nn.Params, cfg: ModelConfig, h):
+    """Vocabulary logits of final hidden states (tied to the embedding when the checkpoint ties them)."""
+    if "lm_head" in params:
+        w = params["lm_head"]["kernel"]
+    else:
+        w = params["embed"]["embedding"].T
+    return jnp.matmul(h, w.astype(h.dtype), preferred_element_type=jnp.float32)
+
+
+def attend(q, k, v, mask, scale: float):
+    """Shared attention for one group's queries. q [B,Tq,nq,d]; k, v [B,Tk,nkv,d]; mask [B,Tq,Tk]."""
+    b, tq, nq, d = q.shape
+    nkv = k.shape[2]
+    if nq < nkv:  # narrow group: each query head reads an evenly strided key/value head
+        idx = (np.arange(nq) * nkv) // nq
+        k, v, nkv = k[:, :, idx], v[:, :, idx], nq
+    r = nq // nkv
+    qg = q.reshape(b, tq, nkv, r, d)
+    logits = jnp.einsum("bqgrd,bkgd->bgrqk", qg, k, preferred_element_type=jnp.float32) * scale
+    m = mask[:, None, None]
+    logits = jnp.where(m, logits, nn.NEG_INF)
+    probs = jax.nn.softmax(logits, axis=-1)
+    probs = jnp.where(m.any(-1, keepdims=True), probs, 0.0)
+    out = jnp.einsum("bgrqk,bkgd->bqgrd", probs.astype(v.dtype), v, preferred_element_type=jnp.float32)
+    return out.reshape(b, tq, nq, d).astype(q.dtype)
+
+
+def _split(x, groups: Groups):
+    if groups is None:
+        return [x]
+    return [x[:, np.asarray(idx, np.int32)] if len(idx) else None for idx in groups]
+
+
+def _merge(parts, groups: Groups, t: int):
+    if groups is None:
+        return parts[0]
+    order = np.concatenate([np.asarray(idx, np.int64) for idx in groups if len(idx)])
+    inv = np.empty(t, np.int64)
+    inv[order] = np.arange(t)
+    return jnp.concatenate([p for p in parts if p is not None], axis=1)[:, inv]
+
+
+def _layer(lp: nn.Params, cfg: ModelConfig, x, cos, sin, mask, groups: Groups, prefix_kv):
+    t = cfg.text
+    eps, d = t.rms_norm_eps, t.head_dim
+    b, tn, _ = x.shape
+    xs = _split(x, groups)
+    cs, ss = _split(cos, groups), _split(sin, groups)
+    qs, ks, vs = [], [], []
+    for g, xg in enumerate(xs):
+        if xg is None:
+            qs.append(None), ks.append(None), vs.append(None)
+            continue
+        p = lp[f"group_{g}"]
+        hg = nn.rms_norm(p["input_norm"], xg, eps)
+        q = nn.dense(p["q_proj"], hg).reshape(b, xg.shape[1], -1, d)
+        k = nn.dense(p["k_proj"], hg).reshape(b, xg.shape[1], -1, d)
+        v = nn.dense(p["v_proj"], hg).reshape(b, xg.shape[1], -1, d)
+        q = rope.apply_rope(nn.rms_norm(p["q_norm"], q, eps), cs[g], ss[g])
+        k = rope.apply_rope(nn.rms_norm(p["k_norm"], k, eps), cs[g], ss[g])
+        qs.append(q), ks.append(k), vs.append(v)
+    k_new, v_new = _merge(ks, groups, tn), _merge(vs, groups, tn)
+    k_new = constrain(k_new, ("batch", "seq", "kv_heads", "head_dim"))
+    v_new = constrain(v_new, ("batch", "seq", "kv_heads", "head_dim"))
+    if prefix_kv is not None:
+        k_all = jnp.concatenate([prefix_kv[0].astype(k_new.dtype), k_new], axis=1)
+        v_all = jnp.concatenate([prefix_kv[1].astype(v_new.dtype), v_new], axis=1)
+    else:
+        k_all, v_all = k_new, v_new
+    masks = _split(mask, groups)
+    outs = []
+    for g, xg in enumerate(xs):
+        if xg is None:
+            outs.append(None)
+            continue
+        p = lp[f"group_{g}"]
+        o = attend(qs[g], k_all, v_all, masks[g], d ** -0.5)
+        xg = xg + nn.dense(p["o_proj"], o.reshape(b, xg.shape[1], -1))
+        hg = nn.rms_norm(p["post_attn_norm"], xg, eps)
+        mp = p["mlp"]
+        ff = jax.nn.silu(nn.dense(mp["gate"], hg)) * nn.dense(mp["up"], hg)
+        ff = constrain(ff, ("batch", "seq", "mlp"))
+        outs.append(xg + nn.dense(mp["down"], ff))
+    out = constrain(_merge(outs, groups, tn), ("batch", "seq", "act_embed"))
+    return out, (k_new, v_new)
+
+
+def forward(params: nn.Params, cfg: ModelConfig, x, positions, mask, groups: Groups = None,
+            prefix_kv=None, deepstack=None):
+    """Run the decoder over new tokens.
+
+    x [B, T, H] input embeddings; positions [3, B, T] M-RoPE ids; mask [B, T, S + T] (S = prefix cache length,
+    0 without a cache); groups: static per-group token indices (None = dense); prefix_kv: None or a dict
+    ``{"k": [L, B, S, nkv, d], "v": ...}`` of cached keys/values that the new tokens also attend to;
+    deepstack: None or ``(visual_index [B, Nv] int, visual_valid [B, Nv] bool, feats [n_ds, B, Nv, H])``, added
+    at the visual positions after each of the first ``n_ds`` layers (Qwen3-VL DeepStack).
+
+    Returns (h [B, T, H] after each group's final norm, kv {"k": [L, B, T, nkv, d], "v": ...} of the new tokens).
+    """
+    t = cfg.text
+    x = constrain(x, ("batch", "seq", "act_embed"))
+    cos, sin = rope.mrope_cos_sin(t, positions, x.dtype)
+    layer_fn = _layer
+    policy = REMAT_POLICIES[cfg.remat]
+    if cfg.remat != "none":
+        layer_fn = jax.checkpoint(_layer, static_argnums=(1, 6), policy=policy)
+    ks, vs = [], []
+    for i in range(t.num_layers):
+        lp = params["layers"][f"layer_{i}"]
+        pk = None if prefix_kv is None else (prefix_kv["k"][i], prefix_kv["v"][i])
+        x, (k, v) = layer_fn(lp, cfg, x, cos, sin, mask, groups, pk)
+        ks.append(k), vs.append(v)
+        if deepstack is not None and i < deepstack[2].shape[0]:
+            vidx, vvalid, feats = deepstack
+            add = feats[i].astype(x.dtype) * vvalid[..., None].astype(x.dtype)
+            x = x.at[jnp.arange(x.shape[0])[:, None], vidx].add(add)
+    parts = _split(x, groups)
+    normed = [None if p is None else nn.rms_norm(params["final_norm"][f"group_{g}"], p, t.rms_norm_eps)
+              for g, p in enumerate(parts)]
+    h = _merge(normed, groups, x.shape[1])
+    return h, {"k": jnp.stack(ks), "v": jnp.stack(vs)}
+
+
+def groups_for_modalities(cfg: ModelConfig, modalities: Sequence[str]) -> Groups:
+    """Static per-group token indices for a sequence whose token i has modality letter ``modalities[i]``."""
+    if len(cfg.mot.groups) == 1:
+        return None
+    buckets: list[list[int]] = [[] for _ in cfg.mot.groups]
+    for i, m in enumerate(modalities):
+        buckets[cfg.mot.group_of(m)].append(i)
+    return tuple(tuple(b) for b in buckets)

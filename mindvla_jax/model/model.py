@@ -1,0 +1,224 @@
+"""MindVLA-U1: one frame-step through the unified backbone, and its losses.
+
+``frame_forward`` assembles the tokens of one frame-step (memory, vision, ego-state, question, answer, noisy
+action) in the layout of an ordering, runs the shared MoT backbone once and reads out LM logits at the answer
+slots and the flow-matching velocity at the action slots. ``frame_loss`` adds L = L_AR + L_FM. Both are pure
+functions of ``(params, batch, memory_tokens, rng)``; ``cfg`` and ``ordering`` are static.
+
+Parameter tree::
+
+    {"text": backbone params, "vision": vision tower, "action": state encoder + action head + intent table,
+     "action_stats": {"mean", "std"} (dataset statistics, never trained), "memory": propagation transformer}
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mindvla_jax import nn
+from mindvla_jax.config import ModelConfig
+from mindvla_jax.model import action as act
+from mindvla_jax.model import backbone, tokens, vision
+from mindvla_jax.model.masks import attention_mask
+
+# Parameter subtrees that are not trained by the optimizer (dataset statistics).
+NON_TRAINABLE = ("action_stats",)
+
+
+def init_params(key, cfg: ModelConfig, with_memory: bool = True):
+    """Return (params, logical_axes) for the whole model."""
+    k_text, k_vis, k_act, k_mem = jax.random.split(key, 4)
+    boxed = {
+        "text": backbone.init_backbone(k_text, cfg),
+        "vision": vision.init_vision(k_vis, cfg.vision),
+        "action": act.init_action_modules(k_act, cfg),
+        "action_stats": act.init_action_stats(cfg.action.dim),
+    }
+    if with_memory and cfg.memory.enabled:
+        from mindvla_jax.memory import init_memory  # the streaming memory lives in its own package
+        boxed["memory"] = init_memory(k_mem, cfg)
+    return nn.unbox(boxed)
+
+
+# ------------------------------------------------------------------------------------------ input checking
+def expected_shapes(cfg: ModelConfig, batch: int) -> dict[str, tuple[tuple[int, ...], str]]:
+    tk, a = cfg.tokens, cfg.action
+    h, w = tk.image_size
+    return {
+        "images": ((batch, tk.num_views, h, w, 3), "uint8|float"),
+        "past_states": ((batch, a.num_past, 6), "float"),
+        "question_ids": ((batch, tk.question_len), "int"),
+        "question_mask": ((batch, tk.question_len), "bool"),
+        "answer_ids": ((batch, tk.answer_len), "int"),
+        "answer_mask": ((batch, tk.answer_len), "bool"),
+        "future_xy": ((batch, a.horizon, 2), "float"),
+        "intent": ((batch,), "int"),
+    }
+
+
+def check_batch(cfg: ModelConfig, batch: dict, required=("images", "past_states", "question_ids",
+                                                          "question_mask")) -> int:
+    """Validate a frame batch before jit: raises ValueError naming the field, the expected and the actual shape
+    or dtype. Returns the batch size."""
+    if "past_states" not in batch:
+        raise ValueError("batch is missing field `past_states`")
+    b = int(np.shape(batch["past_states"])[0])
+    spec = expected_shapes(cfg, b)
+    for name in set(required) | (set(spec) & set(batch)):
+        if name not in batch:
+            raise ValueError(f"batch is missing field `{name}` (expected shape {spec[name][0]})")
+        shape, kinds = spec[name]
+        x = batch[name]
+        got = tuple(np.shape(x))
+        if got != shape:
+            raise ValueError(f"batch field `{name}` has shape {got}, expected {shape}")
+        dt = np.dtype(getattr(x, "dtype", np.asarray(x).dtype))
+        ok = any((k == "float" and np.issubdtype(dt, np.floating)) or (k == "int" and np.issubdtype(dt, np.integer))
+                 or (k == "bool" and dt == np.bool_) or (k == "uint8" and dt == np.uint8) for k in kinds.split("|"))
+        if not ok:
+            raise ValueError(f"batch field `{name}` has dtype {dt}, expected {kinds}")
+    return b
+
+
+# -------------------------------------------------------------------------------------------- token inputs
+def prefix_embeddings(params, cfg: ModelConfig, batch, memory_tokens, dtype):
+    """Embeddings of the non-action segments: dict role -> [B, n, H], plus DeepStack features of the views."""
+    tk = cfg.tokens
+    b = batch["past_states"].shape[0]
+    text = params["text"]
+    images = batch["images"]
+    v = tk.num_views
+    flat = images.reshape((b * v,) + images.shape[2:])
+    vis_params = params["vision"]
+    if cfg.vision.frozen:
+        vis_params = jax.lax.stop_gradient(vis_params)
+    emb, ds = vision.encode_images(vis_params, cfg.vision, flat, dtype)
+    n_tok = emb.shape[1]
+    emb = emb.reshape(b, v, n_tok, -1)
+    vs = backbone.embed_tokens(text, jnp.full((b, v, 1), tk.vision_start_id), dtype)
+    ve = backbone.embed_tokens(text, jnp.full((b, v, 1), tk.vision_end_id), dtype)
+    seg = {
+        "V": jnp.concatenate([vs, emb.astype(dtype), ve], axis=2).reshape(b, v * (n_tok + 2), -1),
+        "S": act.encode_state(params["action"], batch["past_states"]).astype(dtype),
+        "Q": backbone.embed_tokens(text, batch["question_ids"], dtype),
+    }
+    if tokens.memory_len(cfg):
+        if memory_tokens is None:
+            raise ValueError(f"memory tokens [B, {tokens.memory_len(cfg)}, {cfg.hidden}] are required "
+                             "(memory is enabled in the config)")
+        want = (b, tokens.memory_len(cfg), cfg.hidden)
+        if tuple(memory_tokens.shape) != want:
+            raise ValueError(f"memory_tokens has shape {tuple(memory_tokens.shape)}, expected {want}")
+        seg["M"] = memory_tokens.astype(dtype)
+    if "answer_ids" in batch:
+        seg["A"] = backbone.embed_tokens(text, batch["answer_ids"], dtype)
+    deep = ds.reshape(ds.shape[0], b, v * n_tok, -1).astype(dtype)
+    return seg, deep
+
+
+def assemble(layout: tokens.Layout, segments: dict):
+    """Concatenate segment embeddings in the layout's order -> [B, T, H]."""
+    order = sorted(layout.segment.items(), key=lambda kv: kv[1][0])
+    parts = [segments[role] for role, (_, n) in order if n]
+    return jnp.concatenate(parts, axis=1)
+
+
+def sequence_inputs(cfg: ModelConfig, layout: tokens.Layout, batch):
+    """(valid [B,T], positions [3,B,T], mask [B,T,T]) of a full frame-step sequence."""
+    b = batch["past_states"].shape[0]
+    valid = tokens.token_valid(layout, batch.get("question_mask"), batch.get("answer_mask"), b)
+    pos = tokens.positions(layout, valid)
+    mask = attention_mask(layout.blocks, layout.blocks, valid, valid)
+    return valid, pos, mask
+
+
+def frame_forward(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, x_t=None, t=None,
+                  intent_cls=None):
+    """One pass of the unified backbone over a frame-step.
+
+    Returns a dict with ``hidden`` [B, T, H] (final-normed), ``valid`` [B, T], ``logits`` [B, La, V] (answer
+    slots, if the ordering has an answer) and ``velocity`` [B, N, 6] (if it has action tokens).
+    """
+    layout = tokens.build_layout(cfg, ordering)
+    dtype = nn.DTYPES[cfg.dtype]
+    p = nn.cast({k: v for k, v in params.items() if k != "action_stats"}, dtype)
+    seg, deep = prefix_embeddings(p, cfg, batch, memory_tokens, dtype)
+    b = batch["past_states"].shape[0]
+    if "X" in layout.segment:
+        seg["X"] = act.embed_actions(p["action"], cfg, x_t.astype(dtype), t, intent_cls)
+    x = assemble(layout, seg)
+    valid, pos, mask = sequence_inputs(cfg, layout, batch)
+    groups = backbone.groups_for_modalities(cfg, layout.modalities)
+    vidx = jnp.broadcast_to(jnp.asarray(layout.vision_index), (b, len(layout.vision_index)))
+    h, _ = backbone.forward(p["text"], cfg, x, pos, mask, groups,
+                            deepstack=(vidx, jnp.ones(vidx.shape, bool), deep))
+    out = {"hidden": h, "valid": valid}
+    if "A" in layout.segment:
+        out["logits"] = backbone.lm_logits(p["text"], cfg, h[:, layout.slots("A")])
+    if "X" in layout.segment:
+        out["velocity"] = act.velocity(p["action"], h[:, layout.slots("X")])
+    return out
+
+
+def ar_loss(logits, answer_ids, answer_mask):
+    """Cross-entropy on answer tokens only: slot k predicts answer token k+1 (slot 0 is the answer start)."""
+    lg = logits[:, :-1].astype(jnp.float32)
+    tgt = answer_ids[:, 1:]
+    w = answer_mask[:, 1:].astype(jnp.float32)
+    nll = -jnp.take_along_axis(jax.nn.log_softmax(lg, -1), tgt[..., None], axis=-1)[..., 0]
+    return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0), jnp.sum(w)
+
+
+def fm_loss(cfg: ModelConfig, v, target, weight=None):
+    """Weighted MSE of the velocity (per-component weights position 1.0, velocity 0.5, acceleration 0.5)."""
+    err = jnp.square(v - target) * act.loss_weights(cfg)
+    per = jnp.mean(err, axis=(1, 2))
+    if weight is None:
+        return jnp.mean(per)
+    return jnp.sum(per * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rng, train: bool = True):
+    """L = L_AR + L_FM for one frame-step. Returns (loss, aux) with aux holding the loss parts, the hidden
+    states and their validity (which the streaming memory writes back)."""
+    layout = tokens.build_layout(cfg, ordering)
+    b = batch["past_states"].shape[0]
+    k_noise, k_time, k_drop = jax.random.split(rng, 3)
+    x_t = t = cls = target = None
+    weight = batch.get("has_future")
+    weight = None if weight is None else weight.astype(jnp.float32)
+    if "X" in layout.segment:
+        raw = act.action_targets(batch["future_xy"], batch["past_states"])
+        x0 = act.normalize(params["action_stats"], raw)
+        eps = jax.random.normal(k_noise, x0.shape, jnp.float32)
+        t = act.sample_time(k_time, (b,), cfg)
+        x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * x0
+        target = eps - x0
+        cls = act.intent_classes(cfg, batch["intent"])
+        if train and cfg.action.intent_dropout > 0:
+            drop = jax.random.bernoulli(k_drop, cfg.action.intent_dropout, (b,))
+            cls = jnp.where(drop, cfg.action.num_intents, cls)
+    out = frame_forward(params, cfg, batch, memory_tokens, ordering, x_t, t, cls)
+    zero = jnp.zeros((), jnp.float32)
+    l_ar, n_tok = ar_loss(out["logits"], batch["answer_ids"], batch["answer_mask"]) if "logits" in out else (zero, zero)
+    l_fm = fm_loss(cfg, out["velocity"], target, weight) if "velocity" in out else zero
+    loss = l_ar + l_fm
+    aux = {"loss_ar": l_ar, "loss_fm": l_fm, "answer_tokens": n_tok, "hidden": out["hidden"],
+           "hidden_valid": out["valid"]}
+    return loss, aux
+
+
+def trainable_mask(cfg: ModelConfig, params) -> dict:
+    """Pytree of bools: which leaves the optimizer updates. The dataset statistics never train, and the vision
+    tower stays outside the optimizer when it is frozen (pretrained backbones)."""
+    def flag(path, _):
+        top = path[0].key if hasattr(path[0], "key") else str(path[0])
+        if top in NON_TRAINABLE:
+            return False
+        if top == "vision" and cfg.vision.frozen:
+            return False
+        return True
+
+    return jax.tree_util.tree_map_with_path(flag, params)
