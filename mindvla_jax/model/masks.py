@@ -62,12 +62,16 @@ def render_mask(mask, roles=None, max_tokens: int = 80) -> str:
 
 
 def check_no_prefix_sees_action(mask, roles) -> None:
-    """Causality check used in tests and debugging: no non-action token may see an action token."""
+    """Causality check used in tests and debugging: no prefix token (one placed before the action segment) may
+    see an action token. Tokens after the action segment (the answer in ``action_first``) may."""
     m = np.asarray(mask)
     roles = np.asarray(roles)
     act = roles == ROLE["X"]
+    if not act.any():
+        return
+    prefix = np.arange(len(roles)) < np.argmax(act)
     if m.ndim == 2:
         m = m[None]
-    leak = m[:, ~act][:, :, act]
+    leak = m[:, prefix][:, :, act]
     if leak.any():
         raise AssertionError("a prefix token attends to an action token")

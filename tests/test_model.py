@@ -1,0 +1,297 @@
+"""Core model: orderings, masks, MoT equivalence, cached sampling, gradients, tracing, input checks."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from mindvla_jax import config as C
+from mindvla_jax.model import backbone, masks, sampling, tokens
+from mindvla_jax.model import model as M
+
+CFG = C.get_model_config("tiny")
+B = 2
+
+
+def make_batch(cfg=CFG, seed=0, b=B):
+    rng = np.random.default_rng(seed)
+    tk = cfg.tokens
+    h, w = tk.image_size
+    qm = np.ones((b, tk.question_len), bool)
+    qm[1, -2:] = False
+    am = np.ones((b, tk.answer_len), bool)
+    am[1, -2:] = False
+    ans = rng.integers(10, 100, (b, tk.answer_len)).astype(np.int32)
+    ans[:, 0] = tk.answer_start_id
+    ans[:, 1] = np.asarray(tk.intent_token_ids)[[0, 1]]
+    return dict(
+        images=rng.integers(0, 255, (b, tk.num_views, h, w, 3), dtype=np.uint8),
+        past_states=rng.normal(size=(b, 16, 6)).astype(np.float32),
+        question_ids=rng.integers(10, 100, (b, tk.question_len)).astype(np.int32), question_mask=qm,
+        answer_ids=ans, answer_mask=am,
+        future_xy=np.cumsum(rng.normal(size=(b, 20, 2)), 1).astype(np.float32),
+        intent=np.array([1, 2], np.int32)[:b], has_future=np.ones(b, bool))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    params, axes = M.init_params(jax.random.PRNGKey(0), CFG, with_memory=False)
+    mem = jnp.asarray(np.random.default_rng(1).normal(size=(B, CFG.memory.num_tokens, CFG.hidden)), jnp.float32)
+    return params, axes, make_batch(), mem
+
+
+@jax.jit
+def _fwd_all(params, batch, mem, x_t, t, cls):
+    return {o: M.frame_forward(params, CFG, batch, mem, o, x_t, t, cls) for o in C.ORDERINGS}
+
+
+@pytest.mark.slow
+def test_prefix_unchanged_by_actions_and_later_answer_tokens(setup):
+    params, _, batch, mem = setup
+    rng = np.random.default_rng(5)
+    x1 = jnp.asarray(rng.normal(size=(B, 20, 6)), jnp.float32)
+    x2 = jnp.asarray(rng.normal(size=(B, 20, 6)), jnp.float32)
+    t = jnp.array([0.3, 0.8]); cls = jnp.array([0, 3])
+    batch2 = dict(batch)
+    ans = batch["answer_ids"].copy()
+    ans[:, 3:] = 77  # change later answer tokens
+    batch2["answer_ids"] = ans
+    o1 = _fwd_all(params, batch, mem, x1, t, cls)
+    o_act = _fwd_all(params, batch, mem, x2, t, cls)    # other action tokens
+    o_ans = _fwd_all(params, batch2, mem, x1, t, cls)   # other later answer tokens
+    for ordering in C.ORDERINGS:
+        lay = tokens.build_layout(CFG, ordering)
+        valid = np.asarray(o1[ordering]["valid"])
+        pre = np.concatenate([lay.slots(r) for r in "MVSQ"])
+        v = valid[:, pre]
+        for other in (o_act, o_ans):
+            np.testing.assert_allclose(np.asarray(o1[ordering]["hidden"])[:, pre][v],
+                                       np.asarray(other[ordering]["hidden"])[:, pre][v], atol=1e-6, err_msg=ordering)
+        if "A" in lay.segment:
+            # answer slots 0..2 see only answer tokens 0..2, which did not change
+            np.testing.assert_allclose(o1[ordering]["logits"][:, :3], o_ans[ordering]["logits"][:, :3], atol=1e-5,
+                                       err_msg=ordering)
+            d_act = np.abs(np.asarray(o1[ordering]["logits"]) - np.asarray(o_act[ordering]["logits"])).max()
+            if ordering == "action_first":
+                assert d_act > 1e-4  # the answer sees the trajectory
+            else:
+                assert d_act < 1e-5  # no answer token sees the action tokens
+        if ordering == "vqa_first":
+            # the action tokens see the whole answer
+            assert np.abs(np.asarray(o_ans[ordering]["velocity"]) - np.asarray(o1[ordering]["velocity"])).max() > 1e-5
+
+
+def test_action_only_removes_answer_tokens():
+    lay_fast, lay_slow = tokens.build_layout(CFG, "action_only"), tokens.build_layout(CFG, "vqa_first")
+    assert "A" not in lay_fast.segment
+    assert lay_slow.length - lay_fast.length == CFG.tokens.answer_len
+    assert not (lay_fast.roles == masks.ROLE["A"]).any()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.sampled_from(C.ORDERINGS), st.integers(1, CFG.tokens.question_len), st.integers(1, CFG.tokens.answer_len))
+def test_mask_rules(ordering, nq, na):
+    lay = tokens.build_layout(CFG, ordering)
+    qm = np.arange(CFG.tokens.question_len) < nq
+    am = np.arange(CFG.tokens.answer_len) < na
+    valid = tokens.token_valid(lay, jnp.asarray(qm)[None], jnp.asarray(am)[None], 1)
+    m = np.asarray(masks.attention_mask(lay.blocks, lay.blocks, valid, valid))[0]
+    roles = lay.roles
+    masks.check_no_prefix_sees_action(m, roles)
+    x = roles == masks.ROLE["X"]
+    v = np.asarray(valid[0])
+    if x.any():
+        # action tokens see each other (bidirectional) and every valid token before them
+        assert m[np.ix_(x, x)].all()
+        first_x = np.argmax(x)
+        assert (m[np.ix_(x, np.arange(first_x))] == v[:first_x]).all()
+    pre = ~x & v
+    idx = np.flatnonzero(pre)
+    if ordering != "action_first":
+        # prefix is causal: lower triangular among valid prefix tokens
+        sub = m[np.ix_(idx, idx)]
+        assert (sub == np.tril(np.ones_like(sub))).all()
+    # padding keys are never visible
+    assert not m[:, ~v].any()
+
+
+def test_positions_ignore_padding():
+    lay = tokens.build_layout(CFG, "vqa_first")
+    qa = np.ones((1, CFG.tokens.question_len), bool)
+    qb = qa.copy(); qb[0, 4:] = False
+    pa = np.asarray(tokens.positions(lay, tokens.token_valid(lay, jnp.asarray(qb), None, 1)))
+    x = lay.slots("X")
+    # the first action position is the count of valid tokens before it (with the image extents)
+    pb = np.asarray(tokens.positions(lay, tokens.token_valid(lay, jnp.asarray(qa), None, 1)))
+    assert (pb[:, 0, x] - pa[:, 0, x] == 2).all()
+    assert (pa[0, 0, x] == pa[1, 0, x]).all()  # text-like slots share one position on all three axes
+
+
+def test_mask_printer():
+    lay = tokens.build_layout(CFG, "action_first")
+    valid = jnp.ones((1, lay.length), bool)
+    out = masks.render_mask(masks.attention_mask(lay.blocks, lay.blocks, valid), lay.roles)
+    lines = out.splitlines()
+    assert lines[0].strip().startswith("MMMM") and "X" in lines[0]
+    assert lines[1].split()[0] == "M" and lines[1].split()[1].startswith("#.")
+
+
+def _dense_from_mot(params):
+    """Identical-weight MoT: copy group 0 into group 1 everywhere."""
+    p = jax.tree.map(lambda x: x, params)
+    for name, layer in p["text"]["layers"].items():
+        layer["group_1"] = jax.tree.map(lambda x: x, layer["group_0"])
+    p["text"]["final_norm"]["group_1"] = p["text"]["final_norm"]["group_0"]
+    return p
+
+
+def test_mot_with_identical_groups_reproduces_dense():
+    mot_cfg = CFG.replace(mot=C.MoTConfig(groups=("VL", "MSA"), num_heads=(None, None),
+                                          intermediate_size=(None, None)))
+    dense_cfg = CFG.replace(mot=C.MoTConfig(groups=("VLMSA",), num_heads=(None,), intermediate_size=(None,)))
+    params, _ = M.init_params(jax.random.PRNGKey(2), mot_cfg, with_memory=False)
+    params = _dense_from_mot(params)
+    dense = jax.tree.map(lambda x: x, params)
+    for layer in dense["text"]["layers"].values():
+        del layer["group_1"]
+    del dense["text"]["final_norm"]["group_1"]
+    batch = make_batch()
+    mem = jnp.ones((B, CFG.memory.num_tokens, CFG.hidden)) * 0.1
+    x_t = jnp.ones((B, 20, 6)) * 0.5
+    t, cls = jnp.array([0.5, 0.5]), jnp.array([0, 1])
+    with jax.default_matmul_precision("highest"):
+        a = jax.jit(lambda p: M.frame_forward(p, mot_cfg, batch, mem, "vqa_first", x_t, t, cls))(params)
+        b = jax.jit(lambda p: M.frame_forward(p, dense_cfg, batch, mem, "vqa_first", x_t, t, cls))(dense)
+    np.testing.assert_allclose(a["velocity"], b["velocity"], atol=1e-6)
+    np.testing.assert_allclose(a["logits"], b["logits"], atol=1e-6)
+
+
+def test_narrow_group_head_mapping():
+    """A narrow group's query head h reads key/value head floor(h * nkv / nq)."""
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(rng.normal(size=(1, 3, 2, 4)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(1, 5, 4, 4)), jnp.float32)
+    v = jnp.asarray(rng.normal(size=(1, 5, 4, 4)), jnp.float32)
+    mask = jnp.ones((1, 3, 5), bool)
+    out = backbone.attend(q, k, v, mask, 0.5)
+    for h, kvh in ((0, 0), (1, 2)):
+        ref = backbone.attend(q[:, :, h:h + 1], k[:, :, kvh:kvh + 1], v[:, :, kvh:kvh + 1], mask, 0.5)
+        np.testing.assert_allclose(out[:, :, h], ref[:, :, 0], atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("ordering", ["vqa_first", "action_first"])
+def test_cached_sampling_equals_uncached(setup, ordering):
+    params, _, batch, mem = setup
+    rng = jax.random.PRNGKey(7)
+    with jax.default_matmul_precision("highest"):
+        cached = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering=ordering, intent_source="gt",
+                                                            answer="given" if ordering == "vqa_first" else "decode"))
+        naive = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering=ordering,
+                                                                 intent_source="gt"))
+        a, n = cached(params, batch, mem, rng), naive(params, batch, mem, rng)
+    scale = float(jnp.max(jnp.abs(n["action_norm"])))
+    np.testing.assert_allclose(a["action_norm"], n["action_norm"], atol=1e-5 * scale)
+
+
+@pytest.mark.slow
+def test_decoded_answer_then_actions_equal_full_recompute(setup):
+    """vqa_first: the incrementally decoded answer (KV cache) conditions the actions exactly like a full
+    recompute on the same answer."""
+    params, _, batch, mem = setup
+    rng = jax.random.PRNGKey(3)
+    with jax.default_matmul_precision("highest"):
+        a = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="vqa_first",
+                                                       intent_source="predicted"))(params, batch, mem, rng)
+        b2 = dict(batch, answer_ids=np.asarray(a["answer_ids"]), answer_mask=np.asarray(a["answer_mask"]))
+        n = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering="vqa_first",
+                                                             intent_source="predicted"))(params, b2, mem, rng)
+        # greedy decoding reproduces itself: each decoded token is the argmax of the recomputed logits
+        out = jax.jit(lambda p, b, m: M.frame_forward(p, CFG, b, m, "vqa_only"))(params, b2, mem)
+    am = np.asarray(a["answer_mask"])
+    greedy = np.argmax(np.asarray(out["logits"]), -1)
+    ids = np.asarray(a["answer_ids"])
+    for i in range(B):
+        n_valid = am[i].sum()
+        assert (ids[i, 1:n_valid] == greedy[i, :n_valid - 1]).all()
+    np.testing.assert_allclose(a["action_norm"], n["action_norm"], atol=1e-5 * float(jnp.abs(n["action_norm"]).max()))
+
+
+@pytest.mark.slow
+def test_cfg_scale_one_and_batched_cfg(setup):
+    params, _, batch, mem = setup
+    rng = jax.random.PRNGKey(11)
+    run = lambda **kw: jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="action_only",
+                                                                  **kw))(params, batch, mem, rng)
+    with jax.default_matmul_precision("highest"):
+        s1 = run(intent_source="gt", cfg_scale=1.0)
+        # cfg_scale = 1 equals the purely conditional velocity: compare with a 1-step conditional pass
+        batched = run(intent_source="gt", cfg_scale=1.5, batched_cfg=True)
+        two = run(intent_source="gt", cfg_scale=1.5, batched_cfg=False)
+        cond = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering="action_only",
+                                                                intent_source="gt", cfg_scale=1.0))(
+            params, batch, mem, rng)
+    np.testing.assert_allclose(batched["action_norm"], two["action_norm"], atol=1e-5)
+    np.testing.assert_allclose(s1["action_norm"], cond["action_norm"], atol=1e-5)
+    assert np.abs(np.asarray(batched["action_norm"]) - np.asarray(s1["action_norm"])).max() > 1e-4
+
+
+@pytest.mark.slow
+def test_every_trainable_parameter_gets_gradient(setup):
+    _, _, batch, mem = setup
+    for frozen in (False, True):
+        cfg = CFG.replace(vision=dataclasses.replace(CFG.vision, frozen=frozen))
+        params, _ = M.init_params(jax.random.PRNGKey(0), cfg, with_memory=False)
+        grads = jax.jit(jax.grad(lambda p: M.frame_loss(p, cfg, batch, mem, "vqa_first", jax.random.PRNGKey(1))[0]))(
+            params)
+        mask = M.trainable_mask(cfg, params)
+        flat_g = jax.tree_util.tree_leaves_with_path(grads)
+        flat_m = jax.tree.leaves(mask)
+        dead = [jax.tree_util.keystr(p) for (p, g), m in zip(flat_g, flat_m) if m and not np.any(np.asarray(g))]
+        assert not dead, f"no gradient reaches {dead}"
+        if frozen:
+            vis = jax.tree.leaves(grads["vision"])
+            assert all(not np.any(np.asarray(g)) for g in vis)
+            assert not any(jax.tree.leaves(mask["vision"]))
+        assert not any(jax.tree.leaves(mask["action_stats"]))
+
+
+def test_losses_are_answer_only_and_weighted():
+    logits = jnp.zeros((1, 4, 10)).at[0, 0, 3].set(100.0)  # slot 0 predicts token 3 with certainty
+    ids = jnp.array([[0, 3, 5, 6]])
+    l_one, n = M.ar_loss(logits, ids, jnp.array([[1, 1, 0, 0]], bool))
+    assert float(l_one) < 1e-6 and float(n) == 1
+    l_two, n = M.ar_loss(logits, ids, jnp.array([[1, 1, 1, 0]], bool))
+    assert abs(float(l_two) - np.log(10) / 2) < 1e-5 and float(n) == 2
+    v = jnp.zeros((1, 20, 6)); tgt = jnp.zeros((1, 20, 6)).at[..., 2].set(1.0)
+    assert abs(float(M.fm_loss(CFG, v, tgt)) - 0.5 / 6) < 1e-7  # velocity weight 0.5 on 1 of 6 channels
+
+
+def test_sampler_traces_once(setup):
+    params, _, batch, mem = setup
+    count = {"n": 0}
+    cfg2 = CFG.replace(action=dataclasses.replace(CFG.action, euler_steps=1))
+
+    def fn(p, b, m, r):
+        count["n"] += 1
+        return sampling.sample(p, cfg2, b, m, r, ordering="action_only", intent_source="none")
+
+    f = jax.jit(fn)
+    f(params, batch, mem, jax.random.PRNGKey(0))
+    b2 = dict(batch, past_states=batch["past_states"] + 1)
+    f(params, b2, mem, jax.random.PRNGKey(1))
+    assert count["n"] == 1
+
+
+def test_wrong_shapes_and_dtypes_raise_before_jit():
+    batch = make_batch()
+    with pytest.raises(ValueError, match=r"`images` has shape \(2, 1, 32, 32, 3\), expected \(2, 2, 32, 32, 3\)"):
+        M.check_batch(CFG, dict(batch, images=batch["images"][:, :1]))
+    with pytest.raises(ValueError, match="`question_mask` has dtype int64, expected bool"):
+        M.check_batch(CFG, dict(batch, question_mask=batch["question_mask"].astype(np.int64)))
+    with pytest.raises(ValueError, match="missing field `question_ids`"):
+        M.check_batch(CFG, {k: v for k, v in batch.items() if k != "question_ids"})
+    assert M.check_batch(CFG, batch) == B
