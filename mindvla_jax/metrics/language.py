@@ -1,0 +1,174 @@
+"""Language metrics for the VQA answer head (the paper's "L B/R") and intent accuracy.
+
+BLEU-4 and ROUGE-L follow pycocoevalcap, the scorer behind the COCO caption evaluation that driving VQA
+benchmarks (DriveLM and others) report:
+
+- Tokenisation. pycocoevalcap runs the Stanford PTBTokenizer (Java) with ``-lowerCase`` and drops the
+  punctuation tokens ``'' ' `` ` -LRB- -RRB- -LCB- -RCB- . ? ! , : - -- ... ;``. We run nltk's
+  ``TreebankWordTokenizer`` (a Python port of the same PTB rules, no data download), lowercase, and drop the
+  same tokens plus the raw brackets (the Java tokenizer spells them -LRB- etc. before dropping them). Rare
+  differences remain on exotic input (URLs, unicode quotes, some abbreviations).
+- BLEU-4 (:func:`corpus_bleu`) is *corpus*-level: clipped n-gram matches and hypothesis n-gram counts are
+  summed over the corpus, the brevity penalty uses the sum of the per-sentence "closest" reference lengths
+  (ties -> the shorter), and there is no smoothing; precisions are ``(matches + 1e-15) / (count + 1e-9)``
+  as pycocoevalcap writes them, so a corpus without any 4-gram match scores ~0, not exactly 0.
+  nltk's ``corpus_bleu`` agrees up to those epsilons except in one place, which is why it is not used here:
+  it counts ``max(1, #n-grams)`` per hypothesis, so every hypothesis shorter than n adds a phantom n-gram to
+  the denominator and lowers the score (pycocoevalcap adds 0). The tests pin both facts.
+- ROUGE-L (:func:`rouge_l`) is sentence-level and averaged over the corpus (:func:`mean_rouge_l`). With
+  several references, precision and recall are each maximised over the references *separately* (they may
+  come from different references), then F = (1 + b^2) P R / (R + b^2 P) with b = 1.2; 0 if P or R is 0.
+  rouge-score's ``rougeL`` differs in three ways: F uses b = 1, multiple references pick the single reference
+  with the best F, and its tokenizer keeps only [a-z0-9] runs. Its P and R equal ours for one reference on
+  plain lowercase words (tested).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Sequence
+
+import numpy as np
+
+_PUNCTUATION = frozenset(["''", "'", "``", "`", "-LRB-", "-RRB-", "-LCB-", "-RCB-", ".", "?", "!", ",", ":",
+                          "-", "--", "...", ";", "(", ")", "[", "]", "{", "}", "-lrb-", "-rrb-", "-lcb-",
+                          "-rcb-", "-lsb-", "-rsb-"])
+_TINY, _SMALL = 1e-15, 1e-9    # pycocoevalcap's guards against empty counts
+
+_tokenizer = None
+
+
+def tokenize(text: str) -> list[str]:
+    """PTB-style tokens, lowercased, punctuation dropped (pycocoevalcap's preprocessing)."""
+    global _tokenizer
+    if _tokenizer is None:
+        from nltk.tokenize import TreebankWordTokenizer
+        _tokenizer = TreebankWordTokenizer()
+    return [w for w in _tokenizer.tokenize(text.replace("\n", " ").lower()) if w not in _PUNCTUATION]
+
+
+def _as_refs(refs) -> list[list[str]]:
+    out = []
+    for r in refs:
+        rs = [r] if isinstance(r, str) else list(r)
+        if not rs:
+            raise ValueError("language metrics: every hypothesis needs at least one reference")
+        out.append(rs)
+    return out
+
+
+def _ngrams(tokens: Sequence[str], n: int) -> Counter:
+    return Counter(tuple(tokens[i:i + n]) for i in range(len(tokens) - n + 1))
+
+
+def corpus_bleu(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]], *, n: int = 4,
+                tokenized: bool = False) -> list[float]:
+    """Corpus BLEU-1..n, pycocoevalcap semantics (module doc). ``references[i]`` is one string or a list.
+
+    ``tokenized``: inputs are already token lists (hypotheses[i] a list, references[i] a list of lists).
+    Returns [BLEU-1, ..., BLEU-n].
+    """
+    if len(hypotheses) != len(references):
+        raise ValueError(f"corpus_bleu: {len(hypotheses)} hypotheses but {len(references)} reference sets")
+    if tokenized:
+        hyps = [list(h) for h in hypotheses]
+        refs = [[list(r) for r in rs] for rs in references]
+    else:
+        hyps = [tokenize(h) for h in hypotheses]
+        refs = [[tokenize(r) for r in rs] for rs in _as_refs(references)]
+    correct, guess = [0] * n, [0] * n
+    hyp_len = ref_len = 0
+    for h, rs in zip(hyps, refs):
+        hyp_len += len(h)
+        ref_len += min((abs(len(r) - len(h)), len(r)) for r in rs)[1]
+        for k in range(1, n + 1):
+            counts = _ngrams(h, k)
+            max_ref = Counter()
+            for r in rs:
+                max_ref |= _ngrams(r, k)
+            correct[k - 1] += sum(min(c, max_ref[g]) for g, c in counts.items())
+            guess[k - 1] += max(0, len(h) - k + 1)
+    ratio = (hyp_len + _TINY) / (ref_len + _SMALL)
+    bp = math.exp(1 - 1 / ratio) if ratio < 1 else 1.0
+    scores, prod = [], 1.0
+    for k in range(n):
+        prod *= (correct[k] + _TINY) / (guess[k] + _SMALL)
+        scores.append(bp * prod ** (1.0 / (k + 1)))
+    return scores
+
+
+def bleu4(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]]) -> float:
+    """Corpus BLEU-4 (pycocoevalcap's Bleu_4)."""
+    return corpus_bleu(hypotheses, references, n=4)[3]
+
+
+def _lcs(a: Sequence[str], b: Sequence[str]) -> int:
+    if len(a) < len(b):
+        a, b = b, a
+    prev = [0] * (len(b) + 1)
+    for x in a:
+        cur = [0]
+        for j, y in enumerate(b):
+            cur.append(prev[j] + 1 if x == y else max(prev[j + 1], cur[j]))
+        prev = cur
+    return prev[-1]
+
+
+def rouge_l(hypothesis: str | Sequence[str], references: str | Sequence, *, beta: float = 1.2,
+            tokenized: bool = False) -> float:
+    """Sentence ROUGE-L F-measure (pycocoevalcap: beta 1.2, P and R maximised over references separately)."""
+    if tokenized:
+        h = list(hypothesis)
+        rs = [list(r) for r in references]
+    else:
+        h = tokenize(hypothesis)
+        rs = [tokenize(r) for r in _as_refs([references])[0]]
+    if not rs:
+        raise ValueError("rouge_l: no reference")
+    if not h:
+        return 0.0
+    lcs = [_lcs(r, h) for r in rs]
+    p = max(l / len(h) for l in lcs)
+    r = max(l / len(ref) if ref else 0.0 for l, ref in zip(lcs, rs))
+    if p == 0 or r == 0:
+        return 0.0
+    return (1 + beta ** 2) * p * r / (r + beta ** 2 * p)
+
+
+def mean_rouge_l(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]], *,
+                 beta: float = 1.2) -> float:
+    """Corpus ROUGE-L: the mean of sentence scores (pycocoevalcap's ROUGE_L)."""
+    if len(hypotheses) != len(references):
+        raise ValueError(f"mean_rouge_l: {len(hypotheses)} hypotheses but {len(references)} reference sets")
+    if not hypotheses:
+        return float("nan")
+    refs = _as_refs(references)
+    return float(np.mean([rouge_l(h, r, beta=beta) for h, r in zip(hypotheses, refs)]))
+
+
+def intent_accuracy(pred, gt, ignore: Sequence = (), mask=None) -> float:
+    """Share of frames whose predicted intent equals the label, over frames whose label is not in ``ignore``
+    (e.g. ``ignore=(0,)`` for WOD's UNKNOWN) and where ``mask`` is True. Works for the 3-class WOD intents and
+    the 20-class MindLabel vocabulary alike (ids or names). NaN when no frame counts."""
+    pred = np.asarray(pred).reshape(-1)
+    gt = np.asarray(gt).reshape(-1)
+    if pred.shape != gt.shape:
+        raise ValueError(f"intent_accuracy: {pred.shape[0]} predictions but {gt.shape[0]} labels")
+    keep = ~np.isin(gt, np.asarray(list(ignore), dtype=gt.dtype)) if len(ignore) else np.ones(len(gt), bool)
+    if mask is not None:
+        keep &= np.asarray(mask, bool).reshape(-1)
+    return float(np.mean(pred[keep] == gt[keep])) if keep.any() else float("nan")
+
+
+def intent_confusion(pred, gt, num_classes: int) -> np.ndarray:
+    """[num_classes, num_classes] counts, rows = label, columns = prediction (integer ids)."""
+    pred = np.asarray(pred, np.int64).reshape(-1)
+    gt = np.asarray(gt, np.int64).reshape(-1)
+    if pred.shape != gt.shape:
+        raise ValueError(f"intent_confusion: {pred.shape[0]} predictions but {gt.shape[0]} labels")
+    if pred.size and (min(pred.min(), gt.min()) < 0 or max(pred.max(), gt.max()) >= num_classes):
+        raise ValueError(f"intent_confusion: ids must lie in [0, {num_classes})")
+    out = np.zeros((num_classes, num_classes), np.int64)
+    np.add.at(out, (gt, pred), 1)
+    return out
