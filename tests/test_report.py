@@ -1,0 +1,93 @@
+"""The full metrics report, the results table, the baselines and the bird's-eye view."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from mindvla_jax.metrics import baselines, bev, report
+
+T = np.arange(1, 21) * 0.25
+
+
+def _frames(b=8):
+    """A consistent straight 8 m/s drive, one frame per second; the past says 0.2 m/s of lateral velocity."""
+    past = np.zeros((b, 16, 6))
+    past[:, :, 0] = 8.0 * (np.arange(16) - 15) * 0.25
+    past[:, :, 2:4] = [8.0, 0.2]
+    future = np.repeat(np.stack([8.0 * T, np.zeros(20)], -1)[None], b, 0)
+    raters = np.repeat(future[:, None], 3, 1)
+    raters[:, 1, :, 1] += 3.0
+    scores = np.tile([10.0, 5.0, -1.0], (b, 1))
+    scores[0, 0] = -1.0                                   # one unrated frame
+    time = np.arange(b, dtype=float)
+    return {"pred_xy": baselines.constant_velocity(past), "future_xy": future, "has_future": np.ones(b, bool),
+            "rater_xy": raters, "rater_scores": scores, "past_states": past,
+            "cluster": np.array(["cruise", "turn"] * (b // 2)),
+            "probes": {"late": time >= 4},
+            "answer_pred": ["the road ahead is clear"] * b, "answer_ref": ["the road ahead is clear"] * b,
+            "intent_pred": np.ones(b, int), "intent_gt": np.array([1, 2, 1, 0] * (b // 4)),
+            "sequence_id": np.zeros(b, int), "pose": np.stack([8.0 * time, 0 * time, 0 * time], -1),
+            "time": time}
+
+
+def test_constant_velocity_extrapolates_the_last_state():
+    past = np.zeros((1, 16, 6))
+    past[0, -1] = [1.0, 2.0, 4.0, -2.0, 9.0, 9.0]
+    out = baselines.constant_velocity(past)
+    assert out.shape == (1, 20, 2)
+    np.testing.assert_allclose(out[0, 0], [2.0, 1.5])            # t = 0.25 s
+    np.testing.assert_allclose(out[0, -1], [21.0, -8.0])         # t = 5 s
+    with pytest.raises(ValueError, match="past_states"):
+        baselines.constant_velocity(np.zeros((16, 6)))
+
+
+def test_compute_metrics_is_json_and_scores_the_logged_future():
+    frames = _frames()
+    cv = report.compute_metrics(frames)
+    json.dumps(cv, allow_nan=False)
+    logged, has = baselines.logged_future(frames["future_xy"], frames["has_future"])
+    lf = report.compute_metrics({**frames, "pred_xy": logged})
+    assert lf["gt_ade_3s"] == pytest.approx(0.0) and lf["gt_fde_5s"] == pytest.approx(0.0)
+    # the logged future is the score-10 rater on every rated frame: inside, RFS 10, matched ADE 0
+    assert lf["rfs"] == pytest.approx(10.0) and lf["trust_region_rate"] == pytest.approx(1.0)
+    assert lf["matched_ade_5s"] == pytest.approx(0.0) and lf["num_rated"] == 7
+    # constant velocity drifts 0.2 m/s sideways: gt FDE at 5 s = 1.0 m, ADE at 3 s = 0.2 * mean(t_1..t_12)
+    assert cv["gt_fde_5s"] == pytest.approx(1.0) and cv["gt_ade_3s"] == pytest.approx(0.2 * 1.625)
+    assert cv["seq_ade_3s"] == pytest.approx(0.2 * 1.625) and cv["seq_count_3s"] == 1
+    assert cv["bleu4"] == pytest.approx(1.0, abs=1e-9) and cv["rouge_l"] == pytest.approx(1.0)
+    assert cv["intent_acc"] == pytest.approx(4 / 6)               # label 0 (UNKNOWN) ignored
+    assert set(cv["per_cluster"]) == {"cruise", "turn"} and cv["per_cluster"]["cruise"]["num_rated"] == 3
+    assert cv["per_probe"]["late"]["num_frames"] == 4
+    assert lf["seq_ade_3s"] == pytest.approx(0.0) and lf["num_sequences"] == 1
+    assert lf["seq_ade_25s"] is None                               # 8 s of frames never reach 25 s
+    with pytest.raises(ValueError, match="rater_xy"):
+        report.compute_metrics({"pred_xy": frames["pred_xy"]})
+
+
+def test_format_table_has_paper_columns_and_sub_rows():
+    frames = _frames()
+    table = report.format_table({"constant velocity": report.compute_metrics(frames),
+                                 "no language": report.compute_metrics({**frames, "answer_pred": None})})
+    lines = table.splitlines()
+    assert all(c in lines[0] for c in ("L B/R", "RFS-GT ADE 3/5", "RFS-matched ADE 3/5", "RFS", "TR rate",
+                                       "Intent acc"))
+    assert any(l.startswith("  cluster turn") for l in lines) and any(l.startswith("  probe late") for l in lines)
+    row = next(l for l in lines if l.startswith("no language"))
+    assert row.split()[2] == "--"                                   # L B/R missing
+    assert "1.00/1.00" in next(l for l in lines if l.startswith("constant velocity"))
+
+
+def test_draw_bev_writes_a_png_with_every_layer(tmp_path):
+    frames = _frames()
+    one = {k: frames[k][3] for k in ("past_states", "future_xy", "has_future", "rater_xy", "rater_scores")}
+    path = tmp_path / "bev.png"
+    img = bev.draw_bev(path, one, frames["pred_xy"][3] + [0.0, 1.0], size=256, title="frame 3")
+    loaded = np.asarray(Image.open(path).convert("RGB"))
+    assert loaded.shape == (256 + 24, 256, 3) and img.size == (256, 256 + 24)
+    colours = {tuple(c) for c in loaded.reshape(-1, 3)}
+    for c in (bev.PRED, bev.FUTURE, bev.PAST, bev.score_colour(10.0), bev.score_colour(5.0)):
+        assert tuple(c) in colours, c
+    assert bev.score_colour(0.0)[0] > bev.score_colour(0.0)[1] and bev.score_colour(10.0)[1] > 150
