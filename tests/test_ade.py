@@ -72,7 +72,7 @@ def test_matched_rater_weighs_score_against_distance():
 def circle_drive(speed, yaw_rate, t):
     """Global pose (x, y, yaw) of a constant-speed, constant-yaw-rate drive from the origin."""
     t = np.asarray(t, np.float64)
-    if yaw_rate == 0:
+    if abs(yaw_rate) < 1e-9:
         return np.stack([speed * t, np.zeros_like(t), np.zeros_like(t)], -1)
     r = speed / yaw_rate
     yaw = yaw_rate * t
