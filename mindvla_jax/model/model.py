@@ -21,7 +21,7 @@ from mindvla_jax import nn
 from mindvla_jax.config import ModelConfig
 from mindvla_jax.model import action as act
 from mindvla_jax.model import backbone, tokens, vision
-from mindvla_jax.model.masks import attention_mask
+from mindvla_jax.model.masks import ROLE, attention_mask
 
 # Parameter subtrees that are not trained by the optimizer (dataset statistics).
 NON_TRAINABLE = ("action_stats",)
@@ -162,6 +162,13 @@ def frame_forward(params, cfg: ModelConfig, batch, memory_tokens, ordering: str,
     return out
 
 
+def context_slots(layout: tokens.Layout) -> np.ndarray:
+    """[T] bool: the slots the streaming memory compresses after the pass (memory, vision, ego-state,
+    question). Answer and noisy action slots are left out, so that training (answers given, random t) and
+    inference (answers decoded later, actions not yet denoised) write the same context."""
+    return np.isin(layout.roles, [ROLE[r] for r in "MVSQ"])
+
+
 def ar_loss(logits, answer_ids, answer_mask):
     """Cross-entropy on answer tokens only: slot k predicts answer token k+1 (slot 0 is the answer start)."""
     lg = logits[:, :-1].astype(jnp.float32)
@@ -206,7 +213,7 @@ def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rn
     l_fm = fm_loss(cfg, out["velocity"], target, weight) if "velocity" in out else zero
     loss = l_ar + l_fm
     aux = {"loss_ar": l_ar, "loss_fm": l_fm, "answer_tokens": n_tok, "hidden": out["hidden"],
-           "hidden_valid": out["valid"]}
+           "hidden_valid": out["valid"] & jnp.asarray(context_slots(layout))[None]}
     return loss, aux
 
 

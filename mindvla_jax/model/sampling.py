@@ -194,9 +194,10 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
         first = sum(layout.segment["A"])        # vqa_only with a given answer: the whole sequence
     vidx = jnp.broadcast_to(jnp.asarray(layout.vision_index), (b, len(layout.vision_index)))
     x_pre = _range_embeddings(layout, seg, 0, first)
-    _, cache = _forward_slots(p, cfg, layout, x_pre, 0, first, valid, pos,
-                              deepstack=(vidx, jnp.ones(vidx.shape, bool), deep))
-    out = {}
+    h_pre, cache = _forward_slots(p, cfg, layout, x_pre, 0, first, valid, pos,
+                                  deepstack=(vidx, jnp.ones(vidx.shape, bool), deep))
+    # What the streaming memory writes back: the context slots of the prefix pass (see M.context_slots).
+    out = {"hidden": h_pre, "hidden_valid": valid[:, :first] & jnp.asarray(M.context_slots(layout)[:first])[None]}
     predicted = None
     if decode_first:
         ids, amask, cache, valid = _decode_answer(p, cfg, layout, cache, valid, k_dec, temperature, max_answer_len)

@@ -1,0 +1,162 @@
+"""Evaluation: stream a model over whole sequences and score it like the paper (``mindvla eval``).
+
+Each evaluation window covers a whole sequence (frames ``frame_step`` apart), so the streaming memory is carried
+from the first frame to the last exactly as at deployment: read the channel, sample (cached prefix, answer
+decoding where the ordering has one, Euler steps with Intent-CFG), write the context back. The per-frame
+predictions are scored by :func:`mindvla_jax.metrics.report.compute_metrics` next to two reference rows:
+constant-velocity extrapolation and the logged future scored as a prediction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mindvla_jax.config import INTENT_SOURCES, ORDERINGS, DataConfig, ModelConfig
+from mindvla_jax.data import pipeline
+from mindvla_jax.data.schema import META_FIELDS
+from mindvla_jax.metrics import baselines, report
+from mindvla_jax.model import sampling, tokens
+
+MODEL_KEYS = ("images", "past_states", "question_ids", "question_mask", "answer_ids", "answer_mask", "future_xy",
+              "has_future", "intent", "pose", "time", "valid")
+
+
+def make_stream_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_scale: float, steps: int):
+    """One jitted read-sample-write step over a batch of frames (the channel is carried by the caller)."""
+    from mindvla_jax.memory import read_memory, write_memory
+
+    use_memory = tokens.memory_len(cfg) > 0
+    answer = "decode" if ordering != "action_only" else "given"
+
+    @jax.jit
+    def step(params, channel, frame, rng):
+        mem = read_memory(params["memory"], cfg, channel, frame["pose"], frame["time"]) if use_memory else None
+        out = sampling.sample(params, cfg, frame, mem, rng, ordering=ordering, intent_source=intent_source,
+                              cfg_scale=cfg_scale, steps=steps, answer=answer)
+        if use_memory and cfg.memory.mode == "stream":
+            channel = write_memory(params["memory"], cfg, channel, out["hidden"], out["hidden_valid"],
+                                   frame["pose"], frame["time"], frame["valid"])
+        out = {k: v for k, v in out.items() if k not in ("hidden", "hidden_valid")}
+        return channel, out
+
+    return step
+
+
+def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, *, ordering="vqa_first",
+            intent_source="predicted", cfg_scale=None, steps=None, seed=0, max_sequences=None):
+    """Stream the model over every sequence of ``data_dir``; returns per-frame numpy arrays (valid frames only)."""
+    from mindvla_jax.memory import empty_channel
+
+    src0 = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
+    longest = max(len(s.names) for s in src0.index.sequences) if src0.index.sequences else 1
+    window = max(1, (longest - 1) // data_cfg.frame_step + 1)
+    ecfg = dataclasses.replace(data_cfg, window=window, stride=longest, shuffle=False, num_epochs=1,
+                               drop_remainder=False, batch_size=min(data_cfg.batch_size, 8))
+    source = pipeline.make_source(data_dir, ecfg)
+    loader = pipeline.make_loader(source, cfg.tokens, ecfg, prompt_encoder,
+                                  shard_options=pipeline.grain.sharding.NoSharding())
+    cfg_scale = cfg.action.cfg_scale if cfg_scale is None else cfg_scale
+    steps = steps or cfg.action.euler_steps
+    step = make_stream_step(cfg, ordering, intent_source, cfg_scale, steps)
+    rng = jax.random.PRNGKey(seed)
+    rows: dict[str, list] = {}
+    for n_batch, batch in enumerate(loader):
+        if max_sequences is not None and n_batch * ecfg.batch_size >= max_sequences:
+            break
+        b, w = batch["valid"].shape[:2]
+        channel = empty_channel(cfg, b, cfg.hidden, jnp.float32)
+        for i in range(w):
+            frame = {k: jnp.asarray(batch[k][:, i]) for k in MODEL_KEYS if k in batch}
+            rng, key = jax.random.split(rng)
+            channel, out = step(params, channel, frame, key)
+            keep = np.asarray(batch["valid"][:, i])
+            if not keep.any():
+                continue
+            rec = {k: np.asarray(batch[k][:, i])[keep] for k in batch if k != "images"}
+            rec["pred_xy"] = np.asarray(out["trajectory"])[keep]
+            rec["intent_used"] = np.asarray(out["intent"])[keep]
+            if "answer_ids" in out:
+                ids, am = np.asarray(out["answer_ids"])[keep], np.asarray(out["answer_mask"])[keep]
+                rec["answer_pred"] = np.asarray([prompt_encoder.decode(r[m]) if prompt_encoder else ""
+                                                 for r, m in zip(ids, am)], dtype=object)
+                rec["intent_pred_token"] = ids[:, 1]
+            for k, v in rec.items():
+                rows.setdefault(k, []).append(v)
+    return {k: np.concatenate(v) for k, v in rows.items()}
+
+
+def score(frames: dict, cfg: ModelConfig, probe_names=()) -> dict:
+    """Metrics rows for the model and the two baselines from :func:`predict`'s per-frame arrays."""
+    base = {k: frames.get(k) for k in ("rater_xy", "rater_scores", "past_states", "future_xy", "has_future",
+                                       "sequence_id", "pose", "time")}
+    base["cluster"] = frames.get("cluster")
+    if "probes" in frames and len(probe_names):
+        base["probes"] = {name: frames["probes"][:, j] for j, name in enumerate(probe_names)}
+    inv = {tid: cls for cls, tid in enumerate(cfg.tokens.intent_token_ids)}
+    model_row = dict(base, pred_xy=frames["pred_xy"])
+    if "answer_pred" in frames:
+        model_row.update(answer_pred=list(frames["answer_pred"]), answer_ref=list(frames["answer"]))
+        pred_cls = np.asarray([inv.get(int(t), -1) for t in frames["intent_pred_token"]])
+        # WOD intent (1..3) -> class (0..2); unknown (0) is excluded by intent_ignore
+        model_row.update(intent_pred=pred_cls + 1, intent_gt=frames["intent"])
+    rows = {
+        "MindVLA-U1 (ours)": report.compute_metrics(model_row),
+        "constant velocity": report.compute_metrics(dict(base, pred_xy=baselines.constant_velocity(
+            frames["past_states"]))),
+    }
+    logged = dict(base, pred_xy=np.where(frames["has_future"][:, None, None], frames["future_xy"], 0.0))
+    rows["logged future"] = report.compute_metrics(logged)
+    return rows
+
+
+def evaluate(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, out_dir=None, **kw):
+    """Predict, score, print the table; write ``out_dir/metrics_<ordering>_<intent>.json`` and BEV PNGs."""
+    frames = predict(params, cfg, data_dir, data_cfg, prompt_encoder, **kw)
+    source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
+    rows = score(frames, cfg, source.probe_names)
+    table = report.format_table(rows)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        tag = f"{kw.get('ordering', 'vqa_first')}_{kw.get('intent_source', 'predicted')}"
+        (out / f"metrics_{tag}.json").write_text(json.dumps(rows, indent=2))
+        (out / f"table_{tag}.txt").write_text(table + "\n")
+        from mindvla_jax.metrics.bev import draw_bev
+        for j in np.linspace(0, len(frames["pred_xy"]) - 1, num=min(4, len(frames["pred_xy"])), dtype=int):
+            frame = {k: frames[k][j] for k in ("past_states", "future_xy", "rater_xy", "rater_scores") if k in frames}
+            draw_bev(out / f"bev_{tag}_{str(frames['frame_name'][j])}.png", frame, frames["pred_xy"][j])
+    return rows, table
+
+
+def cli(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="mindvla eval", description="Evaluate a trained work directory.")
+    ap.add_argument("--workdir", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--ordering", default="vqa_first", choices=ORDERINGS)
+    ap.add_argument("--intent-source", default="predicted", choices=INTENT_SOURCES)
+    ap.add_argument("--cfg-scale", type=float, default=1.5)
+    ap.add_argument("--euler-steps", type=int, default=2)
+    ap.add_argument("--max-sequences", type=int, default=None)
+    a = ap.parse_args(argv)
+    from mindvla_jax.train import checkpoint as ckpt  # restores params, config, data location and tokenizer
+
+    try:
+        loaded = ckpt.load_for_eval(a.workdir, split=a.split)
+    except FileNotFoundError as e:
+        print(f"mindvla eval: {e}", file=sys.stderr)
+        return 2
+    rows, table = evaluate(loaded.params, loaded.model_cfg, loaded.data_dir, loaded.data_cfg,
+                           loaded.prompt_encoder, out_dir=os.path.join(a.workdir, "eval"), ordering=a.ordering,
+                           intent_source=a.intent_source, cfg_scale=a.cfg_scale, steps=a.euler_steps,
+                           max_sequences=a.max_sequences)
+    print(table)
+    return 0
