@@ -173,6 +173,7 @@ class MemoryConfig:
     num_heads: int = 16
     mlp_ratio: int = 4
     dt_scale: float = 1.0       # seconds; the normalised time offset is dt / dt_scale
+    pos_scale: float = 10.0     # metres; the modulation feature's translation is (dx, dy) / pos_scale
     # Ablation switches of the paper's streaming table.
     mode: str = "stream"        # "stream" | "no_memory" (streaming schedule, empty channel) | "single_frame"
 
@@ -182,6 +183,10 @@ class MemoryConfig:
                f"hidden size {hidden} not divisible by {self.num_heads} heads")
         _check(self.mode in ("stream", "no_memory", "single_frame"), "memory.mode",
                f"must be stream, no_memory or single_frame, got {self.mode!r}")
+        _check(self.dt_scale > 0, "memory.dt_scale", f"must be positive seconds, got {self.dt_scale}")
+        _check(self.pos_scale > 0, "memory.pos_scale", f"must be positive metres, got {self.pos_scale}")
+        _check(self.num_layers >= 1 and self.mlp_ratio >= 1, "memory.num_layers",
+               f"num_layers and mlp_ratio must be >= 1, got {self.num_layers}, {self.mlp_ratio}")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,182 @@
+"""The streaming read-forward-write loop, one frame at a time (inference) or scanned over a window (training).
+
+Per frame i (paper "Streaming Paradigm"):
+
+    m_i          = READ(channel, pose_i, time_i)              # [B, N_m, H], prepended by the model
+    out_i        = frame_fn(m_i, frame_i, rng_i)              # backbone pass, loss, outputs h_i
+    channel      = push(channel, WRITE(h_i), pose_i, time_i)  # oldest entry evicted; padding frames skipped
+
+:func:`stream_step` is that step; :func:`scan_frames` runs the same step as the body of a ``jax.lax.scan``
+over the frame axis, so training and inference share one code path and gradients flow through the channel:
+the loss at frame i reaches the WRITE (and the backbone pass) of frames i-1, i-2, ..., never of frames > i.
+Frames may be spaced irregularly; the ``time`` field enters the modulation's dt channel.
+
+``frame_fn(memory_tokens [B, N_m, H], frame: dict of [B, ...] arrays, rng) -> out`` is supplied by the model;
+``out`` must hold ``loss`` (scalar: this frame's loss, mean over the batch elements whose frame is valid),
+``hidden`` [B, T, H] (the backbone outputs h_i) and ``hidden_valid`` [B, T] bool; other entries are passed
+through. ``frame`` holds the keys of :data:`mindvla_jax.data.schema.SAMPLE_FIELDS`, of which this module uses
+``pose`` [B, 3], ``time`` [B] and ``valid`` [B].
+
+Ablations (``MemoryConfig.mode``, the paper's streaming table):
+
+* ``stream``       -- the full model.
+* ``no_memory``    -- the streaming schedule (frames scanned in order, N_m memory tokens prepended, the same
+                      sequence length and backbone cost) but the channel is never written: every frame reads
+                      the empty channel, so m_i is the learned all-invalid read (a function of the parameters
+                      only) and carries no history. Isolates what the channel's *content* contributes.
+* ``single_frame`` -- chunk-wise training: no scan and no memory tokens at all (``memory_tokens`` has
+                      N_m = 0 rows, so ``frame_fn`` must accept an empty memory segment); frames are
+                      independent samples, processed in parallel by ``jax.vmap`` over the frame axis. The
+                      propagation transformer is not run. Differs from ``no_memory`` in the token layout
+                      (no M segment, shorter sequence) and in having no sequential dependency between frames.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from mindvla_jax import nn
+from mindvla_jax.config import ModelConfig
+from mindvla_jax.memory.channel import MemoryChannel, push
+from mindvla_jax.memory.modulation import init_modulation, modulate
+from mindvla_jax.memory.propagation import init_propagation, propagate
+
+FrameFn = Callable[[jax.Array, dict, Any], dict]
+# Outputs of frame_fn consumed by the WRITE and not stacked over frames by scan_frames (they are the size of
+# a whole backbone pass per frame).
+_CONSUMED = ("hidden", "hidden_valid")
+_REMAT_POLICIES = {"full": None, "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}
+
+
+def init_memory(key, cfg: ModelConfig) -> nn.Params:
+    """Boxed parameters of the memory module: the modulation MLP and the propagation transformer."""
+    k_mod, k_prop = jax.random.split(key)
+    return {"modulation": init_modulation(k_mod, cfg), "propagation": init_propagation(k_prop, cfg)}
+
+
+def read_memory(params: nn.Params, cfg: ModelConfig, channel: MemoryChannel, pose, time):
+    """READ: the memory tokens m_i [B, N_m, H] of the frame at ``pose`` [B, 3], ``time`` [B].
+
+    The channel is motion-modulated into the current frame, then the read queries cross-attend to its valid
+    entries. With every entry invalid the result depends on ``params`` only.
+    """
+    tokens, valid = modulate(params["modulation"], cfg, channel, pose, time)
+    return propagate(params["propagation"], cfg, "read", tokens, valid)
+
+
+def write_memory(params: nn.Params, cfg: ModelConfig, channel: MemoryChannel, hidden, hidden_valid, pose, time,
+                 frame_valid) -> MemoryChannel:
+    """WRITE: compress the backbone outputs ``hidden`` [B, T, H] (``hidden_valid`` [B, T]) into N_m tokens and
+    push them with the frame's ``pose`` [B, 3] and ``time`` [B]; batch elements with ``frame_valid`` [B]
+    False (padding frames) keep their channel."""
+    tokens = propagate(params["propagation"], cfg, "write", hidden, hidden_valid)
+    return push(channel, tokens, pose, time, frame_valid)
+
+
+def _check_frame(frame: dict, where: str) -> int:
+    for name in ("pose", "time", "valid"):
+        if name not in frame:
+            raise KeyError(f"{where}: frame dict has no {name!r} field (keys: {sorted(frame)})")
+    b = frame["valid"].shape[0] if frame["valid"].ndim else None
+    if frame["valid"].ndim != 1 or frame["pose"].shape != (b, 3) or frame["time"].shape != (b,):
+        raise ValueError(f"{where}: frame fields pose {frame['pose'].shape}, time {frame['time'].shape}, "
+                         f"valid {frame['valid'].shape} must be [B, 3], [B], [B]")
+    return b
+
+
+def _check_out(out: dict, b: int, hidden: int, need_hidden: bool) -> None:
+    if not isinstance(out, dict) or "loss" not in out:
+        raise ValueError(f"frame_fn must return a dict with a 'loss' entry, got {type(out).__name__} "
+                         f"{sorted(out) if isinstance(out, dict) else ''}")
+    if jnp.ndim(out["loss"]) != 0:
+        raise ValueError(f"frame_fn: 'loss' must be a scalar (mean over the batch), got shape {jnp.shape(out['loss'])}")
+    if not need_hidden:
+        return
+    h, hv = out.get("hidden"), out.get("hidden_valid")
+    if h is None or hv is None or h.ndim != 3 or h.shape[0] != b or h.shape[2] != hidden or hv.shape != h.shape[:2]:
+        raise ValueError(f"frame_fn: 'hidden' must be [B={b}, T, H={hidden}] and 'hidden_valid' [B, T], got "
+                         f"{getattr(h, 'shape', None)} and {getattr(hv, 'shape', None)}")
+
+
+def stream_step(mem_params: nn.Params, cfg: ModelConfig, channel: MemoryChannel, frame: dict, frame_fn: FrameFn,
+                rng=None) -> tuple[MemoryChannel, dict]:
+    """One read-forward-write step (the inference loop calls it per arriving frame and keeps ``channel``).
+
+    Returns (channel after this frame, frame_fn's output dict). ``rng`` is handed to ``frame_fn`` unchanged.
+    """
+    b = _check_frame(frame, "stream_step")
+    mode = cfg.memory.mode
+    if mode == "single_frame":
+        empty = jnp.zeros((b, 0, cfg.hidden), jnp.dtype(cfg.dtype))
+        out = frame_fn(empty, frame, rng)
+        _check_out(out, b, cfg.hidden, need_hidden=False)
+        return channel, out
+    memory = read_memory(mem_params, cfg, channel, frame["pose"], frame["time"])
+    out = frame_fn(memory, frame, rng)
+    _check_out(out, b, cfg.hidden, need_hidden=mode == "stream")
+    if mode == "stream":
+        channel = write_memory(mem_params, cfg, channel, out["hidden"], out["hidden_valid"], frame["pose"],
+                               frame["time"], frame["valid"])
+    return channel, out
+
+
+def _per_frame(out: dict, frame: dict) -> dict:
+    """What scan_frames stacks per frame: frame_fn's outputs minus h_i, the loss zeroed on all-padding frames
+    (a frame_fn that divides by the number of valid elements may return NaN there), and ``frame_valid`` [B]."""
+    kept = {k: v for k, v in out.items() if k not in _CONSUMED}
+    any_valid = jnp.any(frame["valid"])
+    kept["loss"] = jnp.where(any_valid, out["loss"], jnp.zeros_like(out["loss"]))
+    kept["frame_valid"] = frame["valid"].astype(bool)
+    return kept
+
+
+def frames_to_time_major(frames: dict) -> tuple[dict, int]:
+    """Move the frame axis of a window (dict of [B, W, ...]) to the front ([W, B, ...]); returns (frames, W)."""
+    if "valid" not in frames or frames["valid"].ndim != 2:
+        raise ValueError("scan_frames: frames must hold a 'valid' field of shape [B, W]"
+                         + (f", got {frames['valid'].shape}" if "valid" in frames else f" (keys: {sorted(frames)})"))
+    bw = frames["valid"].shape
+    for name, arr in frames.items():
+        if arr.shape[:2] != bw:
+            raise ValueError(f"scan_frames: field {name!r} has shape {arr.shape}, expected leading [B, W] = {bw}")
+    return {k: jnp.moveaxis(v, 1, 0) for k, v in frames.items()}, bw[1]
+
+
+def scan_frames(mem_params: nn.Params, cfg: ModelConfig, channel0: MemoryChannel, frames: dict, frame_fn: FrameFn,
+                rng=None) -> tuple[MemoryChannel, dict]:
+    """Training: :func:`stream_step` scanned over the W frames of ``frames`` (a dict of [B, W, ...] arrays).
+
+    ``rng`` is split into W keys, frame w getting ``jax.random.split(rng, W)[w]`` (so a Python loop of
+    ``stream_step`` with those keys gives the same result). With ``cfg.remat`` "full" or "dots" each frame
+    step is rematerialised: the backward pass stores only the channel and the inputs per frame, so memory
+    grows with W by one channel per frame rather than one backbone pass per frame.
+
+    Returns (final channel, per-frame outputs): every entry of frame_fn's output except ``hidden`` and
+    ``hidden_valid``, stacked with the frame axis first ([W, ...]), with ``loss`` [W] zeroed on frames where
+    every batch element is padding, plus ``frame_valid`` [W, B]. The sequence loss is
+    :func:`sequence_loss` (the sum over frames).
+    """
+    xs, w = frames_to_time_major(frames)
+    keys = None if rng is None else jax.random.split(rng, w)
+    if cfg.memory.mode == "single_frame":
+        def independent(frame, key):
+            _, out = stream_step(mem_params, cfg, channel0, frame, frame_fn, key)
+            return _per_frame(out, frame)
+        return channel0, jax.vmap(independent)(xs, keys)
+
+    def body(channel, x):
+        frame, key = x
+        channel, out = stream_step(mem_params, cfg, channel, frame, frame_fn, key)
+        return channel, _per_frame(out, frame)
+
+    if cfg.remat in _REMAT_POLICIES:
+        body = jax.checkpoint(body, policy=_REMAT_POLICIES[cfg.remat], prevent_cse=False)
+    return jax.lax.scan(body, channel0, (xs, keys))
+
+
+def sequence_loss(per_frame: dict):
+    """The training loss of a window: the per-frame losses summed over frames (padding frames contribute 0)."""
+    return jnp.sum(per_frame["loss"])
