@@ -279,3 +279,50 @@ def test_params_carry_logical_axes():
     assert names <= {"embed", "mlp", "heads", "memory_tokens", "norm", None}, names
     assert values["propagation"]["read"]["queries"].shape == (NM, H)
     assert len(values["propagation"]["layers"]) == CFG.memory.num_layers
+
+
+def make_model_window(cfg, b, w, seed=0):
+    """A window of W frames in the SAMPLE_FIELDS layout the model's frame_loss reads ([B, W, ...])."""
+    rng = np.random.default_rng(seed)
+    tk = cfg.tokens
+    h, wd = tk.image_size
+    ans = rng.integers(10, 100, (b, w, tk.answer_len)).astype(np.int32)
+    ans[..., 0] = tk.answer_start_id
+    ans[..., 1] = tk.intent_token_ids[0]
+    yaw = np.cumsum(rng.uniform(-0.2, 0.2, (b, w)), 1)
+    return dict(
+        images=rng.integers(0, 255, (b, w, tk.num_views, h, wd, 3), dtype=np.uint8),
+        past_states=rng.normal(size=(b, w, 16, 6)).astype(np.float32),
+        question_ids=rng.integers(10, 100, (b, w, tk.question_len)).astype(np.int32),
+        question_mask=np.ones((b, w, tk.question_len), bool),
+        answer_ids=ans, answer_mask=np.ones((b, w, tk.answer_len), bool),
+        future_xy=np.cumsum(rng.normal(size=(b, w, 20, 2)), 2).astype(np.float32),
+        intent=np.ones((b, w), np.int32), has_future=np.ones((b, w), bool),
+        pose=np.stack([np.cumsum(rng.uniform(0, 3, (b, w)), 1), rng.normal(size=(b, w)), yaw], -1).astype(np.float32),
+        time=np.cumsum(rng.uniform(0.2, 0.6, (b, w)), 1).astype(np.float32),
+        valid=np.ones((b, w), bool))
+
+
+@pytest.mark.slow
+def test_tiny_model_trains_memory_through_the_scan():
+    """Integration with mindvla_jax.model.model.frame_loss: every memory parameter is trained by the scanned
+    sequence loss, and the no_memory / single_frame ablations trace with the same model."""
+    from mindvla_jax.memory import model_frame_fn
+    from mindvla_jax.model import model as M
+
+    params, _ = M.init_params(jax.random.key(0), CFG)
+    frames = {k: jnp.asarray(v) for k, v in make_model_window(CFG, B, 3).items()}
+
+    def loss(p, cfg):
+        _, out = scan_frames(p["memory"], cfg, empty_channel(cfg, B), frames, model_frame_fn(p, cfg),
+                             jax.random.key(1))
+        return sequence_loss(out), out
+
+    (total, out), grads = jax.jit(jax.value_and_grad(lambda p: loss(p, CFG), has_aux=True))(params)
+    assert out["loss"].shape == (3,) and bool(jnp.isfinite(total))
+    dead = [jax.tree_util.keystr(path) for path, g in jax.tree_util.tree_leaves_with_path(grads["memory"])
+            if not np.any(np.asarray(g))]
+    assert not dead, f"no gradient reaches memory parameters {dead}"
+    for mode in ("no_memory", "single_frame"):
+        cfg = with_mode(mode)
+        assert jax.eval_shape(lambda p: loss(p, cfg)[0], params).shape == ()

@@ -180,3 +180,18 @@ def scan_frames(mem_params: nn.Params, cfg: ModelConfig, channel0: MemoryChannel
 def sequence_loss(per_frame: dict):
     """The training loss of a window: the per-frame losses summed over frames (padding frames contribute 0)."""
     return jnp.sum(per_frame["loss"])
+
+
+def model_frame_fn(params: nn.Params, cfg: ModelConfig, ordering: str = "vqa_first", train: bool = True) -> FrameFn:
+    """The frame_fn of the real model: :func:`mindvla_jax.model.model.frame_loss` under one ordering.
+
+    ``params`` is the whole model's (unboxed) tree; its ``"memory"`` subtree is what :func:`scan_frames`
+    takes as ``mem_params``. Build the closure inside the differentiated function to train every parameter.
+    """
+    from mindvla_jax.model.model import frame_loss  # the model imports this package; avoid the cycle
+
+    def frame_fn(memory_tokens, frame, rng):
+        loss, aux = frame_loss(params, cfg, frame, memory_tokens, ordering, rng, train)
+        return {"loss": loss, **aux}
+
+    return frame_fn
