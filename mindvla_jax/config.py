@@ -207,6 +207,7 @@ class TokenConfig:
     vision_start_id: int = 151652
     vision_end_id: int = 151653
     image_pad_id: int = 151655
+    video_pad_id: int = 151656  # unused by the driving model; kept for the Hugging Face config round trip
     answer_start_id: int = 151644  # <|im_start|>: the answer segment's first slot, predicts the intent token
     eos_id: int = 151645  # <|im_end|>
     pad_id: int = 151643
