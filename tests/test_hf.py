@@ -1,0 +1,284 @@
+"""Hugging Face checkpoint loading, export and logits parity against tiny random PyTorch Qwen3-VL models."""
+
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mindvla_jax import hf
+from mindvla_jax.config import MoTConfig
+from mindvla_jax.hf import prompt
+from tests import hf_tiny
+
+torch = pytest.importorskip("torch")
+
+TOL = 1e-4
+IMG, VS, VE = hf_tiny.IDS["image_token_id"], hf_tiny.IDS["vision_start_token_id"], hf_tiny.IDS["vision_end_token_id"]
+
+
+@pytest.fixture(scope="module", params=sorted(hf_tiny.CONFIGS))
+def tiny(request, tmp_path_factory):
+    model = hf_tiny.build(request.param)
+    path = hf_tiny.save(model, tmp_path_factory.mktemp(request.param))
+    cfg, params = hf.load(path)
+    return request.param, model, path, cfg, params
+
+
+def _logits(cfg, params, *args, **kw):
+    with jax.default_matmul_precision("highest"):
+        return np.asarray(hf.vlm_logits(cfg, params, *args, **kw))
+
+
+def _image_batch(cfg, rng):
+    """Two rows, three images (6x10, 4x4, 2x6 patches), row 1 left-padded by 5."""
+    def run(n):
+        return [VS] + [IMG] * n + [VE]
+
+    grid = np.array([[1, 6, 10], [1, 4, 4], [1, 2, 6]])
+    n = [int(t * h * w // 4) for t, h, w in grid]
+    text = lambda k: list(rng.integers(0, 140, k))
+    row0 = text(3) + run(n[0]) + text(2) + run(n[1]) + text(4)
+    row1 = text(2) + run(n[2]) + text(3)
+    pad = len(row0) - len(row1)
+    ids = np.array([row0, [0] * pad + row1])
+    mask = np.array([[1] * len(row0), [0] * pad + [1] * len(row1)])
+    pv = rng.standard_normal((int((grid[:, 0] * grid[:, 1] * grid[:, 2]).sum()),
+                              cfg.vision.in_channels * cfg.vision.temporal_patch_size * cfg.vision.patch_size ** 2))
+    return ids, pv.astype(np.float32), grid, mask
+
+
+def test_config_translation(tiny):
+    name, model, _, cfg, _ = tiny
+    tc, vc = model.config.text_config, model.config.vision_config
+    assert (cfg.text.hidden_size, cfg.text.num_heads, cfg.text.num_kv_heads, cfg.text.head_dim) == (
+        tc.hidden_size, tc.num_attention_heads, tc.num_key_value_heads, tc.head_dim)
+    assert cfg.text.mrope_section == tuple(tc.rope_parameters["mrope_section"])
+    assert cfg.text.rope_theta == tc.rope_parameters["rope_theta"]
+    assert cfg.text.tie_word_embeddings == model.config.tie_word_embeddings
+    assert cfg.text.attention_bias == tc.attention_bias
+    assert cfg.vision.deepstack_visual_indexes == tuple(vc.deepstack_visual_indexes)
+    assert (cfg.tokens.image_pad_id, cfg.tokens.vision_start_id, cfg.tokens.vision_end_id) == (IMG, VS, VE)
+    assert cfg.mot.groups == ("VLMSA",)
+
+
+def test_logits_match_hf_images_and_padding(tiny):
+    """Several images of different sizes in one row, a left-padded second row: vision embeds scattered into
+    the image tokens, DeepStack, M-RoPE index and padding all as HF."""
+    _, model, _, cfg, params = tiny
+    ids, pv, grid, mask = _image_batch(cfg, np.random.default_rng(0))
+    ref = hf_tiny.hf_forward(model, ids, pv, grid, mask)
+    ours = _logits(cfg, params, ids, pv, grid, mask)
+    valid = mask.astype(bool)
+    assert hf_tiny.rel_err(ours[valid], ref[valid]) <= TOL
+
+    ids_t = torch.as_tensor(ids)
+    ref_pos, ref_delta = model.model.get_rope_index(ids_t, (ids_t == IMG).int(), torch.as_tensor(grid),
+                                                    attention_mask=torch.as_tensor(mask))
+    pos, delta = hf.rope_index(cfg, ids, grid, mask)
+    np.testing.assert_array_equal(pos, ref_pos.numpy())
+    np.testing.assert_array_equal(delta, ref_delta.numpy()[:, 0])
+
+
+def test_logits_match_hf_text_only(tiny):
+    """No image: HF positions are arange even over padding (no M-RoPE index is computed)."""
+    _, model, _, cfg, params = tiny
+    ids = np.random.default_rng(1).integers(0, 140, (2, 9))
+    mask = np.ones_like(ids)
+    mask[1, :3] = 0
+    ref = hf_tiny.hf_forward(model, ids, attention_mask=mask)
+    ours = _logits(cfg, params, ids, attention_mask=mask)
+    valid = mask.astype(bool)
+    assert hf_tiny.rel_err(ours[valid], ref[valid]) <= TOL
+
+
+def test_export_round_trip(tiny, tmp_path):
+    """save() -> transformers loads the same tensors and gives the same logits; load() gives the same config."""
+    from transformers import Qwen3VLForConditionalGeneration
+
+    name, model, _, cfg, params = tiny
+    out = str(tmp_path / "export")
+    hf.save(out, cfg, params)
+    back = Qwen3VLForConditionalGeneration.from_pretrained(out, attn_implementation="eager").eval()
+    ref_sd, got_sd = model.state_dict(), back.state_dict()
+    assert set(ref_sd) == set(got_sd)
+    for k in ref_sd:
+        torch.testing.assert_close(got_sd[k], ref_sd[k], rtol=0, atol=0, msg=k)
+    ids, pv, grid, mask = _image_batch(cfg, np.random.default_rng(2))
+    np.testing.assert_array_equal(hf_tiny.hf_forward(back, ids, pv, grid, mask),
+                                  hf_tiny.hf_forward(model, ids, pv, grid, mask))
+    cfg2, _ = hf.load(out)
+    assert cfg2 == cfg
+
+
+def test_sharded_and_bfloat16_load(tiny, tmp_path):
+    _, model, path, cfg, params = tiny
+    model.save_pretrained(str(tmp_path), max_shard_size="40KB")
+    assert os.path.exists(tmp_path / "model.safetensors.index.json")
+    cfg2, sharded = hf.load(str(tmp_path))
+    jax.tree.map(np.testing.assert_array_equal, sharded, params)
+    cfg16, p16 = hf.load(path, dtype="bfloat16")
+    assert cfg16.dtype == cfg16.param_dtype == "bfloat16"
+    assert {x.dtype for x in jax.tree.leaves(p16)} == {jnp.dtype(jnp.bfloat16)}
+
+
+def test_corrupted_checkpoint_lists_every_problem(tiny, tmp_path):
+    from safetensors.numpy import load_file, save_file
+
+    _, _, path, _, _ = tiny
+    for f in os.listdir(path):
+        shutil.copy(os.path.join(path, f), tmp_path / f)
+    tensors = load_file(str(tmp_path / "model.safetensors"))
+    del tensors["model.visual.blocks.1.attn.qkv.weight"]
+    tensors["model.language_model.layers.0.mlp.up_proj.weight"] = np.zeros((3, 3), np.float32)
+    tensors["model.language_model.layers.0.self_attn.extra.weight"] = np.zeros((2,), np.float32)
+    save_file(tensors, str(tmp_path / "model.safetensors"))
+    with pytest.raises(hf.CheckpointError) as err:
+        hf.load(str(tmp_path))
+    msg = str(err.value)
+    assert "3 problem(s)" in msg and "model.safetensors" in msg and str(tmp_path) in msg
+    assert "missing tensor model.visual.blocks.1.attn.qkv.weight" in msg
+    assert "model.language_model.layers.0.mlp.up_proj.weight" in msg and "(3, 3)" in msg
+    assert "unexpected tensor model.language_model.layers.0.self_attn.extra.weight" in msg
+
+
+BASE_HF = {"model_type": "qwen3_vl", "text_config": hf_tiny.CONFIGS["gqa2"]["text_config"],
+           "vision_config": hf_tiny.CONFIGS["gqa2"]["vision_config"]}
+
+
+def _with(sub: str, **fields):
+    cfg = json.loads(json.dumps(BASE_HF))
+    if sub == "rope":
+        cfg["text_config"]["rope_parameters"].update(fields)
+    else:
+        cfg[sub].update(fields)
+    return cfg
+
+
+@pytest.mark.parametrize("cfg, field", [
+    (_with("rope", mrope_interleaved=False), "mrope_interleaved"),
+    (_with("rope", rope_type="yarn", factor=2.0), "rope_type"),
+    (_with("rope", mrope_section=[4, 2, 1]), "mrope_section"),
+    (_with("text_config", hidden_act="gelu"), "text_config.hidden_act"),
+    (_with("vision_config", out_hidden_size=32), "vision_config.out_hidden_size"),
+    (dict(BASE_HF, model_type="qwen2_vl"), "model_type"),
+])
+def test_unsupported_config_names_field(cfg, field):
+    with pytest.raises(hf.HFConfigError, match=field):
+        hf.config_from_hf(cfg, "some/config.json")
+
+
+def test_legacy_rope_fields():
+    """Older checkpoints: rope_theta beside rope_scaling (Qwen3-VL release format)."""
+    cfg = json.loads(json.dumps(BASE_HF))
+    tc = cfg["text_config"]
+    del tc["rope_parameters"]
+    tc["rope_theta"] = 5e6
+    tc["rope_scaling"] = {"rope_type": "default", "mrope_section": [4, 2, 2], "mrope_interleaved": True}
+    cfg["tie_word_embeddings"] = True
+    out = hf.config_from_hf(cfg)
+    assert out.text.rope_theta == 5e6 and out.text.mrope_section == (4, 2, 2) and out.text.tie_word_embeddings
+
+
+# -------------------------------------------------------------------------------------- tokenizer and prompts
+def _tiny_tokenizer(path):
+    """A word-level tokenizer whose special tokens sit on the tiny models' ids (150..156)."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    words = ["[UNK]", "what", "should", "the", "car", "do", "?", "turn", "left", "slow", "down", "user",
+             "assistant", "."]
+    words += [f"w{i}" for i in range(150 - len(words))]
+    specials = [hf.prompt.IMAGE_PAD, hf.prompt.VIDEO_PAD, hf.prompt.VISION_START, hf.prompt.VISION_END,
+                hf.prompt.PAD, hf.prompt.ANSWER_START, hf.prompt.EOS]
+    vocab = {w: i for i, w in enumerate(words + specials)}
+    tk = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
+    tk.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
+    tok = PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token=hf.prompt.PAD,
+                                  eos_token=hf.prompt.EOS, extra_special_tokens=specials)
+    tok.save_pretrained(str(path))
+
+
+def test_processor_prompt_and_logits(tiny, tmp_path, monkeypatch):
+    """The real Qwen3VLProcessor (tokenizer + image processor) expands the chat prompt as chat_prompt() does;
+    its padded two-row batch gives the HF logits."""
+    from PIL import Image
+    from transformers import Qwen3VLProcessor, processing_utils
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    _, model, _, cfg, params = tiny
+    _tiny_tokenizer(tmp_path)
+    tok = prompt.load_tokenizer(str(tmp_path))
+    v = cfg.vision
+    improc = Qwen2VLImageProcessorPil(patch_size=v.patch_size, merge_size=v.spatial_merge_size,
+                                      temporal_patch_size=v.temporal_patch_size, image_mean=list(v.image_mean),
+                                      image_std=list(v.image_std), do_resize=False)
+    # The processor insists on a video processor (torchvision, absent here); images do not need one.
+    monkeypatch.setattr(processing_utils.ProcessorMixin, "check_argument_for_proper_class", lambda *a: None)
+    proc = Qwen3VLProcessor(image_processor=improc, tokenizer=tok, video_processor=None)
+    p = v.patch_size
+    rng = np.random.default_rng(3)
+    sizes = [(6 * p, 10 * p), (4 * p, 4 * p), (2 * p, 6 * p)]
+    imgs = [Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)) for h, w in sizes]
+    q0, q1 = "what should the car do ?", "turn left ."
+    raw = [prompt.chat_prompt(q0, [1, 1]),  # one pad per image: the processor expands them
+           prompt.chat_prompt(q1, [1])]
+    batch = proc(text=raw, images=[imgs[:2], imgs[2:]], return_tensors="np", padding=True)
+    grid = batch["image_grid_thw"]
+    n_tok = [prompt.image_token_count(v, tuple(g)) for g in grid]
+    ours0 = tok.encode(prompt.chat_prompt(q0, n_tok[:2]), add_special_tokens=False)
+    ours1 = tok.encode(prompt.chat_prompt(q1, n_tok[2:]), add_special_tokens=False)
+    mask = batch["attention_mask"].astype(bool)
+    assert batch["input_ids"][0][mask[0]].tolist() == ours0
+    assert batch["input_ids"][1][mask[1]].tolist() == ours1
+
+    ref = hf_tiny.hf_forward(model, batch["input_ids"], batch["pixel_values"], grid, batch["attention_mask"])
+    got = _logits(cfg, params, batch["input_ids"], batch["pixel_values"], grid, batch["attention_mask"])
+    assert hf_tiny.rel_err(got[mask], ref[mask]) <= TOL
+
+
+def test_driving_prompt_format(tmp_path):
+    from mindvla_jax.config import TokenConfig
+
+    _tiny_tokenizer(tmp_path)
+    tok = prompt.load_tokenizer(str(tmp_path))
+    tokens = prompt.token_config(tok, TokenConfig(question_len=8, answer_len=5), vocab_size=160)
+    assert (tokens.image_pad_id, tokens.vision_start_id, tokens.vision_end_id) == (150, 152, 153)
+    assert (tokens.pad_id, tokens.answer_start_id, tokens.eos_id) == (154, 155, 156)
+    assert tokens.intent_token_ids == (157, 158, 159)
+    assert prompt.image_placeholder_ids(tokens, 3) == [152, 150, 150, 150, 153]
+    q, qm = prompt.encode_question(tok, tokens, "what should the car do ?")
+    assert q.tolist() == [1, 2, 3, 4, 5, 6, 154, 154] and qm.sum() == 6
+    a, am = prompt.encode_answer(tok, tokens, 1, "turn left . slow down")
+    assert a.tolist() == [155, 158, 7, 8, 156] and am.all()  # truncated, eos kept
+    with pytest.raises(ValueError, match="embedding table"):
+        prompt.add_intent_tokens(tok, vocab_size=158)
+
+
+def test_mot_from_dense_keeps_group0(tiny):
+    """Group 0 is the loaded layer: tokens routed to it give the dense logits; the action group is new with its
+    own widths."""
+    from mindvla_jax.model import backbone
+
+    _, _, _, cfg, params = tiny
+    mot = MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 24))
+    mcfg, mparams = hf.mot_from_dense(cfg, params, jax.random.key(0), mot)
+    t, d = cfg.text, cfg.text.head_dim
+    g0, g1 = mparams["text"]["layers"]["layer_0"]["group_0"], mparams["text"]["layers"]["layer_0"]["group_1"]
+    assert g0 is params["text"]["layers"]["layer_0"]["group_0"]
+    assert g1["q_proj"]["kernel"].shape == (t.hidden_size, 2 * d) and g1["mlp"]["up"]["kernel"].shape[1] == 24
+    assert g1["k_proj"]["kernel"].shape == (t.hidden_size, t.num_kv_heads * d)
+
+    ids = np.random.default_rng(4).integers(0, 140, (1, 6))
+    x = backbone.embed_tokens(params["text"], jnp.asarray(ids))
+    pos = jnp.broadcast_to(jnp.arange(6), (3, 1, 6))
+    mask = jnp.tril(jnp.ones((1, 6, 6), bool))
+    with jax.default_matmul_precision("highest"):
+        dense, _ = backbone.forward(params["text"], cfg, x, pos, mask)
+        groups = backbone.groups_for_modalities(mcfg, "LLLLLA")
+        mixed, _ = backbone.forward(mparams["text"], mcfg, x, pos, mask, groups=groups)
+    np.testing.assert_allclose(mixed[:, :5], dense[:, :5], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(mixed[:, 5], dense[:, 5])
