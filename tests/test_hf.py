@@ -145,6 +145,29 @@ def test_corrupted_checkpoint_lists_every_problem(tiny, tmp_path):
     assert "unexpected tensor model.language_model.layers.0.self_attn.extra.weight" in msg
 
 
+def test_lm_head_tying(tiny, tmp_path):
+    """Tied: a stored lm_head equal to the embedding is accepted, a different one rejected. Untied: required."""
+    from safetensors.numpy import load_file, save_file
+
+    _, _, path, cfg, params = tiny
+    for f in os.listdir(path):
+        shutil.copy(os.path.join(path, f), tmp_path / f)
+    tensors = load_file(str(tmp_path / "model.safetensors"))
+    emb = tensors["model.language_model.embed_tokens.weight"]
+    if cfg.text.tie_word_embeddings:
+        save_file(dict(tensors, **{"lm_head.weight": emb}), str(tmp_path / "model.safetensors"))
+        _, loaded = hf.load(str(tmp_path))
+        assert "lm_head" not in loaded["text"]
+        save_file(dict(tensors, **{"lm_head.weight": emb + 1}), str(tmp_path / "model.safetensors"))
+        with pytest.raises(hf.CheckpointError, match="differs from the token embedding"):
+            hf.load(str(tmp_path))
+    else:
+        del tensors["lm_head.weight"]
+        save_file(tensors, str(tmp_path / "model.safetensors"))
+        with pytest.raises(hf.CheckpointError, match="missing tensor lm_head.weight"):
+            hf.load(str(tmp_path))
+
+
 BASE_HF = {"model_type": "qwen3_vl", "text_config": hf_tiny.CONFIGS["gqa2"]["text_config"],
            "vision_config": hf_tiny.CONFIGS["gqa2"]["vision_config"]}
 
@@ -258,12 +281,12 @@ def test_driving_prompt_format(tmp_path):
         prompt.add_intent_tokens(tok, vocab_size=158)
 
 
-def test_mot_from_dense_keeps_group0(tiny):
+def test_mot_from_dense_keeps_group0(tmp_path):
     """Group 0 is the loaded layer: tokens routed to it give the dense logits; the action group is new with its
-    own widths."""
+    own widths. (Config-independent: one config, the one with attention biases.)"""
     from mindvla_jax.model import backbone
 
-    _, _, _, cfg, params = tiny
+    cfg, params = hf.load(hf_tiny.save(hf_tiny.build("gqa6_tied_bias"), tmp_path))
     mot = MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 24))
     mcfg, mparams = hf.mot_from_dense(cfg, params, jax.random.key(0), mot)
     t, d = cfg.text, cfg.text.head_dim
@@ -276,9 +299,13 @@ def test_mot_from_dense_keeps_group0(tiny):
     x = backbone.embed_tokens(params["text"], jnp.asarray(ids))
     pos = jnp.broadcast_to(jnp.arange(6), (3, 1, 6))
     mask = jnp.tril(jnp.ones((1, 6, 6), bool))
+    fwd = jax.jit(backbone.forward, static_argnums=(1, 5))
     with jax.default_matmul_precision("highest"):
-        dense, _ = backbone.forward(params["text"], cfg, x, pos, mask)
-        groups = backbone.groups_for_modalities(mcfg, "LLLLLA")
-        mixed, _ = backbone.forward(mparams["text"], mcfg, x, pos, mask, groups=groups)
+        dense, _ = fwd(params["text"], cfg, x, pos, mask, None)
+        mixed, _ = fwd(mparams["text"], mcfg, x, pos, mask, backbone.groups_for_modalities(mcfg, "LLLLLA"))
     np.testing.assert_allclose(mixed[:, :5], dense[:, :5], rtol=1e-6, atol=1e-6)
     assert not np.allclose(mixed[:, 5], dense[:, 5])
+    # Export writes the dense VLM (group 0 + vision); the action group has no HF counterpart.
+    hf.save(str(tmp_path / "export"), mcfg, mparams)
+    _, back = hf.load(str(tmp_path / "export"))
+    jax.tree.map(np.testing.assert_array_equal, back, params)

@@ -105,13 +105,16 @@ def mot_from_dense(config: ModelConfig, params: dict, key, mot: MoTConfig = MoTC
     new_cfg = config.replace(mot=mot)
     text = params["text"]
     dtype = text["embed"]["embedding"].dtype
+    # One compiled initialiser per group, reused by every layer.
+    inits = {g: jax.jit(lambda k, g=g: nn.cast(_unboxed(backbone.init_group(k, new_cfg, g)), dtype))
+             for g in range(1, len(mot.groups))}
     layers = {}
     keys = jax.random.split(key, config.text.num_layers)
     for i in range(config.text.num_layers):
         layer = {"group_0": text["layers"][f"layer_{i}"]["group_0"]}
         gkeys = jax.random.split(keys[i], len(mot.groups))
-        for g in range(1, len(mot.groups)):
-            layer[f"group_{g}"] = nn.cast(_unboxed(backbone.init_group(gkeys[g], new_cfg, g)), dtype)
+        for g in inits:
+            layer[f"group_{g}"] = inits[g](gkeys[g])
         layers[f"layer_{i}"] = layer
     final_norm = {"group_0": text["final_norm"]["group_0"]}
     for g in range(1, len(mot.groups)):

@@ -153,6 +153,10 @@ def read_weights(path: str, cfg: ModelConfig, dtype) -> dict:
     files = checkpoint_files(path)
     table = weight_table(cfg)
     expected = {e.hf_name for e in table}
+    # A tied checkpoint may still store its lm_head: accepted if it equals the embedding (checked below).
+    tied_head = cfg.text.tie_word_embeddings and "lm_head.weight" in files
+    if tied_head:
+        expected.add("lm_head.weight")
     problems = []
     shapes = {}
     by_file: dict[str, list[str]] = {}
@@ -183,15 +187,22 @@ def read_weights(path: str, cfg: ModelConfig, dtype) -> dict:
 
     tree: dict = {}
     by_name = {e.hf_name: e for e in table}
+    head = None
     for file, names in by_file.items():
         with safe_open(file, "flax") as f:  # "flax" reads bfloat16, which numpy cannot
             for name in names:
+                if name not in by_name:  # the tied lm_head
+                    head = f.get_tensor(name).astype(dtype)
+                    continue
                 e = by_name[name]
                 value = e.to_ours(f.get_tensor(name)).astype(dtype)
                 node = tree
                 for k in e.path[:-1]:
                     node = node.setdefault(k, {})
                 node[e.path[-1]] = value
+    if head is not None and bool((head != tree["text"]["embed"]["embedding"]).any()):
+        raise CheckpointError(f"checkpoint {path}: tie_word_embeddings is true but lm_head.weight in "
+                              f"{os.path.basename(files['lm_head.weight'])} differs from the token embedding")
     return tree
 
 
