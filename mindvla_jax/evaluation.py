@@ -24,6 +24,7 @@ from mindvla_jax.config import INTENT_SOURCES, ORDERINGS, DataConfig, ModelConfi
 from mindvla_jax.data import pipeline
 from mindvla_jax.data.schema import META_FIELDS
 from mindvla_jax.metrics import baselines, report
+from mindvla_jax.model import model as M
 from mindvla_jax.model import sampling, tokens
 
 MODEL_KEYS = ("images", "past_states", "question_ids", "question_mask", "answer_ids", "answer_mask", "future_xy",
@@ -76,6 +77,8 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
         channel = empty_channel(cfg, b, cfg.hidden, jnp.float32)
         for i in range(w):
             frame = {k: jnp.asarray(batch[k][:, i]) for k in MODEL_KEYS if k in batch}
+            if n_batch == 0 and i == 0:
+                M.check_batch(cfg, frame)  # a wrong shape or dtype names the field before tracing
             rng, key = jax.random.split(rng)
             channel, out = step(params, channel, frame, key)
             keep = np.asarray(batch["valid"][:, i])

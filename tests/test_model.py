@@ -295,3 +295,14 @@ def test_wrong_shapes_and_dtypes_raise_before_jit():
     with pytest.raises(ValueError, match="missing field `question_ids`"):
         M.check_batch(CFG, {k: v for k, v in batch.items() if k != "question_ids"})
     assert M.check_batch(CFG, batch) == B
+
+
+@pytest.mark.slow
+def test_intent_fanout_coincides_at_scale_zero(setup):
+    params, _, batch, mem = setup
+    f = jax.jit(lambda p, b, m, r: sampling.intent_fanout(p, CFG, b, m, r, scales=(0.0, 3.0), steps=1))
+    traj = np.asarray(f(params, batch, mem, jax.random.PRNGKey(0)))
+    assert traj.shape == (3, 2, B, 20, 2)
+    np.testing.assert_allclose(traj[0, 0], traj[1, 0], atol=1e-6)
+    np.testing.assert_allclose(traj[0, 0], traj[2, 0], atol=1e-6)
+    assert np.abs(traj[0, 1] - traj[1, 1]).max() > 1e-4  # guidance separates the intents

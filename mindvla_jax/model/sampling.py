@@ -273,7 +273,27 @@ def make_sampler(cfg: ModelConfig, ordering: str, intent_source: str = "predicte
     fn = sample_naive if naive else sample
 
     @jax.jit
-    def run(params, batch, memory_tokens, rng):
+    def run_jit(params, batch, memory_tokens, rng):
         return fn(params, cfg, batch, memory_tokens, rng, ordering=ordering, intent_source=intent_source, **kw)
 
+    def run(params, batch, memory_tokens, rng):
+        M.check_batch(cfg, batch)  # shape and dtype errors name the field, before tracing
+        return run_jit(params, batch, memory_tokens, rng)
+
     return run
+
+
+def intent_fanout(params, cfg: ModelConfig, batch, memory_tokens, rng, scales=(0.0, 1.0, 1.5, 3.0),
+                  ordering: str = "action_only", steps: int | None = None):
+    """Intent-CFG fan-out: trajectories of the same frames and noise under every intent class and guidance
+    scale. Returns ``trajectory`` [I, S, B, N, 2] (I intent classes, S scales). At scale 0 only the
+    unconditional velocity is used, so all intents coincide; larger scales pull the plans apart."""
+    n = cfg.action.num_intents
+    out = []
+    for cls in range(n):
+        # The 3-class vocabulary is fed as WOD EgoIntent ids (class + 1); larger vocabularies as class ids.
+        intent = jnp.full_like(jnp.asarray(batch["intent"]), cls + 1 if n == 3 else cls)
+        b = dict(batch, intent=intent)
+        out.append(jnp.stack([sample(params, cfg, b, memory_tokens, rng, ordering=ordering, intent_source="gt",
+                                     cfg_scale=s, steps=steps, answer="given")["trajectory"] for s in scales]))
+    return jnp.stack(out)
