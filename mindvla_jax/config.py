@@ -80,6 +80,10 @@ class VisionConfig:
     deepstack_visual_indexes: tuple[int, ...] = (5, 11, 17)
     hidden_act: str = "gelu_pytorch_tanh"
     layer_norm_eps: float = 1e-6
+    rope_theta: float = 10000.0  # base of the 2-D (axial) rotary embedding over patch rows and columns
+    # Pixel normalisation after rescaling to [0, 1] (the Qwen3-VL checkpoints' preprocessor_config.json).
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
     # Frozen in training (pretrained backbones); the CPU presets have no pretrained weights and train it.
     frozen: bool = True
 
@@ -96,6 +100,12 @@ class VisionConfig:
         for i in self.deepstack_visual_indexes:
             _check(0 <= i < self.depth, "vision.deepstack_visual_indexes",
                    f"index {i} outside the {self.depth} vision blocks")
+        _check(self.hidden_act in ("gelu_pytorch_tanh", "gelu", "silu"), "vision.hidden_act",
+               f"gelu_pytorch_tanh, gelu or silu, got {self.hidden_act!r}")
+        _check(len(self.image_mean) == self.in_channels and len(self.image_std) == self.in_channels
+               and all(s > 0 for s in self.image_std), "vision.image_std",
+               f"image_mean/image_std need {self.in_channels} entries (std > 0), got {self.image_mean}, "
+               f"{self.image_std}")
 
 
 @dataclass(frozen=True)
@@ -173,6 +183,7 @@ class MemoryConfig:
     num_heads: int = 16
     mlp_ratio: int = 4
     dt_scale: float = 1.0       # seconds; the normalised time offset is dt / dt_scale
+    pos_scale: float = 10.0     # metres; the modulation feature's translation is (dx, dy) / pos_scale
     # Ablation switches of the paper's streaming table.
     mode: str = "stream"        # "stream" | "no_memory" (streaming schedule, empty channel) | "single_frame"
 
@@ -182,6 +193,10 @@ class MemoryConfig:
                f"hidden size {hidden} not divisible by {self.num_heads} heads")
         _check(self.mode in ("stream", "no_memory", "single_frame"), "memory.mode",
                f"must be stream, no_memory or single_frame, got {self.mode!r}")
+        _check(self.dt_scale > 0, "memory.dt_scale", f"must be positive seconds, got {self.dt_scale}")
+        _check(self.pos_scale > 0, "memory.pos_scale", f"must be positive metres, got {self.pos_scale}")
+        _check(self.num_layers >= 1 and self.mlp_ratio >= 1, "memory.num_layers",
+               f"num_layers and mlp_ratio must be >= 1, got {self.num_layers}, {self.mlp_ratio}")
 
 
 @dataclass(frozen=True)
@@ -197,6 +212,7 @@ class TokenConfig:
     vision_start_id: int = 151652
     vision_end_id: int = 151653
     image_pad_id: int = 151655
+    video_pad_id: int = 151656  # unused by the driving model; kept for the Hugging Face config round trip
     answer_start_id: int = 151644  # <|im_start|>: the answer segment's first slot, predicts the intent token
     eos_id: int = 151645  # <|im_end|>
     pad_id: int = 151643
@@ -213,6 +229,44 @@ class TokenConfig:
     def tokens_per_view(self, vision: VisionConfig) -> int:
         unit = vision.patch_size * vision.spatial_merge_size
         return (self.image_size[0] // unit) * (self.image_size[1] // unit)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Input pipeline (``mindvla_jax.data.pipeline``): windows of consecutive frames of WOD-E2E format shards.
+
+    A window is ``window`` frames ``frame_step`` apart (positions in the index-sorted sequence), one window every
+    ``stride`` positions; image size and number of views come from :class:`TokenConfig`.
+    """
+
+    cameras: tuple[str, ...] = ()  # WOD camera names in model order; () = the first tokens.num_views of CAMERA_NAMES
+    window: int = 4
+    stride: int = 4
+    frame_step: int = 1
+    pad_short: bool = True         # a sequence shorter than one window gives one padded window
+    batch_size: int = 8
+    drop_remainder: bool = True
+    shuffle: bool = True
+    seed: int = 0
+    num_epochs: int | None = None  # None = repeat forever
+    qa_mode: str = "driving"       # "driving" (driving question) | "random" (any sidecar QA pair, seeded)
+    on_corrupt: str = "raise"      # "raise" | "skip" (drop and count corrupt records)
+    worker_count: int = 0
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        for f in ("window", "stride", "frame_step", "batch_size"):
+            _check(getattr(self, f) >= 1, f"data.{f}", f"must be >= 1, got {getattr(self, f)}")
+        _check(self.worker_count >= 0, "data.worker_count", f"must be >= 0, got {self.worker_count}")
+        _check(self.num_epochs is None or self.num_epochs >= 1, "data.num_epochs",
+               f"must be None or >= 1, got {self.num_epochs}")
+        _check(self.qa_mode in ("driving", "random"), "data.qa_mode",
+               f"must be 'driving' or 'random', got {self.qa_mode!r}")
+        _check(self.on_corrupt in ("raise", "skip"), "data.on_corrupt",
+               f"must be 'raise' or 'skip', got {self.on_corrupt!r}")
+        _check(len(set(self.cameras)) == len(self.cameras), "data.cameras", f"duplicates in {self.cameras}")
 
 
 @dataclass(frozen=True)
