@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mindvla_jax.data.synthetic.planner import (A_MIN, EGO_FRONT, EGO_LENGTH, EGO_WIDTH, DriverParams, LaneShift,
-                                                MoverState, Route, Snapshot, longitudinal)
+                                                MoverState, Route, Snapshot, longitudinal, perceive)
 
 VEHICLE_COLOURS = np.array([[200, 200, 205], [40, 40, 45], [30, 70, 160], [150, 150, 155], [120, 30, 30],
                             [30, 110, 60], [220, 210, 190], [90, 60, 140], [20, 120, 140]], np.float32)
@@ -117,7 +117,9 @@ def agent_step(ag: Agent, t: float, snap: Snapshot, leaders: np.ndarray, ego: Mo
             ag.triggered = True
             st.shift = LaneShift(st.s, st.d_ref(), ag.d_after, max(20.0, 1.8 * st.v))
             ag.params = DriverParams(**{**ag.params.__dict__, "speed_factor": ag.factor_after})
-    a, kind = longitudinal(st, ag.route, ag.length / 2, t, snap, ag.params, is_cross=ag.is_cross, leaders=leaders)
+    seen = perceive(ag.route.path, snap, st.x, st.y, st.s, peds_only=True)
+    seen.veh = leaders[:, :4]
+    a, kind = longitudinal(st, ag.route, ag.length / 2, t, snap, seen, ag.params, is_cross=ag.is_cross)
     a = _brake_event(ag, t, a)
     st.v = max(0.0, st.v + a * dt)
     st.a = a

@@ -69,6 +69,10 @@ class LaneShift:
         u = min(max((s - self.s_start) / self.length, 0.0), 1.0)
         return self.d_from + (self.d_to - self.d_from) * 0.5 * (1.0 - math.cos(math.pi * u))
 
+    def d_array(self, s: np.ndarray) -> np.ndarray:
+        u = np.clip((s - self.s_start) / self.length, 0.0, 1.0)
+        return self.d_from + (self.d_to - self.d_from) * 0.5 * (1.0 - np.cos(np.pi * u))
+
     def slope(self, s: float) -> float:
         u = (s - self.s_start) / self.length
         if u <= 0.0 or u >= 1.0:
@@ -212,13 +216,59 @@ def _box_occupied(it: Intersection, snap: Snapshot, by_cross: bool) -> bool:
     return bool(np.any((np.abs(lx) < lim) & (np.abs(ly) < lim)))
 
 
-def longitudinal(st: MoverState, route: Route, front: float, t: float, snap: Snapshot, p: DriverParams,
-                 is_cross: bool = False, ignore: Sequence[str] = (),
-                 leaders: np.ndarray | None = None) -> tuple[float, str]:
+@dataclass
+class Seen:
+    """Road users in a path's own coordinates, as a planner step consumes them.
+
+    ``veh [K, 4]``: s of the box centre, d, speed along the path, length (same-direction vehicles only);
+    ``ped [M, 3]``: s, d and lateral speed (to the right) of the pedestrians near the path."""
+
+    veh: np.ndarray
+    ped: np.ndarray
+
+
+_NO_VEH, _NO_PED = np.zeros((0, 4)), np.zeros((0, 3))
+
+
+def _veh_rows(path: Path, xy, yaw, v, length, s: float, lo: float, hi: float) -> np.ndarray:
+    if not len(xy):
+        return _NO_VEH
+    sj, dj = path.project(xy, lo, hi)
+    hj = path.heading_at(sj)
+    c = np.cos(yaw - hj)
+    keep = c > 0.7
+    return np.stack([sj, dj, v * c, length], -1)[keep]
+
+
+def _ped_rows(path: Path, xy, vel, lo: float, hi: float) -> np.ndarray:
+    if not len(xy):
+        return _NO_PED
+    sp, dp = path.project(xy, lo, hi)
+    hp = path.heading_at(sp)
+    return np.stack([sp, dp, vel[:, 0] * np.sin(hp) - vel[:, 1] * np.cos(hp)], -1)
+
+
+def perceive(path: Path, snap: Snapshot, x: float, y: float, s: float, peds_only: bool = False) -> Seen:
+    """Project the snapshot's vehicles (within 90 m) and pedestrians (within 60 m) onto ``path`` near ``s``."""
+    veh = _NO_VEH
+    if not peds_only and len(snap.veh_id):
+        near = np.hypot(snap.veh_xy[:, 0] - x, snap.veh_xy[:, 1] - y) < 90.0
+        if np.any(near):
+            veh = _veh_rows(path, snap.veh_xy[near], snap.veh_yaw[near], snap.veh_v[near], snap.veh_len[near], s,
+                            s - 5.0, s + 85.0)
+    ped = _NO_PED
+    if len(snap.ped_xy):
+        near = np.hypot(snap.ped_xy[:, 0] - x, snap.ped_xy[:, 1] - y) < 60.0
+        if np.any(near):
+            ped = _ped_rows(path, snap.ped_xy[near], snap.ped_vel[near], s, s + 60.0)
+    return Seen(veh, ped)
+
+
+def longitudinal(st: MoverState, route: Route, front: float, t: float, snap: Snapshot, seen: Seen,
+                 p: DriverParams, is_cross: bool = False, ignore: Sequence[str] = ()) -> tuple[float, str]:
     """IDM acceleration of a mover at ``st.s`` (front bumper ``front`` m ahead) and the obstacle that binds.
 
-    Vehicles are found by projecting the snapshot onto the path, or, when ``leaders [K, 4]`` gives the movers
-    on the same path in its own coordinates (s of the box centre, d, v, length), directly from those."""
+    ``seen`` holds the vehicles and pedestrians in path coordinates; ``snap`` is used for box occupancy."""
     v = st.v
     s_front = st.s + front
     caps = route.caps(p)
@@ -236,24 +286,11 @@ def longitudinal(st: MoverState, route: Route, front: float, t: float, snap: Sna
             if a < -0.3:     # a far leader's tiny interaction does not make it the binding obstacle
                 kind = what
 
-    if "vehicles" not in ignore and leaders is not None and len(leaders):
-        sj, dj = leaders[:, 0], leaders[:, 1]
-        lat = np.minimum(np.abs(dj - d_now), np.abs(dj - d_to))
-        for j in np.nonzero((sj > st.s) & (sj < st.s + 90.0) & (lat < CORRIDOR))[0]:
-            consider(idm_interaction(v, sj[j] - leaders[j, 3] / 2 - s_front, leaders[j, 2], p.s0, p), "vehicle")
-    elif "vehicles" not in ignore and leaders is None and len(snap.veh_id):
-        near = np.linalg.norm(snap.veh_xy - np.array([st.x, st.y]), axis=1) < 90.0
-        if np.any(near):
-            xy = snap.veh_xy[near]
-            sj, dj = path.project(xy, st.s - 5.0, st.s + 85.0)
-            hj = path.heading_at(sj)
-            aligned = np.cos(snap.veh_yaw[near] - hj) > 0.7
-            lat = np.minimum(np.abs(dj - np.array([st.d_ref(x) for x in sj])), np.abs(dj - d_to))
-            ahead = (sj > st.s) & aligned & (lat < CORRIDOR) & (np.abs(dj - d_now) < 8.0)
-            for j in np.nonzero(ahead)[0]:
-                gap = sj[j] - snap.veh_len[near][j] / 2 - s_front
-                vj = snap.veh_v[near][j] * float(np.cos(snap.veh_yaw[near][j] - hj[j]))
-                consider(idm_interaction(v, gap, vj, p.s0, p), "vehicle")
+    if "vehicles" not in ignore and len(seen.veh):
+        sj, dj = seen.veh[:, 0], seen.veh[:, 1]
+        lat = np.minimum(np.abs(dj - st.shift.d_array(sj)), np.abs(dj - d_to))
+        for j in np.nonzero((sj > st.s) & (sj < st.s + 90.0) & (lat < CORRIDOR) & (np.abs(dj - d_now) < 8.0))[0]:
+            consider(idm_interaction(v, sj[j] - seen.veh[j, 3] / 2 - s_front, seen.veh[j, 2], p.s0, p), "vehicle")
     for s_stop, it, cross in route.stops:
         if "lights" in ignore:
             break
@@ -271,19 +308,14 @@ def longitudinal(st: MoverState, route: Route, front: float, t: float, snap: Sna
             st.decisions[it.index] = dist > v * v / (2.0 * p.b_yellow) + 1.0
         if state == 2 or st.decisions.get(it.index, True):
             consider(idm_interaction(v, dist, 0.0, p.s0_stop, p), "light")
-    if "pedestrians" not in ignore and len(snap.ped_xy):
-        near = np.linalg.norm(snap.ped_xy - np.array([st.x, st.y]), axis=1) < 60.0
-        if np.any(near):
-            sp, dp = path.project(snap.ped_xy[near], st.s, st.s + 60.0)
-            hp = path.heading_at(sp)
-            vd = snap.ped_vel[near][:, 0] * np.sin(hp) - snap.ped_vel[near][:, 1] * np.cos(hp)
-            for j in range(len(sp)):
-                if sp[j] <= s_front - 0.5 or sp[j] >= path.length - 1.0:
-                    continue
-                dref = st.d_ref(sp[j])
-                lat = min(abs(dp[j] + tau * vd[j] - dref) for tau in (0.0, 1.0, 2.0))
-                if lat < CORRIDOR + 0.3:
-                    consider(idm_interaction(v, sp[j] - 2.0 - s_front, 0.0, p.s0_stop, p), "pedestrian")
+    if "pedestrians" not in ignore and len(seen.ped):
+        for sp, dp, vd in seen.ped:
+            if sp <= s_front - 0.5 or sp >= path.length - 1.0 or sp > s_front + 60.0:
+                continue
+            dref = st.d_ref(sp)
+            lat = min(abs(dp - dref), abs(dp + vd - dref), abs(dp + 2.0 * vd - dref))
+            if lat < CORRIDOR + 0.3:
+                consider(idm_interaction(v, sp - 2.0 - s_front, 0.0, p.s0_stop, p), "pedestrian")
     for c0, c1, dc in route.closures:
         if "closures" in ignore:
             break
@@ -310,33 +342,32 @@ def stop_guard(st: MoverState, route: Route, front: float, t: float, v_new: floa
     return v_new
 
 
-def lane_clear(st: MoverState, route: Route, snap: Snapshot, d_target: float) -> bool:
-    if not len(snap.veh_id):
+def lane_clear(st: MoverState, seen: Seen, d_target: float) -> bool:
+    """No same-direction vehicle in the target lane from 18 m behind to 22 m ahead."""
+    if not len(seen.veh):
         return True
-    near = np.linalg.norm(snap.veh_xy - np.array([st.x, st.y]), axis=1) < 40.0
-    if not np.any(near):
-        return True
-    sj, dj = route.path.project(snap.veh_xy[near], st.s - 25.0, st.s + 30.0)
-    aligned = np.cos(snap.veh_yaw[near] - route.path.heading_at(sj)) > 0.5
-    block = aligned & (np.abs(dj - d_target) < 2.5) & (sj > st.s - 18.0) & (sj < st.s + 22.0)
-    return not bool(np.any(block))
+    sj, dj = seen.veh[:, 0], seen.veh[:, 1]
+    return not bool(np.any((np.abs(dj - d_target) < 2.5) & (sj > st.s - 18.0) & (sj < st.s + 22.0)))
 
 
 def ego_step(st: MoverState, route: Route, t: float, snap: Snapshot, p: DriverParams, dt: float,
-             ignore: Sequence[str] = (), d_force: float | None = None) -> MoverState:
+             ignore: Sequence[str] = (), d_force: float | None = None, seen: Seen | None = None) -> MoverState:
     """Advance the ego by ``dt``: lane plan, IDM, speed cap, stop-line guard, pure pursuit, bicycle model.
 
-    ``d_force`` replaces the lane offset (a rollout that drifts out of its lane, for the unsafe rated variant).
+    ``seen`` (precomputed path coordinates of the road users) defaults to projecting ``snap``. ``d_force``
+    replaces the lane offset (a rollout that drifts out of its lane, for the unsafe rated variant).
     """
     st = st.copy()
     path = route.path
+    if seen is None:
+        seen = perceive(path, snap, st.x, st.y, st.s)
     if route.lane_plan is not None and d_force is None:
         want = route.lane_plan(st.s) * LANE_WIDTH
-        if abs(want - st.shift.d_to) > 0.1 and st.shift.done(st.s) and lane_clear(st, route, snap, want):
+        if abs(want - st.shift.d_to) > 0.1 and st.shift.done(st.s) and lane_clear(st, seen, want):
             st.shift = LaneShift(st.s, st.shift.d_to, want, max(25.0, 2.5 * st.v))
     if d_force is not None and abs(st.shift.d_to - d_force) > 0.1:
         st.shift = LaneShift(st.s, st.d_ref(), d_force, max(20.0, 2.0 * st.v))
-    a, kind = longitudinal(st, route, EGO_FRONT, t, snap, p, ignore=ignore)
+    a, kind = longitudinal(st, route, EGO_FRONT, t, snap, seen, p, ignore=ignore)
     v_new = max(0.0, st.v + a * dt)
     if "limits" not in ignore:
         v_new = min(v_new, route.limit(st.s + EGO_FRONT + st.v * dt))
@@ -354,18 +385,49 @@ def ego_step(st: MoverState, route: Route, t: float, snap: Snapshot, p: DriverPa
     st.y += v_mid * math.sin(st.yaw + 0.5 * v_mid * kappa * dt) * dt
     st.yaw += v_mid * kappa * dt
     st.v, st.a, st.binding = v_new, a, kind
-    s_new, _ = path.project(np.array([[st.x, st.y]]), st.s - 1.0, st.s + v_mid * dt + 3.0)
-    st.s = float(s_new[0])
+    st.s = path.project1(st.x, st.y, st.s - 1.0, st.s + v_mid * dt + 3.0)
     return st
+
+
+def replay_seen(path: Path, log, k: int, steps: int, s0: float) -> list[Seen]:
+    """What the ego would perceive along ``path`` at log steps ``k .. k + steps`` (batched projections)."""
+    kk = np.minimum(np.arange(k, k + steps + 1), log.steps - 1)
+    reach = float(log.ego[k, 3]) * steps * log.dt + 0.5 * 2.0 * (steps * log.dt) ** 2   # at most a_max ~ 2
+    lo, hi = s0 - 10.0, min(s0 + reach + 90.0, path.length)
+    centre = path.point(0.5 * (lo + hi))
+    radius = 0.5 * (hi - lo) + 20.0
+    alive = (log.veh[kk, :, 5] > 0.5) & (np.hypot(log.veh[kk, :, 0] - centre[0], log.veh[kk, :, 1] - centre[1])
+                                          < radius)                  # [S, N]
+    si, ni = np.nonzero(alive)
+    v = log.veh[kk[si], ni]
+    rows = np.zeros((0, 4))
+    if len(si):
+        sj, dj = path.project(v[:, :2], lo, hi)
+        c = np.cos(v[:, 2] - path.heading_at(sj))
+        rows = np.stack([sj, dj, v[:, 3] * c, log.veh_size[ni, 0]], -1)
+        keep = c > 0.7
+        si, rows = si[keep], rows[keep]
+    m = log.ped.shape[1]
+    ped_rows = np.zeros((len(kk), 0, 3))
+    if m:
+        pts = log.ped[kk].reshape(-1, 4)
+        sp, dp = path.project(pts[:, :2], lo, hi)
+        hp = path.heading_at(sp)
+        ped_rows = np.stack([sp, dp, pts[:, 2] * np.sin(hp) - pts[:, 3] * np.cos(hp)], -1).reshape(len(kk), m, 3)
+    split = np.searchsorted(si, np.arange(len(kk) + 1))
+    return [Seen(rows[split[j]:split[j + 1]], ped_rows[j]) for j in range(len(kk))]
 
 
 def rollout(st: MoverState, route: Route, t0: float, steps: int, snapshots: Callable[[int], Snapshot],
             p: DriverParams, dt: float, ignore: Sequence[str] = (), d_force: float | None = None,
-            time_scale: float = 1.0) -> np.ndarray:
-    """Run the ego alone against replayed agents; returns the rear-axle poses ``[steps + 1, 4]`` (x, y, yaw, v)."""
+            seen: list[Seen] | None = None) -> np.ndarray:
+    """Run the ego alone against replayed agents; returns the rear-axle poses ``[steps + 1, 4]`` (x, y, yaw, v).
+
+    ``seen`` (from :func:`replay_seen`) skips the per-step projections of the replayed road users."""
     out = np.empty((steps + 1, 4))
     out[0] = st.x, st.y, st.yaw, st.v
     for k in range(steps):
-        st = ego_step(st, route, t0 + k * dt, snapshots(k), p, dt, ignore, d_force)
+        st = ego_step(st, route, t0 + k * dt, snapshots(k), p, dt, ignore, d_force,
+                      seen=None if seen is None else seen[k])
         out[k + 1] = st.x, st.y, st.yaw, st.v
     return out

@@ -104,6 +104,16 @@ class Path:
     def curvature_at(self, s):
         return self._interp(s, self.curvature)
 
+    def project1(self, x: float, y: float, s_lo: float, s_hi: float) -> float:
+        """Scalar fast path of :meth:`project` for a short window: the closest arc length only."""
+        i0 = max(0, int(s_lo / STEP))
+        i1 = min(self.n, int(s_hi / STEP) + 2)
+        seg = self.xy[i0:i1]
+        j = int(np.argmin((seg[:, 0] - x) ** 2 + (seg[:, 1] - y) ** 2))
+        h = self.heading[i0 + j]
+        along = (x - seg[j, 0]) * math.cos(h) + (y - seg[j, 1]) * math.sin(h)
+        return min(max((i0 + j) * STEP + along, 0.0), self.length)
+
     def project(self, points: np.ndarray, s_lo: float, s_hi: float):
         """Closest ``(s, d)`` of ``points [N, 2]`` on the part ``[s_lo, s_hi]`` of the path (d to the right)."""
         i0 = int(max(0, math.floor(s_lo / STEP)))

@@ -1,0 +1,382 @@
+"""One sequence end to end: scenario -> simulation -> rendered, labelled ``DrivingFrame`` s and sidecar labels.
+
+Per frame (10 Hz, after a 4 s warm-up that provides the first frame's past):
+
+* states: 16 past (x, y, vx, vy, ax, ay) and 20 future (x, y) at 4 Hz in the frame's ego frame (x forward, y left,
+  origin at the rear axle), velocities and accelerations are world vectors rotated into that frame;
+* the WOD intent: the choice of the next junction from ``D_INTENT`` m before its box until leaving it,
+  GO_STRAIGHT elsewhere; the navigation cue (FRONT view arrow) is shown from ``D_INTENT`` to ``D_CUE_END`` m
+  before the box, so on the final approach (and while waiting at its stop line) the turn must be remembered;
+* three rated trajectories every ``RATED_EVERY`` frames (not on the test split, which also has no future);
+* labels: QA (:mod:`.labels`), the 20-class intent, the cluster and the probes:
+
+  - ``intent``: a crossing is ahead (all three options), the ego has not entered it, and the planner run under
+    each of the three intents gives futures whose end points are pairwise > ``PROBE_SPLIT_M`` apart;
+  - ``memory``: the decisive cue is absent from every image of this frame (visibility record: zero pixels)
+    but was readable (>= ``READABLE_PX`` pixels) in an earlier frame -- either the navigation cue of a junction
+    whose options still lead to different futures, or the plate of the speed zone in force while the ego is
+    below the next lower limit and its future goes above it (so the remembered limit decides the future);
+  - ``language``: an answer depends on something only the images show now: a signal head whose colour or
+    visibility changed within 2 s, a pedestrian or a vehicle ahead that appeared within 2 s, or a sign plate
+    being readable.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from PIL import Image
+
+from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
+from mindvla_jax.data.synthetic import labels as L
+from mindvla_jax.data.synthetic.objects import LIGHT_ID, PED_ID, SIGN_ID, Furniture, frame_boxes
+from mindvla_jax.data.synthetic.planner import CORRIDOR, EGO_FRONT, OBSTACLES, Route, replay_seen, rollout, route_for
+from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, Alternative, barrier_boxes,
+                                               rated_alternatives, to_waypoints)
+from mindvla_jax.data.synthetic.render import CameraRig
+from mindvla_jax.data.synthetic.road import GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms
+from mindvla_jax.data.synthetic.scenario import CLUSTERS, Scenario, build_scenario
+from mindvla_jax.data.synthetic.simulate import STATE_STEPS, SimLog, frame_step, sequence_duration, simulate
+from mindvla_jax.data.synthetic.texture import GroundTexture
+
+SPLITS = {"train": 0, "val": 1, "test": 2}
+D_INTENT = 70.0
+D_CUE_END = 25.0
+PROBE_SPLIT_M = 3.0
+READABLE_PX = 3.0
+VISIBLE_PX = 2.0
+JPEG_QUALITY = 90
+BASE_TIME_US = 1_700_000_000_000_000
+
+
+def sequence_id(seed: int, split: str, index: int) -> str:
+    return f"synth-{split}-s{seed}-{index:04d}"
+
+
+def cluster_of(seed: int, split: str, index: int) -> str:
+    """Clusters are dealt round-robin in a seeded order, so every cluster appears in small splits."""
+    order = np.random.default_rng([seed, SPLITS[split], 99]).permutation(len(CLUSTERS))
+    return CLUSTERS[int(order[index % len(CLUSTERS)])]
+
+
+@dataclass
+class SequenceResult:
+    frames: list[DrivingFrame]
+    labels: list[dict]
+    metrics: dict                  # per-frame arrays for the report
+    stats: dict
+    # kept only with keep_world=True (tests and inspection)
+    scenario: Scenario | None = None
+    log: SimLog | None = None
+    visibility: list[dict] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)
+    counterfactual: dict = field(default_factory=dict)    # frame -> {intent: waypoints [20, 2]}
+    alternatives: dict = field(default_factory=dict)      # frame -> [Alternative]
+
+
+def command(world, s_front: float) -> tuple[int, Intersection | None, bool]:
+    """(WOD intent, the junction it refers to or None, whether the navigation cue is shown)."""
+    it = world.next_intersection(s_front)
+    if it is None or s_front < it.s_entry - D_INTENT:
+        return GO_STRAIGHT, None, False
+    return it.choice, it, s_front <= it.s_entry - D_CUE_END
+
+
+def _to_frame(xy: np.ndarray, pose) -> np.ndarray:
+    x0, y0, yaw0 = pose
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    d = xy - np.array([x0, y0])
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def _rotate_in(vec: np.ndarray, yaw0: float) -> np.ndarray:
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    return np.stack([c * vec[..., 0] + s * vec[..., 1], -s * vec[..., 0] + c * vec[..., 1]], -1)
+
+
+def ego_states(log: SimLog, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(past [16, 6], future [20, 2]) of the frame at log step ``k``."""
+    pose = tuple(log.ego[k, :3])
+    past_k = k - STATE_STEPS * np.arange(NUM_PAST - 1, -1, -1)
+    fut_k = k + STATE_STEPS * np.arange(1, NUM_FUTURE + 1)
+    e = log.ego
+    vel = np.stack([e[:, 3] * np.cos(e[:, 2]), e[:, 3] * np.sin(e[:, 2])], -1)
+    acc = np.gradient(vel, log.dt, axis=0)
+    past = np.concatenate([_to_frame(e[past_k, :2], pose), _rotate_in(vel[past_k], pose[2]),
+                           _rotate_in(acc[past_k], pose[2])], -1)
+    return past, _to_frame(e[fut_k, :2], pose)
+
+
+def pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1]], np.float64)
+
+
+def jpeg(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=JPEG_QUALITY)
+    return buf.getvalue()
+
+
+class _Branches:
+    """Routes that leave the route at a junction by another option (cached per junction and intent)."""
+
+    def __init__(self, sc: Scenario):
+        self.sc, self.cache = sc, {}
+
+    def routes(self, it: Intersection) -> dict[int, Route]:
+        out = {}
+        for o in it.options:
+            if o == it.choice:
+                continue
+            if (it.index, o) not in self.cache:
+                self.cache[(it.index, o)] = route_for(self.sc.world, self.sc.world.branch(it, o), branch_at=it)
+            out[o] = self.cache[(it.index, o)]
+        return out
+
+
+def _counterfactual(log: SimLog, k: int, routes: dict[int, Route], sc: Scenario, future: np.ndarray,
+                    choice: int) -> dict[int, np.ndarray]:
+    pose = tuple(log.ego[k, :3])
+    out = {choice: future}
+    if np.linalg.norm(future[-1]) < 0.5:
+        # the ego stays put for 5 s: every constraint before the box holds for all options alike
+        return {o: future for o in [choice, *routes]}
+    for o, r in routes.items():
+        seen = replay_seen(r.path, log, k, HORIZON_STEPS, log.ego[k, 5])
+        poses = rollout(log.ego_states[k], r, k * log.dt, HORIZON_STEPS, lambda j: log.snapshot(k + j),
+                        sc.ego_params, log.dt, seen=seen)
+        out[o] = to_waypoints(poses[:, :3], pose)
+    return out
+
+
+def _spread(futures: dict[int, np.ndarray]) -> float:
+    """Smallest pairwise distance between the end points of the futures."""
+    ends = [f[-1] for f in futures.values()]
+    if len(ends) < 2:
+        return 0.0
+    return min(float(np.linalg.norm(a - b)) for i, a in enumerate(ends) for b in ends[i + 1:])
+
+
+def _lead(log: SimLog, k: int, sc: Scenario) -> tuple[float | None, bool]:
+    e = log.ego[k]
+    alive = np.nonzero(log.veh[k, :, 5] > 0.5)[0]
+    if not len(alive):
+        return None, False
+    xy = log.veh[k, alive, :2]
+    near = np.linalg.norm(xy - e[:2], axis=1) < 60.0
+    if not np.any(near):
+        return None, False
+    idx = alive[near]
+    s, d = sc.world.route.project(log.veh[k, idx, :2], e[5], e[5] + 60.0)
+    aligned = np.cos(log.veh[k, idx, 2] - sc.world.route.heading_at(s)) > 0.7
+    gap = s - log.veh_size[idx, 0] / 2 - (e[5] + EGO_FRONT)
+    ok = aligned & (np.abs(d - e[6]) < CORRIDOR) & (gap > -1.0) & (gap <= 50.0)
+    if not np.any(ok):
+        return None, False
+    j = int(np.argmin(np.where(ok, gap, np.inf)))
+    return max(float(gap[j]), 0.0), bool(log.veh_braking[k, idx[j]])
+
+
+def _road(world, s_front: float) -> str:
+    for it in world.intersections:
+        if it.s_entry - 50.0 <= s_front < it.s_entry:
+            return "cross" if it.kind == "cross" else "tee"
+    h = world.route.heading_at(np.array([s_front, s_front + 40.0]))
+    turn = math.degrees(h[1] - h[0])
+    return "curve_left" if turn > 10.0 else "curve_right" if turn < -10.0 else "straight"
+
+
+def _pedestrian(log: SimLog, k: int, sc: Scenario, vis: dict) -> str | None:
+    world = sc.world
+    e = log.ego[k]
+    left, right = -LANE_WIDTH / 2 - world.half_width - 0.5, world.half_width - LANE_WIDTH / 2 + 0.5
+    seen = {o for cam, v in vis.items() if isinstance(v, dict) and cam != "faces" for o in v}
+    for j, ped in enumerate(sc.peds):
+        p = log.ped[k, j]
+        if PED_ID + j not in seen or not np.any(p[2:]):
+            continue
+        s, d = world.route.project(p[None, :2], e[5], e[5] + 50.0)
+        if 0.0 <= s[0] - (e[5] + EGO_FRONT) <= 50.0 and left <= d[0] <= right:
+            return "left" if ped.from_left else "right"
+    return None
+
+
+def _facts(log: SimLog, k: int, sc: Scenario, vis: dict, intent: int, it: Intersection | None) -> L.FrameFacts:
+    world = sc.world
+    e = log.ego[k]
+    s_front = e[5] + EGO_FRONT
+    t = k * log.dt
+    faces = vis["faces"]
+    light = None
+    for x in world.intersections:
+        if x.light is not None and -2.0 <= x.s_stop - s_front <= 100.0:
+            if faces.get(LIGHT_ID + x.index, 0.0) >= VISIBLE_PX:
+                light = x.light.state(t)
+            break
+    sign = None
+    for z, zone in enumerate(world.zones):
+        if zone.sign_xy is not None and zone.s_start > s_front - 2.0 and faces.get(SIGN_ID + z, 0.0) >= VISIBLE_PX:
+            sign = zone.limit_kmh
+            break
+    gap, braking = _lead(log, k, sc)
+    st = log.ego_states[k]
+    lane_change = 0 if st.shift.done(st.s) else (1 if st.shift.d_to > st.shift.d_from else -1)
+    turning = it.choice if it is not None and it.s_entry <= s_front < it.s_exit else 0
+    return L.FrameFacts(intent=intent, binding=OBSTACLES[log.ego_binding[k]], light=light, lead_gap=gap,
+                        lead_braking=braking, road=_road(world, s_front), limit_kmh=world.zone_at(s_front).limit_kmh,
+                        sign_kmh=sign, ped_side=_pedestrian(log, k, sc, vis), lane_change=lane_change,
+                        turning=turning, approaching=it is not None and s_front < it.s_entry, stopped=e[3] < 0.3)
+
+
+def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames: int,
+                      keep_world: bool = False) -> SequenceResult:
+    """Simulate, render and label sequence ``index`` of ``split`` (deterministic in (seed, split, index))."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    if frames < 1:
+        raise ValueError(f"frames per sequence must be >= 1, got {frames}")
+    key = [seed, SPLITS[split], index]
+    cluster = cluster_of(seed, split, index)
+    sc = build_scenario(np.random.default_rng(key + [0]), cluster, sequence_duration(frames))
+    log = simulate(sc)
+    world = sc.world
+    texture = GroundTexture(world, np.random.default_rng(key + [1]))
+    furniture = Furniture(world)
+    barriers = barrier_boxes(furniture.base)
+    rate_rng = np.random.default_rng(key + [2])
+    branches = _Branches(sc)
+    calib = rig.calibrations()
+    seq = sequence_id(seed, split, index)
+    with_future = split != "test"
+    k0 = frame_step(0)
+    out_frames, out_labels, visibility, steps = [], [], [], []
+    cf_all, alt_all = {}, {}
+    nav_seen: set[int] = set()
+    face_seen: dict[int, float] = {}
+    history: list[L.FrameFacts] = []
+    first_seen: dict[int, int] = {}
+    m = {k: [] for k in ("past", "future", "rater_xy", "rater_scores", "probes", "intent20")}
+    for f in range(frames):
+        k = frame_step(f)
+        pose = tuple(float(v) for v in log.ego[k, :3])
+        s_front = log.ego[k, 5] + EGO_FRONT
+        intent, it, cue = command(world, s_front)
+        boxes = frame_boxes(furniture, log, k, pose[:2])
+        images, vis = rig.render(texture, boxes, pose, nav=intent if cue else 0)
+        past, future = ego_states(log, k)
+        # counterfactual futures under the other options of a pending junction
+        cf = {}
+        if it is not None and s_front < it.s_entry:
+            cf = _counterfactual(log, k, branches.routes(it), sc, future, it.choice)
+        facts = _facts(log, k, sc, vis, intent, it)
+        probes = _probes(f, log, k, sc, vis, facts, history, it, cf, future, nav_seen, face_seen, first_seen)
+        history.append(facts)
+        if vis["nav"] and it is not None:
+            nav_seen.add(it.index)
+        for o, px in vis["faces"].items():
+            face_seen[o] = max(face_seen.get(o, 0.0), px)
+            first_seen.setdefault(o, f)
+        prefs = []
+        if with_future and f % RATED_EVERY == 0:
+            alts = rated_alternatives(k, log, world, sc.route, sc.ego_params, branches.routes(it) if cf else {},
+                                      barriers, rate_rng)
+            prefs = [(to_waypoints(a.poses, pose), float(a.score)) for a in alts]
+            if keep_world:
+                alt_all[f] = alts
+        name = f"{seq}-{f}"
+        out_frames.append(DrivingFrame(
+            name=name, timestamp_micros=BASE_TIME_US + index * 3_600_000_000 + int(round((k - k0) * log.dt * 1e6)),
+            images={c.name: jpeg(images[i]) for i, c in enumerate(calib)}, calibrations=calib,
+            past_states=past, future_states=future if with_future else None, intent=int(intent),
+            preference_trajectories=prefs, pose=pose_matrix(*pose)))
+        label = {"frame": name, "cluster": cluster, "probes": probes,
+                 "qa": L.qa_pairs(facts)}
+        if with_future:
+            label["intent20"] = L.intent20(future, float(np.hypot(*past[-1, 2:4])))
+        out_labels.append(label)
+        m["past"].append(past)
+        m["future"].append(future)
+        m["rater_xy"].append(np.stack([p[0] for p in prefs]) if prefs else np.zeros((3, NUM_FUTURE, 2)))
+        m["rater_scores"].append(np.array([p[1] for p in prefs]) if prefs else -np.ones(3))
+        m["probes"].append([probes[p] for p in PROBES])
+        m["intent20"].append(label.get("intent20", -1))
+        if keep_world:
+            visibility.append(vis)
+            steps.append(k)
+            if cf:
+                cf_all[f] = cf
+    metrics = {k: np.asarray(v) for k, v in m.items()}
+    metrics["cluster"] = np.array([cluster] * frames)
+    metrics["has_future"] = np.full(frames, with_future)
+    stats = _sequence_stats(sc, log, frames, metrics)
+    res = SequenceResult(out_frames, out_labels, metrics, stats)
+    if keep_world:
+        res.scenario, res.log, res.visibility, res.steps = sc, log, visibility, steps
+        res.counterfactual, res.alternatives = cf_all, alt_all
+    return res
+
+
+PROBES = ("intent", "memory", "language")
+
+
+def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, future, nav_seen, face_seen,
+            first_seen) -> dict:
+    world = sc.world
+    e = log.ego[k]
+    s_front = e[5] + EGO_FRONT
+    intent_probe = bool(it is not None and it.kind == "cross" and len(cf) == 3 and _spread(cf) > PROBE_SPLIT_M)
+    # memory: the navigation cue of a still-open choice, or the plate of the zone in force
+    memory = False
+    if it is not None and not vis["nav"] and it.index in nav_seen and len(cf) >= 2 and _spread(cf) > PROBE_SPLIT_M:
+        memory = True
+    z = max(i for i, zone in enumerate(world.zones) if zone.s_start <= s_front)
+    zone = world.zones[z]
+    if zone.sign_xy is not None and vis["faces"].get(SIGN_ID + z, 0.0) == 0.0 and \
+            face_seen.get(SIGN_ID + z, 0.0) >= READABLE_PX:
+        lower = zone.limit - kmh_to_ms(10)
+        fut_speed = np.linalg.norm(np.diff(np.concatenate([np.zeros((1, 2)), future]), axis=0), axis=1) / 0.25
+        if e[3] < lower and fut_speed.max() > lower + 0.5:
+            memory = True
+    # language: something only the images show now, that changed within the last 2 s
+    before = history[f - 20] if f >= 20 else None
+    language = facts.sign_kmh is not None
+    if facts.light is not None:
+        light_obj = next(LIGHT_ID + x.index for x in world.intersections
+                         if x.light is not None and -2.0 <= x.s_stop - s_front <= 100.0)
+        language |= before is None or before.light != facts.light or f - first_seen.get(light_obj, f) < 20
+    if facts.ped_side is not None:
+        language |= before is None or before.ped_side is None
+    if facts.lead_gap is not None and before is not None and before.lead_gap is None:
+        language = True
+    return {"intent": intent_probe, "memory": bool(memory), "language": bool(language)}
+
+
+def _sequence_stats(sc: Scenario, log: SimLog, frames: int, metrics: dict) -> dict:
+    """Self-checks of the driving (from the log over the frames' span) and label counts."""
+    from mindvla_jax.data.synthetic.simulate import collisions
+    k0, k1 = frame_step(0), frame_step(frames - 1) + HORIZON_STEPS
+    e = log.ego[k0:k1 + 1]
+    world = sc.world
+    limit = np.array([world.limit_at(s + EGO_FRONT) for s in e[:, 5]])
+    hits = collisions(e[:, :3], np.arange(k0, k0 + len(e)), log)
+    red = red_light_runs(log, world, k0, k0 + len(e) - 1)
+    return {"cluster": sc.cluster, "frames": frames, "lanes": world.lanes,
+            "rated": int((metrics["rater_scores"][:, 0] >= 0).sum()),
+            "probes": {p: int(metrics["probes"][:, i].sum()) for i, p in enumerate(PROBES)},
+            "collisions": len(hits), "red_light_runs": len(red),
+            "max_over_limit": float(np.max(e[:, 3] - limit)), "distance_m": float(e[-1, 5] - e[0, 5])}
+
+
+def red_light_runs(log: SimLog, world, k0: int, k1: int) -> list[tuple[int, int]]:
+    """(step, junction) wherever the ego's front bumper crosses a stop line while the light is red."""
+    out = []
+    front = log.ego[:, 5] + EGO_FRONT
+    for k in range(max(k0, 1), k1 + 1):
+        for it in world.intersections:
+            if it.light is not None and front[k - 1] < it.s_stop <= front[k] and it.light.state(k * log.dt) == 2:
+                out.append((k, it.index))
+    return out

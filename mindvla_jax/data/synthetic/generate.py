@@ -1,0 +1,128 @@
+"""Write a split of the synthetic world as WOD-E2E shards, with its label sidecar, tokenizer and reference report.
+
+Layout under ``out_dir``::
+
+    tokenizer/                       Hugging Face tokenizer (shared by all splits)
+    <split>/<split>-00000-of-00006.tfrecord ...   E2EDFrame records, whole sequences per shard
+    <split>/labels.jsonl             label sidecar (mindvla_jax.data.labels format)
+    <split>/report.json              reference numbers (constant velocity, logged future)
+    <split>/stats.json               generation statistics and the driving self-checks
+
+Everything is a function of ``(seed, split, sequence index)`` and the rendering options: sequences are
+generated independently (in a process pool when ``workers > 1``, results consumed in order), so the shards are
+byte-identical for the same arguments whatever the worker count.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from mindvla_jax.data.synthetic.frames import SPLITS, SequenceResult, generate_sequence
+from mindvla_jax.data.synthetic.render import CAMERA_YAW_DEG, CameraRig
+
+ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
+DEFAULT_SEQUENCES = {"train": 24, "val": 6, "test": 6}
+DEFAULT_FRAMES = 200
+
+_RIG: CameraRig | None = None
+_ARGS: dict = {}
+
+
+def _init_worker(cameras, image_size, supersample, seed, split, frames) -> None:
+    global _RIG, _ARGS
+    _RIG = CameraRig(list(cameras), tuple(image_size), supersample)
+    _ARGS = dict(seed=seed, split=split, frames=frames)
+
+
+def _run(index: int) -> SequenceResult:
+    return generate_sequence(_ARGS["seed"], _ARGS["split"], index, _RIG, _ARGS["frames"])
+
+
+def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int = 0, split: str = "train",
+             cameras: Sequence[str] = ALL_CAMERAS, image_size: tuple[int, int] = (48, 64),
+             frames_per_sequence: int = DEFAULT_FRAMES, sequences_per_shard: int = 4, workers: int | None = None,
+             supersample: int = 2, report: bool = True,
+             progress: Callable[[int, int], None] | None = None) -> dict:
+    """Generate ``sequences`` sequences (default: 24 train / 6 val / 6 test) of ``split`` into ``out_dir``.
+
+    Returns the statistics (also written to ``<split>/stats.json``), with the reference report under
+    ``"report"`` when ``report`` is set (also written to ``<split>/report.json``)."""
+    from mindvla_jax.data.labels import FrameLabels, write_labels
+    from mindvla_jax.data.synthetic.tokenizer import save_tokenizer
+    from mindvla_jax.data.wod import write_shard
+
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    n = DEFAULT_SEQUENCES[split] if sequences is None else int(sequences)
+    if n < 1:
+        raise ValueError(f"sequences must be >= 1, got {n}")
+    if sequences_per_shard < 1:
+        raise ValueError(f"sequences_per_shard must be >= 1, got {sequences_per_shard}")
+    cameras = list(cameras)
+    CameraRig(cameras, tuple(image_size), supersample)            # validate the options before forking
+    root = Path(out_dir)
+    out = root / split
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob(f"{split}-*-of-*.tfrecord*"):
+        old.unlink()
+    if not (root / "tokenizer" / "tokenizer.json").is_file():
+        save_tokenizer(root / "tokenizer")
+    workers = min(n, os.cpu_count() or 1, 2) if workers is None else max(1, int(workers))
+    n_shards = (n + sequences_per_shard - 1) // sequences_per_shard
+    t0 = time.perf_counter()
+    init = (cameras, tuple(image_size), supersample, seed, split, frames_per_sequence)
+    labels, per_seq, metrics, shards = {}, [], [], []
+    pending: list = []
+
+    def flush(shard: int) -> None:
+        path = out / f"{split}-{shard:05d}-of-{n_shards:05d}.tfrecord"
+        write_shard(path, [fr for r in pending for fr in r.frames])
+        shards.append(path.name)
+        pending.clear()
+
+    def consume(results) -> None:
+        for i, r in enumerate(results):
+            for lab in r.labels:
+                labels[lab["frame"]] = FrameLabels(lab["cluster"], lab["probes"], lab.get("intent20"),
+                                                   tuple((p["q"], p["a"]) for p in lab["qa"]))
+            per_seq.append(r.stats)
+            metrics.append(r.metrics)
+            pending.append(r)
+            if len(pending) == sequences_per_shard or i == n - 1:
+                flush(len(shards))
+            if progress is not None:
+                progress(i + 1, n)
+
+    if workers == 1:
+        _init_worker(*init)
+        consume(_run(i) for i in range(n))
+    else:
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init) as pool:
+            consume(pool.imap(_run, range(n)))
+    write_labels(out / "labels.jsonl", labels)
+    seconds = time.perf_counter() - t0
+    merged = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
+    stats = {"split": split, "seed": seed, "sequences": n, "frames": int(len(merged["has_future"])),
+             "frames_per_sequence": frames_per_sequence, "cameras": cameras, "image_size": list(image_size),
+             "supersample": supersample, "workers": workers, "seconds": round(seconds, 2), "shards": shards,
+             "clusters": {c: sum(s["cluster"] == c for s in per_seq) for c in sorted({s["cluster"] for s in per_seq})},
+             "probe_frames": {p: sum(s["probes"][p] for s in per_seq) for p in ("intent", "memory", "language")},
+             "rated_frames": sum(s["rated"] for s in per_seq),
+             "collisions": sum(s["collisions"] for s in per_seq),
+             "red_light_runs": sum(s["red_light_runs"] for s in per_seq),
+             "max_over_limit": max(s["max_over_limit"] for s in per_seq),
+             "per_sequence": per_seq}
+    (out / "stats.json").write_text(json.dumps(stats, indent=1))
+    if report:
+        from mindvla_jax.data.synthetic.report import reference_report
+        rep = reference_report(merged)
+        (out / "report.json").write_text(json.dumps(rep, indent=1))
+        stats["report"] = rep
+    return stats
