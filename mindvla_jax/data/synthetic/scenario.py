@@ -33,14 +33,14 @@ CLUSTERS = ("intersection", "pedestrian", "cut_in", "multi_lane_maneuver", "sing
 EGO_START_S = 40.0
 
 _STYLES = {
-    "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(35.0, 70.0), stretch=(70.0, 120.0),
+    "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(55.0, 90.0), stretch=(70.0, 120.0),
                               p_cross=0.85, p_signal=1.0, turn_weights=(1.0, 1.5, 1.5)),
-    "pedestrian": RoadStyle(n_intersections=(1, 2), first_stretch=(90.0, 140.0)),
-    "cut_in": RoadStyle(n_intersections=(1, 2), first_stretch=(90.0, 140.0)),
-    "multi_lane_maneuver": RoadStyle(n_intersections=(2, 2), first_stretch=(60.0, 100.0), p_cross=0.8,
+    "pedestrian": RoadStyle(n_intersections=(1, 2), first_stretch=(70.0, 120.0)),
+    "cut_in": RoadStyle(n_intersections=(1, 2), first_stretch=(70.0, 120.0)),
+    "multi_lane_maneuver": RoadStyle(n_intersections=(2, 2), first_stretch=(70.0, 100.0), p_cross=0.8,
                                      turn_weights=(0.6, 3.0, 1.0)),
-    "single_lane_maneuver": RoadStyle(n_intersections=(1, 2), first_stretch=(80.0, 130.0)),
-    "construction": RoadStyle(n_intersections=(1, 2), first_stretch=(200.0, 240.0)),
+    "single_lane_maneuver": RoadStyle(n_intersections=(1, 2), first_stretch=(60.0, 110.0)),
+    "construction": RoadStyle(n_intersections=(1, 2), first_stretch=(160.0, 200.0)),
 }
 
 
@@ -69,7 +69,8 @@ def build_scenario(rng: np.random.Generator, cluster: str, duration: float) -> S
     v_init = kmh_to_ms(limits[0]) * ego_params.speed_factor
     first_sign = EGO_START_S + 4.0 * v_init + rng.uniform(20.0, 45.0)
     length = 17.0 * duration + 120.0
-    world = build_world(rng, lanes, length, _STYLES[cluster], limits, first_sign, EGO_START_S)
+    # the first box comes after the ego's position at the first frame (after the 4 s warm-up)
+    world = build_world(rng, lanes, length, _STYLES[cluster], limits, first_sign, EGO_START_S + 4.0 * v_init)
     travel = v_init * duration          # a rough reach of the ego, for placing furniture
     _add_furniture(rng, world, cluster, v_init, travel)
     route = route_for(world)

@@ -1,0 +1,348 @@
+"""The procedural driving world: determinism, driving safety, the reader's checks, rated trajectories, the
+probes' meaning, camera/calibration consistency, the 20-class intent rules and the tokenizer."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from mindvla_jax.data.prompt import DRIVING_QUESTION, INTENT_TOKENS, SPECIAL_TOKENS, wod_intent_to_class
+from mindvla_jax.data.synthetic import labels as L
+from mindvla_jax.data.synthetic.frames import (PROBE_SPLIT_M, READABLE_PX, cluster_of, command,
+                                               generate_sequence, red_light_runs)
+from mindvla_jax.data.synthetic.generate import generate
+from mindvla_jax.data.synthetic.objects import SIGN_ID
+from mindvla_jax.data.synthetic.planner import EGO_FRONT, replay_seen, rollout, route_for
+from mindvla_jax.data.synthetic.rating import HORIZON_STEPS, to_waypoints
+from mindvla_jax.data.synthetic.render import CAMERA_YAW_DEG, VEHICLE, Boxes, CameraRig
+from mindvla_jax.data.synthetic.scenario import CLUSTERS, build_scenario
+from mindvla_jax.data.synthetic.simulate import collisions, frame_step, sequence_duration, simulate
+from mindvla_jax.data.synthetic.texture import GroundTexture
+
+CAMS = ["FRONT", "FRONT_LEFT", "REAR"]
+SIZE = (24, 32)
+FRAMES = 30
+
+
+def _tiny(tmp, seed=0, split="train", sequences=2, workers=1):
+    return generate(tmp, sequences=sequences, seed=seed, split=split, cameras=CAMS, image_size=SIZE,
+                    frames_per_sequence=FRAMES, sequences_per_shard=1, workers=workers, supersample=1,
+                    report=False)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    stats = _tiny(root)
+    return root, stats
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return CameraRig(CAMS, SIZE, supersample=1)
+
+
+def _files(d):
+    """Shards, sidecar and tokenizer files (not the reader's index caches, which hold file stamps)."""
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())
+            if p.is_file() and p.suffix not in (".json", ".idx") or p.name.startswith("tokenizer")}
+
+
+def test_same_seed_is_byte_identical_other_seed_differs(data, tmp_path):
+    root, _ = data
+    _tiny(tmp_path / "again")
+    assert _files(root / "train") == _files(tmp_path / "again" / "train")
+    assert _files(root / "tokenizer") == _files(tmp_path / "again" / "tokenizer")
+    other = build_scenario(np.random.default_rng([1, 0, 0, 0]), cluster_of(1, "train", 0), 12.0).world
+    same = build_scenario(np.random.default_rng([0, 0, 0, 0]), cluster_of(0, "train", 0), 12.0).world
+    assert other.route.n != same.route.n or not np.allclose(other.route.xy, same.route.xy)
+
+
+@pytest.mark.slow
+def test_worker_count_does_not_change_the_bytes(data, tmp_path):
+    root, _ = data
+    _tiny(tmp_path / "pool", workers=2)
+    assert _files(root / "train") == _files(tmp_path / "pool" / "train")
+
+
+def test_frames_pass_the_reader(data):
+    from mindvla_jax.data.labels import read_labels
+    from mindvla_jax.data.wod import read_shard, shard_paths
+
+    root, stats = data
+    labels = read_labels(root / "train" / "labels.jsonl")
+    frames = [f for p in shard_paths(root / "train") for f in read_shard(p)]
+    assert len(frames) == stats["frames"] == 2 * FRAMES == len(labels)
+    for f in frames:
+        assert sorted(f.images) == sorted(c.name for c in f.calibrations) and len(f.images) == len(CAMS)
+        assert f.intent in (1, 2, 3) and f.past_states.shape == (16, 6) and f.future_states.shape == (20, 2)
+        assert f.pose is not None and f.pose.shape == (4, 4)
+        lab = labels[f.name]
+        assert lab.qa[0][0] == DRIVING_QUESTION
+        token = INTENT_TOKENS[wod_intent_to_class(f.intent)]
+        assert all(a.startswith(token + " ") for _, a in lab.qa)
+        assert lab.cluster in CLUSTERS and set(lab.probes) == {"intent", "memory", "language"}
+        assert 0 <= lab.intent20 < 20
+        if f.frame_index % 10 == 0:
+            assert len(f.preference_trajectories) == 3
+            assert all(0.0 <= s <= 10.0 for _, s in f.preference_trajectories)
+        else:
+            assert not f.preference_trajectories
+    # frame times are 10 Hz within a sequence
+    seq0 = sorted((f for f in frames if f.sequence_id == frames[0].sequence_id), key=lambda f: f.frame_index)
+    assert np.all(np.diff([f.timestamp_micros for f in seq0]) == 100_000)
+
+
+def test_test_split_has_no_future(tmp_path):
+    from mindvla_jax.data.labels import read_labels
+    from mindvla_jax.data.wod import read_shard, shard_paths
+
+    generate(tmp_path, sequences=1, split="test", cameras=["FRONT"], image_size=(16, 16), frames_per_sequence=12,
+             workers=1, supersample=1, report=False)
+    frames = [f for p in shard_paths(tmp_path / "test") for f in read_shard(p)]
+    assert frames and all(f.future_states is None and not f.preference_trajectories for f in frames)
+    assert all(lab.intent20 is None for lab in read_labels(tmp_path / "test" / "labels.jsonl").values())
+
+
+def test_pose_agrees_with_past_states(data):
+    from mindvla_jax.data.wod import read_shard, shard_paths
+
+    root, _ = data
+    frames = {f.name: f for p in shard_paths(root / "train") for f in read_shard(p)}
+    f = frames[next(iter(frames)).rsplit("-", 1)[0] + "-25"]
+    g = frames[f.sequence_id + "-20"]                 # 0.5 s earlier = past index 13
+    rel = np.linalg.inv(f.pose) @ g.pose
+    np.testing.assert_allclose(rel[:2, 3], f.past_states[13, :2], atol=1e-6)
+
+
+@pytest.mark.parametrize("cluster", CLUSTERS)
+def test_planner_is_safe(cluster):
+    """No collision, no red light run, never above the limit in force (checked on the world-state log)."""
+    for seed in (3, 4):
+        sc = build_scenario(np.random.default_rng([seed, 0, 7, 0]), cluster, 18.0)
+        log = simulate(sc)
+        e = log.ego
+        assert not collisions(e[:, :3], np.arange(log.steps), log)
+        assert not red_light_runs(log, sc.world, 0, log.steps - 1)
+        limit = np.array([sc.world.limit_at(s + EGO_FRONT) for s in e[:, 5]])
+        assert np.all(e[:, 3] <= limit + 1e-6)
+        assert e[-1, 5] - e[0, 5] > 20.0          # and it does drive
+
+
+def test_generated_stats_record_clean_driving(data):
+    _, stats = data
+    assert stats["collisions"] == 0 and stats["red_light_runs"] == 0 and stats["max_over_limit"] <= 1e-6
+
+
+def _probe_sequence(rig, max_frames=150):
+    """A train sequence of the intersection cluster that drives through a crossing: the first seed whose first
+    box is a crossing the ego enters within ``max_frames`` frames (found by simulating only)."""
+    for seed in range(60):
+        if cluster_of(seed, "train", 0) != "intersection":
+            continue
+        sc = build_scenario(np.random.default_rng([seed, 0, 0, 0]), "intersection", sequence_duration(max_frames))
+        it = sc.world.intersections[0]
+        if it.kind != "cross":
+            continue
+        log = simulate(sc)
+        inside = np.nonzero(log.ego[:, 5] + EGO_FRONT >= it.s_entry)[0]
+        if len(inside) and inside[0] < frame_step(max_frames - 15):
+            return generate_sequence(seed, "train", 0, rig, max_frames, keep_world=True)
+    raise AssertionError("no intersection sequence driving through a crossing in 60 seeds")
+
+
+@pytest.fixture(scope="module")
+def probe_seq(rig):
+    return _probe_sequence(rig)
+
+
+def test_rollout_under_the_logged_intent_reproduces_the_log(probe_seq):
+    res = probe_seq
+    log, sc = res.log, res.scenario
+    for f in (0, 20, 40):
+        k = res.steps[f]
+        seen = replay_seen(sc.route.path, log, k, HORIZON_STEPS, log.ego[k, 5])
+        poses = rollout(log.ego_states[k], sc.route, k * log.dt, HORIZON_STEPS, lambda j: log.snapshot(k + j),
+                        sc.ego_params, log.dt, seen=seen)
+        np.testing.assert_allclose(poses[:, :2], log.ego[k:k + HORIZON_STEPS + 1, :2], atol=0.3)
+
+
+def test_intent_probes_mean_different_futures(probe_seq):
+    res = probe_seq
+    log, sc = res.log, res.scenario
+    probes = [lab["probes"]["intent"] for lab in res.labels]
+    assert any(probes), "expected intent-probe frames in front of the crossing"
+    for f, is_probe in enumerate(probes):
+        k = res.steps[f]
+        intent, it, _ = command(sc.world, log.ego[k, 5] + EGO_FRONT)
+        if not is_probe:
+            continue
+        assert it is not None and it.kind == "cross" and len(it.options) == 3
+        ends = []
+        for o in it.options:            # run the planner under each intent, independently of the labels
+            r = sc.route if o == it.choice else route_for(sc.world, sc.world.branch(it, o), branch_at=it)
+            poses = rollout(log.ego_states[k], r, k * log.dt, HORIZON_STEPS, lambda j: log.snapshot(k + j),
+                            sc.ego_params, log.dt)
+            ends.append(to_waypoints(poses[:, :3], tuple(log.ego[k, :3]))[-1])
+        gaps = [np.linalg.norm(a - b) for i, a in enumerate(ends) for b in ends[i + 1:]]
+        assert min(gaps) > PROBE_SPLIT_M * 0.8
+
+
+def test_memory_probes_have_the_cue_only_in_earlier_frames(probe_seq):
+    res = probe_seq
+    world = res.scenario.world
+    n = 0
+    for f, lab in enumerate(res.labels):
+        if not lab["probes"]["memory"]:
+            continue
+        n += 1
+        vis = res.visibility[f]
+        k = res.steps[f]
+        s_front = res.log.ego[k, 5] + EGO_FRONT
+        z = max(i for i, zone in enumerate(world.zones) if zone.s_start <= s_front)
+        nav_earlier = not vis["nav"] and any(v["nav"] for v in res.visibility[:f])
+        sign_earlier = z > 0 and vis["faces"].get(SIGN_ID + z, 0.0) == 0.0 and \
+            max(v["faces"].get(SIGN_ID + z, 0.0) for v in res.visibility[:f]) >= READABLE_PX
+        assert nav_earlier or sign_earlier
+    assert n > 0
+
+
+def test_rated_trajectories_fall_in_their_bands(probe_seq):
+    alts = probe_seq.alternatives
+    assert alts
+    for f, (expert, conservative, unsafe) in alts.items():
+        assert (expert.kind, conservative.kind, unsafe.kind) == ("expert", "conservative", "unsafe")
+        assert expert.score >= 8.0
+        moved = np.linalg.norm(expert.poses[-1, :2] - expert.poses[0, :2]) > 5.0
+        if moved:
+            assert 4.0 <= conservative.score <= 8.0
+        assert unsafe.score <= 3.0
+
+
+def test_language_probes_point_at_image_facts(probe_seq):
+    for lab in probe_seq.labels:
+        if lab["probes"]["language"]:
+            answers = " ".join(p["a"] for p in lab["qa"][2:])
+            assert any(w in answers for w in ("red.", "green.", "yellow.", "km/h.", "yes,"))
+
+
+def _point_pixel(calib, p_vehicle):
+    """Project a vehicle-frame point with a written calibration (WOD camera convention)."""
+    ext = calib.extrinsic
+    pc = np.linalg.inv(ext) @ np.append(p_vehicle, 1.0)
+    f_u, f_v, c_u, c_v = calib.intrinsic[:4]
+    return c_u - f_u * pc[1] / pc[0], c_v - f_v * pc[2] / pc[0], pc[0]
+
+
+class _FlatTexture:
+    def lookup(self, xy):
+        out = np.empty(xy.shape[:-1] + (3,), np.uint8)
+        out[...] = (80, 80, 80)
+        return out
+
+
+@settings(max_examples=12, deadline=None)
+@given(cam=st.sampled_from(list(CAMERA_YAW_DEG)), bearing=st.floats(-0.4, 0.4), dist=st.floats(6.0, 30.0),
+       height=st.floats(0.5, 3.0))
+def test_renderer_agrees_with_the_calibrations(cam, bearing, dist, height):
+    rig = CameraRig([cam], (24, 32), supersample=1)
+    yaw = math.radians(CAMERA_YAW_DEG[cam]) + bearing
+    p = np.array([1.4 + dist * math.cos(yaw), dist * math.sin(yaw), height])
+    u, v, depth = _point_pixel(rig.calibrations()[0], p)
+    assert depth > 0
+    half = 0.05 * dist                                 # ~1.2 px either side of the centre's pixel
+    boxes = Boxes(p[None], np.zeros(1), np.full((1, 3), half), np.array([[255, 0, 255]], np.float32),
+                  np.array([VEHICLE]), np.zeros(1), np.array([7]))
+    pose = (0.0, 0.0, 0.0)
+    empty = Boxes(*(a[:0] for a in (boxes.centre, boxes.yaw, boxes.half, boxes.colour, boxes.kind, boxes.extra,
+                                    boxes.oid)))
+    with_box, vis = rig.render(_FlatTexture(), boxes, pose)
+    without, _ = rig.render(_FlatTexture(), empty, pose)
+    iu, iv = int(u), int(v)
+    if 0 <= iu < 32 and 0 <= iv < 24:
+        assert np.abs(with_box[0, iv, iu].astype(int) - without[0, iv, iu]).sum() > 30
+        assert vis[cam].get(7, 0) > 0
+
+
+def test_nav_cue_is_drawn_in_the_front_view_only(rig):
+    sc = build_scenario(np.random.default_rng([0, 0, 0, 0]), "intersection", 8.0)
+    tex = GroundTexture(sc.world, np.random.default_rng(0))
+    empty = Boxes(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3), np.float32),
+                  np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
+    pose = (sc.ego.x, sc.ego.y, sc.ego.yaw)
+    plain, v0 = rig.render(tex, empty, pose, nav=0)
+    cued, v1 = rig.render(tex, empty, pose, nav=2)
+    changed = [bool(np.any(plain[i] != cued[i])) for i in range(len(CAMS))]
+    assert changed == [c == "FRONT" for c in CAMS]
+    assert v1["nav"] and not v0["nav"]
+
+
+def _traj(speeds, yaw_rates=None, lateral=None):
+    """4 Hz waypoints of a unicycle with per-step speeds (and yaw rates / an added lateral offset)."""
+    x = y = h = 0.0
+    pts = []
+    for k, v in enumerate(speeds):
+        h += 0.25 * (0.0 if yaw_rates is None else yaw_rates[k])
+        x += 0.25 * v * math.cos(h)
+        y += 0.25 * v * math.sin(h)
+        pts.append((x, y + (0.0 if lateral is None else lateral[k])))
+    return np.array(pts)
+
+
+def test_intent20_rules():
+    c = lambda name: L.INTENT20.index(name)
+    assert L.intent20(np.zeros((20, 2)), 0.0) == c("stationary")
+    assert L.intent20(_traj([10.0] * 20), 10.0) == c("cruising")
+    assert L.intent20(_traj(np.linspace(9.5, 0.0, 20)), 10.0) == c("stopping")
+    assert L.intent20(_traj(np.linspace(1.0, 8.0, 20)), 0.0) == c("starting")
+    assert L.intent20(_traj([8.0] * 20, [0.4] * 20), 8.0) == c("turn_left")
+    assert L.intent20(_traj([8.0] * 20, [-0.15] * 20), 8.0) == c("curve_right")
+    assert L.intent20(_traj([10.0] * 20, lateral=-3.5 * (1 - np.cos(np.pi * np.arange(1, 21) / 20)) / 2),
+                      10.0) == c("lane_change_right")
+    assert L.intent20(_traj(np.concatenate([[12.0, 6.0, 1.0], np.zeros(17)])), 14.0) == c("emergency_brake")
+
+
+@settings(max_examples=30, deadline=None)
+@given(v=st.floats(2.0, 15.0), rate=st.floats(-0.6, 0.6))
+def test_intent20_is_mirror_symmetric(v, rate):
+    t = _traj([v] * 20, [rate] * 20)
+    a, b = L.INTENT20[L.intent20(t, v)], L.INTENT20[L.intent20(t * np.array([1.0, -1.0]), v)]
+    swap = {"left": "right", "right": "left"}
+    assert b == "_".join(swap.get(w, w) for w in a.split("_"))
+
+
+def test_tokenizer(data):
+    from transformers import AutoTokenizer
+
+    from mindvla_jax.data.synthetic.tokenizer import train_tokenizer
+
+    root, _ = data
+    tok = AutoTokenizer.from_pretrained(str(root / "tokenizer"))
+    assert [tok.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS] == list(range(len(SPECIAL_TOKENS)))
+    assert len(tok) <= 512
+    for text in L.language_corpus():
+        ids = tok(text, add_special_tokens=False)["input_ids"]
+        assert len(ids) <= 9 and tok.decode(ids) == text     # answers fit synth-tiny's 12-slot answer
+    ids = tok(f"{INTENT_TOKENS[1]} turn left now.", add_special_tokens=False)["input_ids"]
+    assert ids[0] == 7
+    assert train_tokenizer().backend_tokenizer.to_str() == train_tokenizer().backend_tokenizer.to_str()
+
+
+def test_report_and_cli(data, tmp_path):
+    from mindvla_jax.data.cli import cli
+    from mindvla_jax.data.synthetic.report import reference_report
+
+    assert cli(["synth", "--out", str(tmp_path), "--sequences", "1", "--frames", "12", "--cameras", "FRONT",
+                "--image-size", "16x16", "--workers", "1", "--supersample", "1"]) == 0
+    rep = __import__("json").loads((tmp_path / "train" / "report.json").read_text())
+    assert rep["logged_future"]["all"]["gt_ade_5s"] == 0.0
+    assert rep["logged_future"]["all"]["rfs"] >= rep["constant_velocity"]["all"]["rfs"] - 1e-9
+    assert cli(["inspect", str(tmp_path / "train"), "--out", str(tmp_path / "f.png")]) == 0
+    assert (tmp_path / "f.png").stat().st_size > 1000
+    assert cli(["inspect", str(tmp_path / "train"), "--frame", "nope-3", "--out", str(tmp_path / "g.png")]) == 2
+    with pytest.raises(SystemExit):
+        cli(["synth", "--out", str(tmp_path), "--image-size", "48by64"])
+    assert reference_report  # the API the CLI uses
