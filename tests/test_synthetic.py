@@ -74,6 +74,8 @@ def test_frames_pass_the_reader(data):
 
     root, stats = data
     labels = read_labels(root / "train" / "labels.jsonl")
+    corpus = set(L.language_corpus())
+    assert all(q in corpus and a.split(" ", 1)[1] in corpus for lab in labels.values() for q, a in lab.qa)
     frames = [f for p in shard_paths(root / "train") for f in read_shard(p)]
     assert len(frames) == stats["frames"] == 2 * FRAMES == len(labels)
     for f in frames:

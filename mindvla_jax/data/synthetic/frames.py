@@ -16,9 +16,9 @@ Per frame (10 Hz, after a 4 s warm-up that provides the first frame's past):
     but was readable (>= ``READABLE_PX`` pixels) in an earlier frame -- either the navigation cue of a junction
     whose options still lead to different futures, or the plate of the speed zone in force while the ego is
     below the next lower limit and its future goes above it (so the remembered limit decides the future);
-  - ``language``: an answer depends on something only the images show now: a signal head whose colour or
-    visibility changed within 2 s, a pedestrian or a vehicle ahead that appeared within 2 s, or a sign plate
-    being readable.
+  - ``language``: an answer depends on something only the images show now and the ego's motion cannot have
+    revealed yet: a signal head whose colour changed or that became readable within 2 s, a sign plate that
+    became readable within 2 s, a pedestrian crossing or a vehicle ahead that appeared within 2 s.
 """
 
 from __future__ import annotations
@@ -279,7 +279,8 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
             nav_seen.add(it.index)
         for o, px in vis["faces"].items():
             face_seen[o] = max(face_seen.get(o, 0.0), px)
-            first_seen.setdefault(o, f)
+            if px >= READABLE_PX:
+                first_seen.setdefault(o, f)
         prefs = []
         if with_future and f % RATED_EVERY == 0:
             alts = rated_alternatives(k, log, world, sc.route, sc.ego_params, branches.routes(it) if cf else {},
@@ -343,7 +344,11 @@ def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, 
             memory = True
     # language: something only the images show now, that changed within the last 2 s
     before = history[f - 20] if f >= 20 else None
-    language = facts.sign_kmh is not None
+    language = False
+    if facts.sign_kmh is not None:
+        z = next(i for i, zone in enumerate(world.zones) if zone.limit_kmh == facts.sign_kmh and
+                 zone.sign_xy is not None and zone.s_start > s_front - 2.0)
+        language |= f - first_seen.get(SIGN_ID + z, f) < 20
     if facts.light is not None:
         light_obj = next(LIGHT_ID + x.index for x in world.intersections
                          if x.light is not None and -2.0 <= x.s_stop - s_front <= 100.0)

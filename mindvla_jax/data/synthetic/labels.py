@@ -29,14 +29,16 @@ trajectory's geometry alone by :func:`intent20` (first matching rule wins):
 3. ``u_turn_left/right``: the final heading differs from the initial one by >= 150 deg.
 4. ``turn_left/right_from_stop``: >= 45 deg with an initial speed < 1 m/s; 5. ``turn_left/right``: >= 45 deg.
 6. ``curve_left/right``: 12-45 deg.
-7. ``lane_change_left/right``: the lateral offset not explained by a circular arc through the end pose,
-   ``y_end - x_end tan(dpsi / 2)``, is >= 2 m; 8. ``nudge_left/right``: 1-2 m.
+7. ``lane_change_left/right``: the end heading is within 5 deg of the start and the lateral offset not
+   explained by a circular arc through the end pose, ``y_end - x_end tan(dpsi / 2)``, is >= 2 m;
+   8. ``nudge_left/right``: the same with 1-2 m.
 9. ``starting`` (initial speed < 1 m/s), ``stopping`` (final < 0.5 m/s), ``accelerating`` / ``decelerating``
    (final minus initial speed >= +2 / <= -2 m/s), ``creeping`` (never above 3 m/s), otherwise ``cruising``.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -90,9 +92,9 @@ def intent20(future_xy: np.ndarray, v0: float, dt: float = 0.25) -> int:
     x_end, y_end = pts[-1]
     shift = y_end - x_end * math.tan(dpsi / 2)
     lside = "left" if shift > 0 else "right"
-    if abs(shift) >= 2.0:
+    if a < 5.0 and abs(shift) >= 2.0:
         return INTENT20.index(f"lane_change_{lside}")
-    if abs(shift) >= 1.0:
+    if a < 5.0 and abs(shift) >= 1.0:
         return INTENT20.index(f"nudge_{lside}")
     if v0 < 1.0:
         return INTENT20.index("starting")
@@ -132,9 +134,11 @@ def _bucket(gap: float) -> int:
 
 def _motion(f: FrameFacts) -> str:
     if f.binding == "light":
-        return "stop, the light is red." if f.light in (None, 2) else "stop, the light is yellow."
+        if f.light is None:
+            return "stop at the stop line."
+        return "stop, the light is red." if f.light == 2 else "stop, the light is yellow."
     if f.binding == "pedestrian":
-        return "yield to the pedestrian."
+        return "yield to the pedestrian." if f.ped_side else "slow down."
     if f.binding == "box":
         return "yield to cross traffic."
     if f.binding == "closure":
@@ -147,9 +151,11 @@ def _motion(f: FrameFacts) -> str:
 def _action(f: FrameFacts) -> str:
     turn = {1: "straight", 2: "left", 3: "right"}
     if f.binding == "light":
-        return "stop for the red light." if f.light in (None, 2) else "stop for the yellow light."
+        if f.light is None:
+            return "stop at the stop line."
+        return "stop for the red light." if f.light == 2 else "stop for the yellow light."
     if f.binding == "pedestrian":
-        return "yield to the pedestrian."
+        return "yield to the pedestrian." if f.ped_side else "slow down."
     if f.binding == "box":
         return "wait for cross traffic."
     if f.binding == "closure":
@@ -195,17 +201,12 @@ def language_corpus() -> list[str]:
     """Every question and every answer the templates can produce (the tokenizer's training text)."""
     out = list(QUESTIONS.values())
     bindings = ("free", "curve", "limit", "vehicle", "light", "pedestrian", "box", "closure")
-    for intent in (1, 2, 3):
-        for binding in bindings:
-            for light in (None, 0, 1, 2):
-                for lane_change in (-1, 0, 1):
-                    for turning in (0, 1, 2, 3):
-                        for approaching in (False, True):
-                            for stopped in (False, True):
-                                for braking in (False, True):
-                                    f = FrameFacts(intent, binding, light, 5.0, braking, "straight", 30, None,
-                                                   None, lane_change, turning, approaching, stopped)
-                                    out += [qa["a"].split(" ", 1)[1] for qa in qa_pairs(f)[:2]]
+    for intent, binding, light, lane_change, turning, approaching, stopped, braking, ped in itertools.product(
+            (1, 2, 3), bindings, (None, 0, 1, 2), (-1, 0, 1), (0, 1, 2, 3), (False, True), (False, True),
+            (False, True), (None, "left")):
+        f = FrameFacts(intent, binding, light, 5.0, braking, "straight", 30, None, ped, lane_change, turning,
+                       approaching, stopped)
+        out += [qa["a"].split(" ", 1)[1] for qa in qa_pairs(f)[:2]]
     for light in (None, 0, 1, 2):
         out.append("no traffic light." if light is None else f"{LIGHT_WORDS[light]}.")
     for g in GAP_BUCKETS:

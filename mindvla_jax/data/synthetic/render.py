@@ -137,14 +137,16 @@ class CameraRig:
                 img[m[1]] = NAV_COLOURS[nav]
             images.append(np.clip(img + 0.5, 0, 255).astype(np.uint8))
             vis = {}
-            ids, counts = np.unique(owner[owner >= 0], return_counts=True)
-            for i, n in zip(ids.tolist(), counts.tolist()):
-                vis[int(boxes.oid[i])] = n / self.ss ** 2
+            hit = owner >= 0
+            if np.any(hit):
+                counts = np.bincount(owner[hit], minlength=len(boxes.oid))
+                for i in np.nonzero(counts)[0]:
+                    vis[int(boxes.oid[i])] = float(counts[i]) / self.ss ** 2
+                fc = np.bincount(owner[hit & front], minlength=len(boxes.oid))
+                for i in np.nonzero(fc)[0]:
+                    o = int(boxes.oid[i])
+                    faces[o] = faces.get(o, 0.0) + float(fc[i]) / self.ss ** 2
             visible[cam] = vis
-            ids, counts = np.unique(owner[front & (owner >= 0)], return_counts=True)
-            for i, n in zip(ids.tolist(), counts.tolist()):
-                o = int(boxes.oid[i])
-                faces[o] = faces.get(o, 0.0) + n / self.ss ** 2
         visible["faces"] = faces
         visible["nav"] = bool(nav)
         return np.stack(images), visible
@@ -159,7 +161,12 @@ class CameraRig:
         dist = np.linalg.norm(rel, axis=1)
         radius = np.linalg.norm(boxes.half, axis=1)
         cam_c = rel @ axes                                               # [N, 3] in camera coordinates
-        for i in np.nonzero((dist < FAR) & (cam_c[:, 0] > -radius))[0]:
+        # frustum cull on bounding spheres (horizontal and vertical half angles of the view)
+        ang_r = np.arcsin(np.clip(radius / np.maximum(dist, 1e-6), 0.0, 1.0))
+        half_v = math.atan(hs / 2 / fs)
+        in_view = (np.abs(np.arctan2(cam_c[:, 1], cam_c[:, 0])) - ang_r < HFOV / 2 + 0.02) & \
+                  (np.abs(np.arctan2(cam_c[:, 2], cam_c[:, 0])) - ang_r < half_v + 0.02)
+        for i in np.nonzero((dist < FAR) & ((dist < radius + 0.5) | ((cam_c[:, 0] > -radius) & in_view)))[0]:
             corners = _corners(boxes.centre[i], boxes.yaw[i], boxes.half[i]) - origin
             cc = corners @ axes
             if np.any(cc[:, 0] < 0.05):
