@@ -348,3 +348,27 @@ def test_report_and_cli(data, tmp_path):
     with pytest.raises(SystemExit):
         cli(["synth", "--out", str(tmp_path), "--image-size", "48by64"])
     assert reference_report  # the API the CLI uses
+
+
+def test_pipeline_reads_the_synthetic_data(data):
+    """The project's loader reads the shards, the sidecar and the tokenizer with the synth-tiny preset."""
+    from transformers import AutoTokenizer
+
+    from mindvla_jax.config import DataConfig, get_model_config
+    from mindvla_jax.data.pipeline import DecodeWindow, EncodePrompt, make_source
+    from mindvla_jax.data.prompt import PromptEncoder
+
+    root, _ = data
+    tokens = get_model_config("synth-tiny").tokens
+    source = make_source(root / "train", DataConfig(window=4, stride=4, cameras=tuple(CAMS)))
+    assert source.probe_names == ("intent", "language", "memory")
+    encoder = PromptEncoder(AutoTokenizer.from_pretrained(str(root / "tokenizer")), tokens)
+    w = DecodeWindow(CAMS, tokens.image_size, source.probe_names).map(source[0])
+    for mode in ("driving", "random"):
+        s = EncodePrompt(encoder, mode).random_map(dict(w), np.random.default_rng(0))
+        assert s["images"].shape == (4, len(CAMS), *tokens.image_size, 3)
+        am = s["answer_mask"]
+        assert am.any(1).all() and (s["answer_ids"][:, 1] == np.asarray(tokens.intent_token_ids)[
+            np.array([wod_intent_to_class(i) for i in s["intent"]])]).all()
+        # every answer fits synth-tiny's answer length uncut: decoding gives the sidecar text back
+        assert [encoder.decode(ids) for ids in s["answer_ids"]] == list(s["answer"])

@@ -44,7 +44,7 @@ from mindvla_jax.data.synthetic.texture import GroundTexture
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
 D_INTENT = 70.0
-D_CUE_END = 25.0
+D_CUE_END = 15.0
 PROBE_SPLIT_M = 3.0
 READABLE_PX = 3.0
 VISIBLE_PX = 2.0
