@@ -29,6 +29,8 @@ Ablations (``MemoryConfig.mode``, the paper's streaming table):
                       independent samples, processed in parallel by ``jax.vmap`` over the frame axis. The
                       propagation transformer is not run. Differs from ``no_memory`` in the token layout
                       (no M segment, shorter sequence) and in having no sequential dependency between frames.
+                      This matches the model's layout (``mindvla_jax.model.tokens.memory_len`` is 0 there).
+                      ``MemoryConfig.enabled = False`` behaves the same way (no memory parameters needed).
 """
 
 from __future__ import annotations
@@ -108,7 +110,7 @@ def stream_step(mem_params: nn.Params, cfg: ModelConfig, channel: MemoryChannel,
     Returns (channel after this frame, frame_fn's output dict). ``rng`` is handed to ``frame_fn`` unchanged.
     """
     b = _check_frame(frame, "stream_step")
-    mode = cfg.memory.mode
+    mode = cfg.memory.mode if cfg.memory.enabled else "single_frame"
     if mode == "single_frame":
         empty = jnp.zeros((b, 0, cfg.hidden), jnp.dtype(cfg.dtype))
         out = frame_fn(empty, frame, rng)
@@ -161,7 +163,7 @@ def scan_frames(mem_params: nn.Params, cfg: ModelConfig, channel0: MemoryChannel
     """
     xs, w = frames_to_time_major(frames)
     keys = None if rng is None else jax.random.split(rng, w)
-    if cfg.memory.mode == "single_frame":
+    if cfg.memory.mode == "single_frame" or not cfg.memory.enabled:
         def independent(frame, key):
             _, out = stream_step(mem_params, cfg, channel0, frame, frame_fn, key)
             return _per_frame(out, frame)
