@@ -194,8 +194,11 @@ def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rn
     b = batch["past_states"].shape[0]
     k_noise, k_time, k_drop = jax.random.split(rng, 3)
     x_t = t = cls = target = None
-    weight = batch.get("has_future")
-    weight = None if weight is None else weight.astype(jnp.float32)
+    # Frames without a logged future (test frames) and padding frames of a short window carry no action loss;
+    # padding frames carry no answer loss either.
+    frame_ok = batch["valid"].astype(bool) if "valid" in batch else jnp.ones((b,), bool)
+    weight = (batch["has_future"].astype(bool) & frame_ok) if "has_future" in batch else frame_ok
+    weight = weight.astype(jnp.float32)
     if "X" in layout.segment:
         raw = act.action_targets(batch["future_xy"], batch["past_states"])
         x0 = act.normalize(params["action_stats"], raw)
@@ -209,7 +212,10 @@ def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rn
             cls = jnp.where(drop, cfg.action.num_intents, cls)
     out = frame_forward(params, cfg, batch, memory_tokens, ordering, x_t, t, cls)
     zero = jnp.zeros((), jnp.float32)
-    l_ar, n_tok = ar_loss(out["logits"], batch["answer_ids"], batch["answer_mask"]) if "logits" in out else (zero, zero)
+    if "logits" in out:
+        l_ar, n_tok = ar_loss(out["logits"], batch["answer_ids"], batch["answer_mask"] & frame_ok[:, None])
+    else:
+        l_ar, n_tok = zero, zero
     l_fm = fm_loss(cfg, out["velocity"], target, weight) if "velocity" in out else zero
     loss = l_ar + l_fm
     aux = {"loss_ar": l_ar, "loss_fm": l_fm, "answer_tokens": n_tok, "hidden": out["hidden"],
