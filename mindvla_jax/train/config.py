@@ -1,0 +1,158 @@
+"""Training presets: frozen dataclasses, like the model presets in :mod:`mindvla_jax.config`.
+
+A :class:`TrainConfig` names its model preset (plus a few top-level model overrides such as ``remat`` or
+``dtype``), the data source, the batch geometry and the paper's optimisation recipe (appendix
+"Implementation details"): AdamW with lr 1e-4, weight decay 0.1, betas (0.9, 0.999), linear warmup over
+1000 steps then cosine annealing to 0.1 x peak, gradient clipping at global norm 1.0.
+
+Presets (``get_train_config(name)``):
+  * ``tiny``           -- tests: the ``tiny`` model on an in-memory random source, a few steps.
+  * ``synth-tiny``     -- the CPU main job: ``synth-tiny`` model on the embedded synthetic driving data,
+                          generated into ``cache_dir`` on first use.
+  * ``wod-qwen3vl-2b`` -- the paper's setting: Qwen3-VL-2B on WOD-E2E TFRecord shards, 8 devices, bf16.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, replace
+
+from mindvla_jax.config import ORDERINGS, ConfigError, ModelConfig, get_model_config
+
+DATA_KINDS = ("random", "synthetic", "wod")
+
+
+def _check(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"train config field `{name}`: {msg}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    name: str = "tiny"
+    model: str = "tiny"                                   # model preset (mindvla_jax.config.MODEL_PRESETS)
+    model_overrides: tuple[tuple[str, object], ...] = ()  # top-level ModelConfig fields, e.g. (("remat", "full"),)
+    # Data.
+    data: str = "random"              # "random" (in-memory, tests) | "synthetic" | "wod"
+    data_dir: str = ""                # TFRecord shards (wod) or the synthetic cache (synthetic, if cache_dir empty)
+    cache_dir: str = ""               # synthetic: generated here on first use
+    synth_sequences: int = 0          # synthetic: number of driving sequences to generate (0 = generator default)
+    eval_split: str = "val"
+    # Batch geometry: batch_size windows of `window` consecutive frames per optimizer step, split into
+    # `microbatches` gradient-accumulation slices.
+    batch_size: int = 8
+    window: int = 2
+    microbatches: int = 1
+    orderings: tuple[str, ...] = ORDERINGS   # sampled across the samples of every batch
+    shuffle_orderings: bool = True           # randomise which samples get which ordering at every step
+    # Optimisation (paper appendix "Implementation details").
+    steps: int = 6
+    lr: float = 1e-4
+    warmup_steps: int = 1000
+    min_lr_ratio: float = 0.1
+    weight_decay: float = 0.1
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    clip_norm: float = 1.0
+    seed: int = 0
+    # Action normalisation statistics: computed over this many training windows at the start.
+    stats_windows: int = 64
+    # Bookkeeping.
+    log_every: int = 1
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 3
+    async_checkpointing: bool = True
+    eval_every: int = 0               # 0 = only after training
+    eval_batches: int = 2             # windows per process per evaluation; 0 = no evaluation
+    eval_ordering: str = "vqa_first"
+    eval_intent_source: str = "predicted"
+    mesh: str = ""                    # default mesh, e.g. "fsdp=8" (the CLI's --mesh overrides)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        _check(self.data in DATA_KINDS, "data", f"one of {DATA_KINDS}, got {self.data!r}")
+        for f in ("batch_size", "window", "microbatches", "steps", "stats_windows", "log_every",
+                  "keep_checkpoints"):
+            _check(getattr(self, f) > 0, f, f"must be positive, got {getattr(self, f)}")
+        _check(self.checkpoint_every >= 0 and self.eval_every >= 0 and self.eval_batches >= 0, "checkpoint_every",
+               "checkpoint_every, eval_every and eval_batches must be >= 0 (0 = off)")
+        _check(self.eval_ordering in ORDERINGS, "eval_ordering", f"one of {ORDERINGS}, got {self.eval_ordering!r}")
+        _check(self.batch_size % self.microbatches == 0, "microbatches",
+               f"batch_size={self.batch_size} is not divisible by microbatches={self.microbatches}")
+        _check(len(self.orderings) > 0 and all(o in ORDERINGS for o in self.orderings), "orderings",
+               f"a non-empty subset of {ORDERINGS}, got {self.orderings}")
+        _check(len(set(self.orderings)) == len(self.orderings), "orderings", f"duplicates in {self.orderings}")
+        _check(self.micro_batch >= len(self.orderings), "batch_size",
+               f"each microbatch ({self.micro_batch} samples) needs at least one sample per ordering "
+               f"({len(self.orderings)})")
+        _check(0 <= self.warmup_steps, "warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        _check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
+        _check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
+        _check(self.data != "wod" or bool(self.data_dir), "data_dir", "the wod data source needs data_dir")
+
+    @property
+    def micro_batch(self) -> int:
+        return self.batch_size // self.microbatches
+
+    def ordering_sizes(self) -> tuple[int, ...]:
+        """Samples per ordering within one microbatch: an even split, the remainder to the first orderings."""
+        n, k = self.micro_batch, len(self.orderings)
+        return tuple(n // k + (1 if i < n % k else 0) for i in range(k))
+
+    def model_config(self) -> ModelConfig:
+        return get_model_config(self.model, **dict(self.model_overrides))
+
+    def replace(self, **kw) -> "TrainConfig":
+        return replace(self, **kw)
+
+
+def _tiny() -> TrainConfig:
+    return TrainConfig(name="tiny", model="tiny", data="random", batch_size=4, window=2, steps=6, lr=1e-3,
+                       warmup_steps=2, orderings=("vqa_first", "action_only"), stats_windows=8,
+                       checkpoint_every=3, log_every=1, eval_batches=0)
+
+
+def _synth_tiny() -> TrainConfig:
+    return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
+                       batch_size=8, window=2, steps=2000, lr=1e-3, warmup_steps=100, stats_windows=256,
+                       log_every=10, checkpoint_every=250, eval_every=0, eval_batches=8)
+
+
+def _wod_qwen3vl_2b() -> TrainConfig:
+    # 8 x H200 in the paper (ZeRO-2 there; fully sharded parameters and optimizer state here).
+    return TrainConfig(name="wod-qwen3vl-2b", model="qwen3vl-2b", data="wod", data_dir="data/wod_e2e",
+                       batch_size=32, window=4, microbatches=4, steps=50_000, lr=1e-4, warmup_steps=1000,
+                       stats_windows=2048, log_every=20, checkpoint_every=1000, eval_every=5000,
+                       eval_batches=64, mesh="fsdp=8")
+
+
+TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "wod-qwen3vl-2b": _wod_qwen3vl_2b}
+
+
+def get_train_config(name: str, **overrides) -> TrainConfig:
+    if name not in TRAIN_PRESETS:
+        raise ConfigError(f"unknown training preset {name!r}; choose one of {sorted(TRAIN_PRESETS)}")
+    cfg = TRAIN_PRESETS[name]()
+    return replace(cfg, **overrides) if overrides else cfg
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    d["model_overrides"] = [list(kv) for kv in cfg.model_overrides]
+    return d
+
+
+def from_dict(d: dict) -> TrainConfig:
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(d) - names
+    if unknown:
+        raise ConfigError(f"TrainConfig: unknown fields {sorted(unknown)}")
+    d = dict(d)
+    if "model_overrides" in d:
+        d["model_overrides"] = tuple(tuple(kv) for kv in d["model_overrides"])
+    if "orderings" in d:
+        d["orderings"] = tuple(d["orderings"])
+    return TrainConfig(**d)

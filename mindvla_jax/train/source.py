@@ -1,0 +1,140 @@
+"""Where training windows come from: one interface over the random test source and the data pipeline.
+
+A *source* is an iterator of numpy window batches ``{field: [B_local, W, ...]}`` (the fields of
+:data:`mindvla_jax.data.schema.SAMPLE_FIELDS`) with ``get_state()`` / ``set_state(state)`` so the trainer
+can checkpoint exactly where it is in the data. Each process reads its own shard: ``B_local = B /
+process_count`` rows of every global batch.
+
+:class:`RandomSource` is deterministic and in memory: global batch ``i`` is a pure function of
+``(seed, i)``, and process ``p`` returns rows ``[p * B_local, (p + 1) * B_local)`` of it, so a
+multi-process run sees exactly the single-process data (the test of multi-host training relies on this).
+"""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+
+from mindvla_jax.config import ModelConfig
+from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, NUM_RATERS, STATE_HZ
+
+
+def _kinematic_window(rng: np.random.Generator, b: int, w: int):
+    """Plausible ego motion: constant speed and yaw rate per sample, sampled every 0.5 s."""
+    speed = rng.uniform(0.0, 12.0, (b, 1))
+    yaw_rate = rng.uniform(-0.2, 0.2, (b, 1))
+    dt = 1.0 / STATE_HZ
+    t_past = (np.arange(NUM_PAST) - (NUM_PAST - 1)) * dt      # (-3.75 .. 0] s
+    t_fut = (np.arange(NUM_FUTURE) + 1) * dt                  # (0 .. 5] s
+
+    def arc(t):  # positions along a circular arc in the frame of t = 0
+        yaw = yaw_rate * t
+        small = np.abs(yaw_rate) < 1e-4
+        r = np.where(small, 1.0, speed / np.where(small, 1.0, yaw_rate))
+        x = np.where(small, speed * t, r * np.sin(yaw))
+        y = np.where(small, 0.0, r * (1 - np.cos(yaw)))
+        return np.stack([x, y], -1), yaw
+
+    past_xy, past_yaw = arc(t_past)
+    vel = np.stack([speed * np.cos(past_yaw), speed * np.sin(past_yaw)], -1)
+    acc = np.stack([-speed * yaw_rate * np.sin(past_yaw), speed * yaw_rate * np.cos(past_yaw)], -1)
+    past = np.concatenate([past_xy, vel, acc], -1).astype(np.float32)          # [b, 16, 6]
+    fut, _ = arc(t_fut)
+    past = np.repeat(past[:, None], w, 1)
+    fut = np.repeat(fut[:, None].astype(np.float32), w, 1)                    # [b, w, 20, 2]
+    noise = rng.normal(0.0, 0.05, fut.shape).astype(np.float32)
+    intent = np.where(yaw_rate[:, 0] > 0.08, 2, np.where(yaw_rate[:, 0] < -0.08, 3, 1)).astype(np.int32)
+    return past, fut + noise, intent
+
+
+def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int) -> dict[str, np.ndarray]:
+    """One random window batch ``[b, w, ...]`` with the shapes and special tokens of ``cfg``."""
+    tk = cfg.tokens
+    h, wd = tk.image_size
+    specials = {tk.pad_id, tk.vision_start_id, tk.vision_end_id, tk.image_pad_id, tk.answer_start_id, tk.eos_id,
+                *tk.intent_token_ids}
+    words = np.asarray([i for i in range(cfg.text.vocab_size) if i not in specials], np.int32)
+    past, fut, intent = _kinematic_window(rng, b, w)
+    q_len = rng.integers(2, tk.question_len + 1, (b, w))
+    question_mask = np.arange(tk.question_len) < q_len[..., None]
+    question_ids = np.where(question_mask, rng.choice(words, (b, w, tk.question_len)), tk.pad_id)
+    # Answer: <answer> <intent token> words... <eos> padding.
+    a_len = rng.integers(3, tk.answer_len + 1, (b, w))
+    answer_mask = np.arange(tk.answer_len) < a_len[..., None]
+    answer_ids = rng.choice(words, (b, w, tk.answer_len))
+    answer_ids[..., 0] = tk.answer_start_id
+    if tk.intent_token_ids:
+        answer_ids[..., 1] = np.asarray(tk.intent_token_ids)[intent - 1][:, None]
+    np.put_along_axis(answer_ids, (a_len - 1)[..., None], tk.eos_id, axis=-1)
+    answer_ids = np.where(answer_mask, answer_ids, tk.pad_id)
+    times = np.arange(w, dtype=np.float32) * 0.5
+    rater_xy = np.repeat(fut[:, :, None], NUM_RATERS, 2) + rng.normal(0, 0.3, (b, w, NUM_RATERS, NUM_FUTURE, 2))
+    return {
+        "images": rng.integers(0, 256, (b, w, tk.num_views, h, wd, 3), dtype=np.uint8),
+        "past_states": past,
+        "future_xy": fut,
+        "has_future": np.ones((b, w), bool),
+        "intent": np.repeat(intent[:, None], w, 1),
+        "rater_xy": rater_xy.astype(np.float32),
+        "rater_scores": np.broadcast_to(np.asarray([9.0, 6.0, 3.0], np.float32), (b, w, NUM_RATERS)).copy(),
+        "question_ids": question_ids.astype(np.int32),
+        "question_mask": question_mask,
+        "answer_ids": answer_ids.astype(np.int32),
+        "answer_mask": answer_mask,
+        "pose": np.concatenate([np.cumsum(np.full((b, w, 1), 2.0), 1), np.zeros((b, w, 2))], -1).astype(np.float32),
+        "time": np.broadcast_to(times, (b, w)).copy(),
+        "valid": np.ones((b, w), bool),
+    }
+
+
+class RandomSource(Iterator[dict]):
+    """Deterministic random windows; global batch ``i`` depends only on ``(seed, i)``."""
+
+    def __init__(self, cfg: ModelConfig, batch_size: int, window: int, seed: int = 0, process_index: int = 0,
+                 process_count: int = 1):
+        if batch_size % process_count:
+            raise ValueError(f"batch_size={batch_size} is not divisible by {process_count} processes")
+        self.cfg, self.batch_size, self.window, self.seed = cfg, batch_size, window, seed
+        self.local = batch_size // process_count
+        self.lo = process_index * self.local
+        self.index = 0
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.seed, self.index])
+        full = random_windows(self.cfg, rng, self.batch_size, self.window)
+        self.index += 1
+        return {k: v[self.lo:self.lo + self.local] for k, v in full.items()}
+
+    def get_state(self) -> dict:
+        return {"index": self.index, "seed": self.seed}
+
+    def set_state(self, state: dict) -> None:
+        if state.get("seed", self.seed) != self.seed:
+            raise ValueError(f"data state was saved with seed {state['seed']}, this run uses {self.seed}")
+        self.index = int(state["index"])
+
+
+def window_spec(cfg: ModelConfig, batch: int, window: int) -> dict[str, tuple[tuple[int, ...], str]]:
+    """Concrete ``{field: (shape, dtype)}`` of a window batch ``[batch, window, ...]`` for ``cfg``, from the
+    symbolic shapes of :data:`SAMPLE_FIELDS` (V views, H x W images, Lq / La token slots)."""
+    from mindvla_jax.data.schema import SAMPLE_FIELDS
+
+    tk = cfg.tokens
+    sizes = {"V": tk.num_views, "H": tk.image_size[0], "W": tk.image_size[1], "Lq": tk.question_len,
+             "La": tk.answer_len}
+    return {name: ((batch, window) + tuple(sizes.get(d, d) for d in dims), dtype)
+            for name, (dtype, dims) in SAMPLE_FIELDS.items()}
+
+
+def check_windows(cfg: ModelConfig, batch: dict, window: int) -> None:
+    """Raise a ValueError naming the field if a window batch does not match the config's shapes."""
+    b = int(np.shape(batch["past_states"])[0])
+    for name, (shape, dtype) in window_spec(cfg, b, window).items():
+        if name not in batch:
+            raise ValueError(f"window batch is missing field `{name}` (expected {shape} {dtype})")
+        got = np.asarray(batch[name])
+        if tuple(got.shape) != shape:
+            raise ValueError(f"window batch field `{name}` has shape {tuple(got.shape)}, expected {shape}")
+        if got.dtype != np.dtype(dtype):
+            raise ValueError(f"window batch field `{name}` has dtype {got.dtype}, expected {dtype}")

@@ -1,0 +1,198 @@
+"""The train state, its optimizer and its shardings.
+
+The state is a plain dict pytree ``{"step", "params", "opt_state", "rng"}``: ``params`` are the fp32 master
+weights (``cfg.param_dtype``; the step casts them to ``cfg.dtype`` for compute), ``rng`` a raw uint32 key
+from which every step's randomness is folded in (so a resumed run draws exactly the same numbers).
+
+Optimizer (paper appendix "Implementation details"): gradient clipping at global norm 1.0, AdamW (lr 1e-4,
+weight decay 0.1, betas 0.9 / 0.999) under linear warmup then cosine annealing to ``min_lr_ratio`` x peak.
+Weight decay applies to matrices and embeddings only (norm scales and biases are not decayed), the usual
+choice that the paper does not contradict. Leaves outside :func:`model.trainable_mask` (the frozen vision
+tower, the dataset statistics) go through ``optax.set_to_zero`` inside ``optax.multi_transform``, so they
+carry no optimizer state at all.
+
+Shape-first initialisation: :func:`abstract_state` is ``jax.eval_shape`` of :func:`init_state`;
+:func:`state_shardings` derives NamedShardings from the parameters' logical axes (optimizer moments follow
+their parameters through ``optax.tree_map_params``), and :func:`create_state` jits the initialiser with those
+``out_shardings`` so no device ever holds an unsharded copy.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from mindvla_jax import nn
+from mindvla_jax.config import ModelConfig
+from mindvla_jax.model import action as act
+from mindvla_jax.model import model as M
+from mindvla_jax.sharding import tree_shardings
+from mindvla_jax.train.config import TrainConfig
+
+
+def memory_available() -> bool:
+    """Whether the streaming memory package provides its model (it lands separately)."""
+    try:
+        from mindvla_jax.memory import init_memory, scan_frames  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def use_memory(cfg: ModelConfig) -> bool:
+    return cfg.memory.enabled and memory_available()
+
+
+# --------------------------------------------------------------------------------------------- optimizer
+def lr_schedule(tcfg: TrainConfig):
+    """Linear warmup from peak/warmup to the peak over ``warmup_steps``, then cosine to min_lr_ratio x peak."""
+    peak, warm, total = tcfg.lr, tcfg.warmup_steps, tcfg.steps
+    floor = tcfg.min_lr_ratio * peak
+
+    def schedule(step):
+        step = jnp.asarray(step, jnp.float32)
+        warmup = peak * jnp.minimum(step + 1.0, max(warm, 1)) / max(warm, 1)
+        frac = jnp.clip((step - warm) / max(total - warm, 1), 0.0, 1.0)
+        cosine = floor + 0.5 * (peak - floor) * (1.0 + jnp.cos(jnp.pi * frac))
+        return jnp.where(step < warm, warmup, cosine)
+
+    return schedule
+
+
+def _decay_mask(params):
+    return jax.tree.map(lambda x: x.ndim >= 2, params)
+
+
+def make_optimizer(cfg: ModelConfig, tcfg: TrainConfig, params_like) -> optax.GradientTransformation:
+    """Clip + AdamW on the trainable leaves, nothing (and no state) on the others."""
+    adamw = optax.chain(
+        optax.clip_by_global_norm(tcfg.clip_norm),
+        optax.adamw(lr_schedule(tcfg), b1=tcfg.b1, b2=tcfg.b2, eps=tcfg.eps, weight_decay=tcfg.weight_decay,
+                    mask=_decay_mask),
+    )
+    labels = jax.tree.map(lambda t: "train" if t else "frozen", M.trainable_mask(cfg, params_like))
+    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
+
+
+# ------------------------------------------------------------------------------------------------- state
+def init_params(key, cfg: ModelConfig):
+    params, axes = M.init_params(key, cfg, with_memory=use_memory(cfg))
+    dt = nn.DTYPES[cfg.param_dtype]
+    return jax.tree.map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params), axes
+
+
+def param_axes(cfg: ModelConfig):
+    """Logical axes of the parameter tree (computed abstractly: nothing is allocated)."""
+    box = {}
+
+    def f(key):
+        p, a = init_params(key, cfg)
+        box["axes"] = a
+        return p
+
+    jax.eval_shape(f, jax.random.PRNGKey(0))
+    return box["axes"]
+
+
+def init_state(cfg: ModelConfig, tcfg: TrainConfig, key):
+    params, _ = init_params(key, cfg)
+    opt = make_optimizer(cfg, tcfg, params)
+    return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": opt.init(params),
+            "rng": jax.random.fold_in(key, 1)}
+
+
+def abstract_state(cfg: ModelConfig, tcfg: TrainConfig):
+    return jax.eval_shape(lambda k: init_state(cfg, tcfg, k), jax.random.PRNGKey(tcfg.seed))
+
+
+def state_shardings(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, abstract=None):
+    """NamedShardings of the whole state: parameters and their optimizer moments from the logical axes
+    (``embed`` over ``fsdp``...), every other leaf (step, counts, rng) replicated."""
+    abstract = abstract_state(cfg, tcfg) if abstract is None else abstract
+    axes = param_axes(cfg)
+    p_sh = tree_shardings(mesh, axes, abstract["params"])
+    rep = NamedSharding(mesh, P())
+    o_sh = _follow_params(abstract["opt_state"], abstract["params"], p_sh, rep)
+    return {"step": rep, "params": p_sh, "opt_state": o_sh, "rng": rep}
+
+
+def _dict_keys(path) -> tuple[str, ...]:
+    return tuple(str(k.key) for k in path if isinstance(k, jax.tree_util.DictKey))
+
+
+def _follow_params(opt_state, params, param_shardings, default):
+    """Shardings of an optimizer state: a leaf whose trailing dict keys name a parameter of the same shape
+    (Adam's ``mu`` / ``nu``) takes that parameter's sharding; anything else (counts) gets ``default``."""
+    by_path = {}
+    for (path, p), (_, sh) in zip(jax.tree_util.tree_leaves_with_path(params),
+                                  jax.tree_util.tree_leaves_with_path(param_shardings)):
+        by_path[_dict_keys(path)] = (tuple(p.shape), sh)
+
+    def pick(path, leaf):
+        keys = _dict_keys(path)
+        for i in range(len(keys)):
+            hit = by_path.get(keys[i:])
+            if hit is not None and hit[0] == tuple(leaf.shape):
+                return hit[1]
+        return default
+
+    return jax.tree_util.tree_map_with_path(pick, opt_state)
+
+
+def with_shardings(abstract, shardings):
+    """Attach shardings to an abstract tree (ShapeDtypeStructs), e.g. as a restore target."""
+    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
+
+
+def create_state(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, shardings=None):
+    shardings = state_shardings(cfg, tcfg, mesh) if shardings is None else shardings
+    init = jax.jit(lambda k: init_state(cfg, tcfg, k), out_shardings=shardings)
+    return init(jax.random.PRNGKey(tcfg.seed))
+
+
+# ------------------------------------------------------------------------------------ action statistics
+def action_moments(windows) -> np.ndarray:
+    """Sufficient statistics ``[count, sum(6), sum of squares(6)]`` (float64) of the raw 20 x 6 action over
+    the frames of ``windows`` that have a future (``future_xy`` [B, W, 20, 2], ``past_states``
+    [B, W, 16, 6], ``has_future`` / ``valid`` [B, W]). Moments from several processes simply add up."""
+    out = np.zeros(13)
+    for wb in windows:
+        fut = np.asarray(wb["future_xy"], np.float32)
+        past = np.asarray(wb["past_states"], np.float32)
+        keep = np.asarray(wb.get("has_future", np.ones(fut.shape[:2], bool)), bool)
+        keep = keep & np.asarray(wb.get("valid", np.ones(fut.shape[:2], bool)), bool)
+        fut, past = fut[keep], past[keep]
+        if not len(fut):
+            continue
+        a = np.asarray(act.action_targets(jnp.asarray(fut), jnp.asarray(past)), np.float64).reshape(-1, 6)
+        out[0] += a.shape[0]
+        out[1:7] += a.sum(0)
+        out[7:13] += (a * a).sum(0)
+    return out
+
+
+def action_statistics(moments: np.ndarray, min_std: float = 1e-3) -> dict[str, np.ndarray]:
+    """Per-channel mean / std from :func:`action_moments` (std floored at ``min_std``)."""
+    n = moments[0]
+    if n == 0:
+        raise ValueError("action statistics: no training frame with a future trajectory was found")
+    mean = moments[1:7] / n
+    std = np.sqrt(np.maximum(moments[7:13] / n - mean * mean, 0.0))
+    return {"mean": mean.astype(np.float32), "std": np.maximum(std, min_std).astype(np.float32)}
+
+
+def set_action_stats(state, stats: dict[str, np.ndarray], shardings):
+    """Put the statistics into ``params["action_stats"]`` (replicated), keeping everything else."""
+    params = dict(state["params"])
+    params["action_stats"] = {k: host_to_global(np.asarray(stats[k], params["action_stats"][k].dtype),
+                                                shardings["params"]["action_stats"][k]) for k in ("mean", "std")}
+    return {**state, "params": params}
+
+
+def host_to_global(x: np.ndarray, sharding):
+    """A global array from a host value that every process holds identically (safe on many hosts)."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])

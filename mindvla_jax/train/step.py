@@ -1,0 +1,190 @@
+"""The train step: ONE pure function ``train_step(state, batch, rng) -> (state, metrics)``.
+
+A batch holds B windows of W consecutive frames (``[B, W, ...]``). Within a step:
+
+1. Orderings. The batch is split into one static slice per ordering of ``tcfg.orderings`` (each slice is its
+   own token layout, so shapes stay static); when ``shuffle_orderings`` is on, a random permutation of the
+   samples (drawn from the step's rng) decides which samples land in which slice, so every sample sees every
+   ordering over training.
+2. Streaming. Each window is scanned frame by frame through the streaming memory
+   (:func:`mindvla_jax.memory.scan_frames`: read -> frame forward -> write, gradients through the channel).
+   Without the memory package (or with the memory disabled) the scan runs with zero memory tokens.
+   Padding frames (``valid`` False) contribute no loss.
+3. Loss. Per slice, the per-frame losses L = L_AR + L_FM are averaged over the frames weighted by their
+   valid samples; slices are weighted by their number of samples.
+4. Gradient accumulation. ``tcfg.microbatches`` > 1 reshapes the batch into microbatches (sample ``i``
+   goes to microbatch ``i % m``, so every device keeps its own rows) and sums gradients in fp32 over a
+   ``lax.scan``.
+5. Update. Clip + AdamW on the trainable leaves (:mod:`mindvla_jax.train.state`).
+
+:func:`jit_train_step` wraps it with in/out NamedShardings on a mesh: the state's from the logical axes,
+the batch over ``("data", "fsdp")``, rng and metrics replicated; the state is donated.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from mindvla_jax.config import ModelConfig
+from mindvla_jax.model import model as M
+from mindvla_jax.model import tokens
+from mindvla_jax.sharding import constrain, use_mesh
+from mindvla_jax.train import state as S
+from mindvla_jax.train.config import TrainConfig
+
+BATCH_AXES = ("data", "fsdp")
+
+
+# --------------------------------------------------------------------------------------------- one window
+def _frame_inputs(frame):
+    """Fold frame validity into the loss masks: a padding frame has no answer tokens and no future."""
+    v = frame["valid"]
+    out = dict(frame)
+    out["answer_mask"] = frame["answer_mask"] & v[:, None]
+    out["has_future"] = frame["has_future"] & v
+    return out
+
+
+def _zero_memory(cfg: ModelConfig, b: int):
+    n = tokens.memory_len(cfg)
+    return jnp.zeros((b, n, cfg.hidden), jnp.float32) if n else None
+
+
+def window_loss(params, cfg: ModelConfig, window, ordering: str, rng):
+    """Mean loss of ``window`` ([B, W, ...]) under one ordering, and its parts (fp32 scalars)."""
+    b = window["past_states"].shape[0]
+
+    def frame_fn(memory_tokens, frame, key):
+        loss, aux = M.frame_loss(params, cfg, _frame_inputs(frame), memory_tokens, ordering, key, train=True)
+        return {"loss": loss, "loss_ar": aux["loss_ar"], "loss_fm": aux["loss_fm"], "hidden": aux["hidden"],
+                "hidden_valid": aux["hidden_valid"] & frame["valid"][:, None],
+                "weight": jnp.sum(frame["valid"].astype(jnp.float32))}
+
+    if S.use_memory(cfg):
+        from mindvla_jax.memory import empty_channel, scan_frames
+        channel0 = empty_channel(cfg, b)
+        _, outs = scan_frames(params["memory"], cfg, channel0, window, frame_fn, rng)
+    else:
+        frames = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), window)  # [W, B, ...]
+        keys = jax.random.split(rng, frames["valid"].shape[0])
+        mem = _zero_memory(cfg, b)
+
+        def body(_, xs):
+            frame, key = xs
+            out = frame_fn(mem, frame, key)
+            return None, {k: out[k] for k in ("loss", "loss_ar", "loss_fm", "weight")}
+
+        _, outs = jax.lax.scan(body, None, (frames, keys))
+    w = outs["weight"]
+    norm = jnp.maximum(jnp.sum(w), 1.0)
+    return {k: jnp.sum(outs[k] * w) / norm for k in ("loss", "loss_ar", "loss_fm")}
+
+
+def batch_loss(params, cfg: ModelConfig, tcfg: TrainConfig, batch, rng):
+    """Loss of a (micro)batch with its samples split over the orderings. Returns (loss, metrics)."""
+    b = batch["past_states"].shape[0]
+    sizes = tcfg.ordering_sizes()
+    if sum(sizes) != b:
+        raise ValueError(f"microbatch has {b} samples, the train config expects {sum(sizes)}")
+    k_perm, k_loss = jax.random.split(rng)
+    if tcfg.shuffle_orderings and len(sizes) > 1:
+        perm = jax.random.permutation(k_perm, b)
+        batch = jax.tree.map(lambda x: jnp.take(x, perm, axis=0), batch)
+    keys = jax.random.split(k_loss, len(sizes))
+    total = jnp.zeros((), jnp.float32)
+    parts = {"loss_ar": [0.0, 0], "loss_fm": [0.0, 0]}
+    metrics = {}
+    lo = 0
+    for i, (ordering, n) in enumerate(zip(tcfg.orderings, sizes)):
+        sl = jax.tree.map(lambda x: x[lo:lo + n], batch)
+        lo += n
+        out = window_loss(params, cfg, sl, ordering, keys[i])
+        total = total + out["loss"] * (n / b)
+        metrics[f"loss/{ordering}"] = out["loss"]
+        if ordering != "action_only":
+            parts["loss_ar"][0] += out["loss_ar"] * n
+            parts["loss_ar"][1] += n
+        if ordering != "vqa_only":
+            parts["loss_fm"][0] += out["loss_fm"] * n
+            parts["loss_fm"][1] += n
+    for k, (s, n) in parts.items():
+        metrics[k] = s / n if n else jnp.zeros((), jnp.float32)
+    metrics["loss"] = total
+    return total, metrics
+
+
+# ------------------------------------------------------------------------------------------------ the step
+def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: Mesh | None = None):
+    """Build the pure ``train_step(state, batch, rng) -> (state, metrics)``."""
+    opt = S.make_optimizer(cfg, tcfg, abstract_params)
+    schedule = S.lr_schedule(tcfg)
+    trainable = M.trainable_mask(cfg, abstract_params)
+    m = tcfg.microbatches
+    grad_fn = jax.value_and_grad(lambda p, bt, r: batch_loss(p, cfg, tcfg, bt, r), has_aux=True)
+
+    def train_step(state, batch, rng):
+        with use_mesh(mesh):
+            params = state["params"]
+            if m == 1:
+                (_, metrics), grads = grad_fn(params, batch, rng)
+            else:
+                def split(x):  # sample i -> microbatch i % m: each device keeps its own rows
+                    y = jnp.swapaxes(x.reshape((x.shape[0] // m, m) + x.shape[1:]), 0, 1)
+                    return constrain(y, (None, "batch") + (None,) * (y.ndim - 2))
+
+                micro = jax.tree.map(split, batch)
+                zeros = jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params)
+
+                def body(acc, xs):
+                    mb, key = xs
+                    (_, mets), g = grad_fn(params, mb, key)
+                    return jax.tree.map(lambda a, x: a + x.astype(jnp.float32), acc, g), mets
+
+                grads, mets = jax.lax.scan(body, zeros, (micro, jax.random.split(rng, m)))
+                grads = jax.tree.map(lambda g, p: (g / m).astype(p.dtype), grads, params)
+                metrics = jax.tree.map(jnp.mean, mets)
+            train_grads = jax.tree.map(lambda g, t: g if t else jnp.zeros_like(g), grads, trainable)
+            metrics["grad_norm"] = optax.global_norm(train_grads)
+            metrics["lr"] = schedule(state["step"])
+            updates, opt_state = opt.update(grads, state["opt_state"], params)
+            new_params = optax.apply_updates(params, updates)
+            new_state = {"step": state["step"] + 1, "params": new_params, "opt_state": opt_state,
+                         "rng": state["rng"]}
+        return new_state, metrics
+
+    return train_step
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P(BATCH_AXES))
+
+
+def check_batch_divisible(tcfg: TrainConfig, mesh: Mesh) -> None:
+    n = int(np.prod([mesh.shape[a] for a in BATCH_AXES]))
+    if tcfg.batch_size % (n * tcfg.microbatches):
+        raise ValueError(f"batch_size={tcfg.batch_size} must be divisible by microbatches={tcfg.microbatches} x "
+                         f"the batch-parallel devices (data x fsdp = {n})")
+
+
+def jit_train_step(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, shardings, abstract_params):
+    """``train_step`` jitted over ``mesh`` with explicit in/out shardings; the state is donated."""
+    check_batch_divisible(tcfg, mesh)
+    rep = NamedSharding(mesh, P())
+    step = make_train_step(cfg, tcfg, abstract_params, mesh)
+    return jax.jit(step, in_shardings=(shardings, batch_sharding(mesh), rep), out_shardings=(shardings, rep),
+                   donate_argnums=(0,))
+
+
+def step_rng(base_rng, step: int) -> np.ndarray:
+    """The rng of step ``step``: a pure function of the state's key and the step (exact resume)."""
+    return np.asarray(jax.random.fold_in(jnp.asarray(np.asarray(base_rng)), step))
+
+
+def tokens_per_step(cfg: ModelConfig, tcfg: TrainConfig) -> int:
+    """Backbone tokens processed by one optimizer step (for the tokens/s readout)."""
+    per = sum(n * tokens.build_layout(cfg, o).length for o, n in zip(tcfg.orderings, tcfg.ordering_sizes()))
+    return per * tcfg.window * tcfg.microbatches

@@ -1,0 +1,463 @@
+"""``mindvla train``: the training loop, its command line and the ahead-of-time dry run.
+
+    mindvla train --config synth-tiny --workdir runs/synth-tiny            # the CPU main job
+    mindvla train --config wod-qwen3vl-2b --mesh fsdp=8 --dry-run          # compile the 2B step, print memory
+
+Running the same command again on the same work directory resumes from the latest complete checkpoint and
+continues exactly as if it had never stopped (parameters, optimizer, step, rng and the data iterator's
+position are all restored; the step's randomness is a pure function of the state's key and the step).
+
+Failure handling: a non-finite loss stops the run with a message naming the step (the faulty update is never
+saved, so the last checkpoint stays the last good one); SIGTERM saves a checkpoint at the current step and
+exits; after a SIGKILL the next run resumes from the last complete checkpoint (orbax never lists a
+half-written step).
+
+Many hosts: :func:`maybe_initialize_distributed` calls ``jax.distributed.initialize`` when the environment
+configures it (``MINDVLA_COORDINATOR`` / ``MINDVLA_NUM_PROCESSES`` / ``MINDVLA_PROCESS_ID``, or a cluster JAX
+detects itself: ``JAX_COORDINATOR_ADDRESS``, SLURM, Open MPI); every process reads its own shard of each batch
+and the global batch is assembled with ``jax.make_array_from_process_local_data``.
+
+jax is imported lazily so that ``--dry-run`` can ask for simulated host devices before it is loaded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from mindvla_jax.config import ConfigError
+from mindvla_jax.config import to_dict as model_to_dict
+from mindvla_jax.train.config import TRAIN_PRESETS, TrainConfig, get_train_config
+from mindvla_jax.train.config import to_dict as train_to_dict
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or Inf; the run stopped before saving the faulty update."""
+
+
+# --------------------------------------------------------------------------------------------- processes
+def maybe_initialize_distributed() -> bool:
+    """Start ``jax.distributed`` if the environment describes a multi-process job. Returns True if it did."""
+    import jax
+
+    if getattr(maybe_initialize_distributed, "_done", False):
+        return True
+    coord = os.environ.get("MINDVLA_COORDINATOR")
+    auto = any(k in os.environ for k in ("JAX_COORDINATOR_ADDRESS", "OMPI_COMM_WORLD_SIZE")) or \
+        int(os.environ.get("SLURM_NTASKS", "1")) > 1
+    if not coord and not auto:
+        return False
+    # CPU collectives across processes need gloo; the option only affects the CPU backend.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if coord:
+        jax.distributed.initialize(coordinator_address=coord,
+                                   num_processes=int(os.environ["MINDVLA_NUM_PROCESSES"]),
+                                   process_id=int(os.environ["MINDVLA_PROCESS_ID"]))
+    else:
+        jax.distributed.initialize()
+    maybe_initialize_distributed._done = True
+    return True
+
+
+def _enable_compilation_cache(path: str | None) -> None:
+    path = path or os.environ.get("MINDVLA_COMPILATION_CACHE")
+    if not path:
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _host(x):
+    """Host value of a replicated (possibly multi-process) array."""
+    import numpy as np
+
+    return np.asarray(x.addressable_data(0)) if hasattr(x, "addressable_data") else np.asarray(x)
+
+
+def _any_process(flag: bool) -> bool:
+    import jax
+    import numpy as np
+
+    if jax.process_count() == 1:
+        return flag
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.asarray(flag))))
+
+
+# -------------------------------------------------------------------------------------------------- data
+def synthetic_dir(tcfg: TrainConfig) -> Path:
+    return Path(tcfg.cache_dir or tcfg.data_dir)
+
+
+def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
+    """Generate the synthetic driving data into the cache directory on first use (process 0 writes)."""
+    import jax
+
+    root = synthetic_dir(tcfg)
+    if not (root / "DONE").exists():
+        if jax.process_index() == 0:
+            from mindvla_jax.data import synthetic
+
+            kw = {"num_sequences": tcfg.synth_sequences} if tcfg.synth_sequences else {}
+            synthetic.generate(root, seed=tcfg.seed, **kw)
+            (root / "DONE").write_text("ok\n")
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("synthetic data")
+    return root
+
+
+def data_root(tcfg: TrainConfig) -> Path | None:
+    if tcfg.data == "random":
+        return None
+    return ensure_synthetic_data(tcfg) if tcfg.data == "synthetic" else Path(tcfg.data_dir)
+
+
+def tokenizer_dir(tcfg: TrainConfig) -> str | None:
+    root = data_root(tcfg)
+    if root is not None and (root / "tokenizer").is_dir():
+        return str(root / "tokenizer")
+    return None
+
+
+def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int = 0, batch_size: int | None = None):
+    """The window source of this process (its ``1 / process_count`` share of every global batch)."""
+    import jax
+
+    from mindvla_jax.train.source import RandomSource
+
+    b = batch_size or tcfg.batch_size
+    pi, pc = jax.process_index(), jax.process_count()
+    if tcfg.data == "random":
+        return RandomSource(cfg, b, tcfg.window, seed=tcfg.seed + seed_offset + (7919 if split != "train" else 0),
+                            process_index=pi, process_count=pc)
+    from mindvla_jax.data import pipeline
+
+    return pipeline.make_window_iterator(data_root(tcfg), split=split, cfg=cfg, batch_size=b // pc,
+                                         window=tcfg.window, seed=tcfg.seed + seed_offset, shuffle=split == "train",
+                                         shard_index=pi, shard_count=pc)
+
+
+def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
+    """Dataset statistics over ``stats_windows`` training windows, from a separate iterator (the training
+    iterator's position is untouched); moments are summed over processes so every process agrees."""
+    import jax
+    import numpy as np
+
+    from mindvla_jax.train import state as S
+
+    src = make_source(tcfg, cfg, "train", seed_offset=104729)
+    per_proc = max(1, math.ceil(tcfg.stats_windows / tcfg.batch_size))
+    moments = S.action_moments(next(src) for _ in range(per_proc))
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        moments = np.asarray(multihost_utils.process_allgather(moments)).sum(0)
+    return S.action_statistics(moments)
+
+
+def to_global(batch: dict, sharding):
+    import jax
+
+    return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+
+
+# ------------------------------------------------------------------------------------------------- setup
+def resolve_mesh(spec: str, devices=None):
+    from mindvla_jax.sharding import make_mesh, parse_mesh
+
+    shape = parse_mesh(spec)
+    return make_mesh(**shape, devices=devices) if spec else make_mesh(fsdp=_device_count(devices), devices=devices)
+
+
+def _device_count(devices) -> int:
+    import jax
+
+    return len(devices) if devices is not None else jax.device_count()
+
+
+@functools.lru_cache(maxsize=8)
+def _setup(tcfg: TrainConfig, mesh):
+    """Abstract state, shardings and the jitted step for one (config, mesh): built once per process, so
+    a second run in the same process (tests, resume) reuses the compiled executable."""
+    from mindvla_jax.train import state as S
+    from mindvla_jax.train import step as ST
+
+    cfg = tcfg.model_config()
+    abstract = S.abstract_state(cfg, tcfg)
+    shardings = S.state_shardings(cfg, tcfg, mesh, abstract)
+    step_fn = ST.jit_train_step(cfg, tcfg, mesh, shardings, abstract["params"])
+    return cfg, abstract, shardings, step_fn
+
+
+def _assets(cfg, tcfg: TrainConfig, stats: dict) -> dict:
+    return {"config.json": {"model": model_to_dict(cfg), "train": train_to_dict(tcfg)},
+            "action_stats.json": {k: [float(x) for x in v] for k, v in stats.items()}}
+
+
+# -------------------------------------------------------------------------------------------------- train
+def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = None, devices=None, source=None,
+          stop_after: int | None = None, evaluate_fn=None, progress: bool = True,
+          compilation_cache: str | None = None) -> dict:
+    """Train (or resume) ``tcfg`` in ``workdir``. Returns a summary dict (also written to
+    ``<workdir>/train_summary.json``).
+
+    ``source`` replaces the configured data source (tests inject faults through it); ``stop_after`` ends
+    this invocation after that many steps with a checkpoint, as a preemption would; ``evaluate_fn(state,
+    step) -> dict`` overrides the evaluation hook."""
+    import jax
+
+    from mindvla_jax.train import state as S
+    from mindvla_jax.train import step as ST
+    from mindvla_jax.train.checkpoint import Checkpointer
+    from mindvla_jax.train.logging import RunLogger
+
+    _enable_compilation_cache(compilation_cache)
+    workdir = Path(workdir)
+    mesh = resolve_mesh(tcfg.mesh if mesh_spec is None else mesh_spec, devices)
+    cfg, abstract, shardings, step_fn = _setup(tcfg, mesh)
+    ckpt = Checkpointer(workdir / "checkpoints", keep=tcfg.keep_checkpoints, async_save=tcfg.async_checkpointing)
+    source = make_source(tcfg, cfg, "train") if source is None else source
+    tok_dir = tokenizer_dir(tcfg)
+    latest = ckpt.latest_step()
+    if latest is not None:
+        state, _ = ckpt.restore(latest, S.with_shardings(abstract, shardings), source)
+        start = latest
+    else:
+        state = S.create_state(cfg, tcfg, mesh, shardings)
+        state = S.set_action_stats(state, compute_action_stats(tcfg, cfg), shardings)
+        start = 0
+    stats = {k: _host(v) for k, v in state["params"]["action_stats"].items()}
+    assets = _assets(cfg, tcfg, stats)
+    if evaluate_fn is None and tcfg.eval_batches:
+        from mindvla_jax.train.evaluate import make_evaluator
+
+        evaluate_fn = make_evaluator(cfg, tcfg, mesh, lambda: make_source(tcfg, cfg, tcfg.eval_split))
+    base_rng = _host(state["rng"])
+    logger = RunLogger(workdir, tcfg.steps, start, ST.tokens_per_step(cfg, tcfg), progress=progress)
+    if start:
+        logger.message(f"resumed from {ckpt.directory / str(start)} (step {start})")
+    bsh = ST.batch_sharding(mesh)
+
+    stop = {"sigterm": False}
+    prev_handler = None
+    try:
+        prev_handler = signal.signal(signal.SIGTERM, lambda *_: stop.update(sigterm=True))
+    except ValueError:  # not the main thread
+        pass
+
+    step, saved, reason = start, start if latest is not None else -1, "done"
+    last_log_t, last_log_step = time.perf_counter(), start
+    first_call = True
+    summary: dict = {}
+    try:
+        while step < tcfg.steps:
+            batch = to_global(next(source), bsh)
+            t0 = time.perf_counter()
+            state, metrics = step_fn(state, batch, ST.step_rng(base_rng, step))
+            loss = float(_host(metrics["loss"]))
+            if first_call:
+                first_call = False
+                logger.message(f"compiled and ran the first train step in {time.perf_counter() - t0:.1f} s")
+                last_log_t = time.perf_counter()
+            step += 1
+            if not math.isfinite(loss):
+                ckpt.wait()
+                good = ckpt.latest_step()
+                parts = {k: float(_host(v)) for k, v in metrics.items()}
+                raise NonFiniteLossError(
+                    f"step {step}: the loss is {loss} (loss_ar={parts['loss_ar']}, loss_fm={parts['loss_fm']}, "
+                    f"grad_norm={parts['grad_norm']}); stopping. The last good checkpoint is "
+                    + (f"step {good} in {ckpt.directory}" if good is not None else "none (no checkpoint yet)"))
+            logger.advance()
+            if step % tcfg.log_every == 0 or step == tcfg.steps:
+                now = time.perf_counter()
+                dt = (now - last_log_t) / max(step - last_log_step, 1)
+                last_log_t, last_log_step = now, step
+                logger.step(step, {k: _host(v) for k, v in metrics.items()}, dt)
+            if tcfg.checkpoint_every and step % tcfg.checkpoint_every == 0:
+                ckpt.save(step, state, source, assets, tok_dir)
+                saved = step
+            if evaluate_fn is not None and tcfg.eval_every and step % tcfg.eval_every == 0 and step < tcfg.steps:
+                logger.eval(step, evaluate_fn(state, step))
+            if _any_process(stop["sigterm"]):
+                reason = "sigterm"
+                break
+            if stop_after is not None and step - start >= stop_after:
+                reason = "stop_after"
+                break
+        if saved != step:
+            ckpt.save(step, state, source, assets, tok_dir)
+        ckpt.wait()
+        if reason == "sigterm":
+            logger.message(f"SIGTERM: saved checkpoint at step {step} in {ckpt.directory}; exiting")
+        summary = {"step": step, "stopped": reason, "checkpoint": str(ckpt.directory / str(step)),
+                   "workdir": str(workdir)}
+        if reason == "done" and evaluate_fn is not None:
+            results = evaluate_fn(state, step)
+            logger.eval(step, results)
+            summary["eval"] = results
+        if jax.process_index() == 0:
+            (workdir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    finally:
+        logger.close()
+        ckpt.close()
+        if prev_handler is not None:
+            signal.signal(signal.SIGTERM, prev_handler)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------ dry run
+def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path | None = None) -> dict:
+    """Compile the train step ahead of time for the mesh (abstract state, nothing allocated) and report
+    per-device memory from the compiled executable's ``memory_analysis()``."""
+    import jax
+    import numpy as np
+
+    from mindvla_jax.sharding import parse_mesh
+    from mindvla_jax.train import state as S
+    from mindvla_jax.train import step as ST
+    from mindvla_jax.train.source import window_spec
+
+    spec = tcfg.mesh if mesh_spec is None else mesh_spec
+    n = int(np.prod(list(parse_mesh(spec).values())))
+    devices = jax.devices()
+    if len(devices) < n:
+        devices = jax.devices("cpu")
+    mesh = resolve_mesh(spec, devices[:n] if spec else devices)
+    cfg = tcfg.model_config()
+    t0 = time.perf_counter()
+    abstract = S.abstract_state(cfg, tcfg)
+    shardings = S.state_shardings(cfg, tcfg, mesh, abstract)
+    step_fn = ST.jit_train_step(cfg, tcfg, mesh, shardings, abstract["params"])
+    bsh = ST.batch_sharding(mesh)
+    batch = {k: jax.ShapeDtypeStruct(shape, dtype, sharding=bsh)
+             for k, (shape, dtype) in window_spec(cfg, tcfg.batch_size, tcfg.window).items()}
+    rng = jax.ShapeDtypeStruct((2,), np.uint32)
+    lowered = step_fn.lower(S.with_shardings(abstract, shardings), batch, rng)
+    t_lower = time.perf_counter() - t0
+    compiled = lowered.compile()
+    t_compile = time.perf_counter() - t0 - t_lower
+
+    def per_device(tree, sh):
+        return int(sum(np.prod(s.shard_shape(a.shape)) * np.dtype(a.dtype).itemsize
+                       for a, s in zip(jax.tree.leaves(tree), jax.tree.leaves(sh))))
+
+    total_params = int(sum(np.prod(a.shape) for a in jax.tree.leaves(abstract["params"])))
+    mem = compiled.memory_analysis()
+    fields = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
+              "generated_code_size_in_bytes")
+    report = {"config": tcfg.name, "model": tcfg.model, "mesh": dict(mesh.shape), "devices": int(mesh.size),
+              "platform": mesh.devices.flat[0].platform, "parameters": total_params,
+              "param_bytes_per_device": per_device(abstract["params"], shardings["params"]),
+              "opt_state_bytes_per_device": per_device(abstract["opt_state"], shardings["opt_state"]),
+              "lower_s": round(t_lower, 2), "compile_s": round(t_compile, 2)}
+    if mem is not None:
+        report.update({f: int(getattr(mem, f, 0) or 0) for f in fields})
+        report["peak_estimate_bytes"] = (report["argument_size_in_bytes"] + report["output_size_in_bytes"]
+                                         - report["alias_size_in_bytes"] + report["temp_size_in_bytes"])
+    if workdir is not None:
+        Path(workdir).mkdir(parents=True, exist_ok=True)
+        (Path(workdir) / "dry_run.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _print_dry_run(r: dict) -> None:
+    gib = lambda b: f"{b / 2**30:8.3f} GiB"
+    print(f"dry run: {r['config']} ({r['model']}, {r['parameters'] / 1e6:.1f} M parameters) on "
+          f"{r['devices']} x {r['platform']} devices, mesh {r['mesh']}")
+    print(f"  lowered in {r['lower_s']} s, compiled in {r['compile_s']} s")
+    print(f"  per device: parameters {gib(r['param_bytes_per_device'])}, optimizer state "
+          f"{gib(r['opt_state_bytes_per_device'])}")
+    for k in ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
+              "generated_code_size_in_bytes", "peak_estimate_bytes"):
+        if k in r:
+            print(f"  {k:<30} {gib(r[k])}")
+
+
+# ---------------------------------------------------------------------------------------------------- cli
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mindvla train", description="Train a preset (resumes from --workdir).")
+    p.add_argument("--config", default="synth-tiny", help=f"training preset: {', '.join(sorted(TRAIN_PRESETS))}")
+    p.add_argument("--workdir", default=None, help="work directory (checkpoints, metrics.jsonl, tb/); "
+                                                   "default runs/<config>")
+    p.add_argument("--steps", type=int, default=None, help="total optimizer steps (sets the lr schedule)")
+    p.add_argument("--mesh", default=None, help="mesh shape, e.g. data=2,fsdp=4,tensor=1 (default: the preset's, "
+                                                "else fsdp over all devices)")
+    p.add_argument("--log-every", type=int, default=None)
+    p.add_argument("--checkpoint-every", type=int, default=None)
+    p.add_argument("--eval-every", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--dry-run", action="store_true",
+                   help="compile the step ahead of time for the mesh (simulated CPU devices if needed) and print "
+                        "per-device memory; nothing is allocated or trained")
+    p.add_argument("--compilation-cache", default=None, help="persistent XLA compilation cache directory "
+                                                             "(also $MINDVLA_COMPILATION_CACHE)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _mesh_devices(spec: str | None) -> int:
+    if not spec:
+        return 1
+    n = 1
+    for part in spec.split(","):
+        _, _, v = part.partition("=")
+        n *= int(v) if v.strip().isdigit() else 1
+    return n
+
+
+def cli(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        tcfg = get_train_config(args.config)
+        over = {k: v for k, v in (("steps", args.steps), ("log_every", args.log_every),
+                                   ("checkpoint_every", args.checkpoint_every), ("eval_every", args.eval_every),
+                                   ("batch_size", args.batch_size)) if v is not None}
+        tcfg = tcfg.replace(**over) if over else tcfg
+    except ConfigError as e:
+        print(f"mindvla train: {e}", file=sys.stderr)
+        return 2
+    spec = tcfg.mesh if args.mesh is None else args.mesh
+    if args.dry_run:
+        n = _mesh_devices(spec)
+        if n > 1 and "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get(
+                "XLA_FLAGS", ""):
+            # Must happen before jax is imported; only affects the host (CPU) platform.
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                       f" --xla_force_host_platform_device_count={n}").strip()
+        try:
+            report = dry_run(tcfg, spec, args.workdir)
+        except (ValueError, ConfigError) as e:
+            print(f"mindvla train --dry-run: {e}", file=sys.stderr)
+            return 2
+        _print_dry_run(report)
+        return 0
+    maybe_initialize_distributed()
+    workdir = args.workdir or f"runs/{tcfg.name}"
+    try:
+        summary = train(tcfg, workdir, mesh_spec=args.mesh, progress=not args.no_progress,
+                        compilation_cache=args.compilation_cache)
+    except NonFiniteLossError as e:
+        print(f"mindvla train: {e}", file=sys.stderr)
+        return 3
+    except (ValueError, ConfigError) as e:
+        print(f"mindvla train: {e}", file=sys.stderr)
+        return 2
+    if summary.get("eval"):
+        from mindvla_jax.train.evaluate import print_results
+
+        print_results(summary["eval"])
+    print(json.dumps({k: v for k, v in summary.items() if k != "eval"}))
+    return 0
