@@ -225,3 +225,59 @@ class Checkpointer:
     def close(self) -> None:
         self.mngr.wait_until_finished()
         self.mngr.close()
+
+
+# ---------------------------------------------------------------------------------------- for evaluation
+@dataclasses.dataclass
+class EvalBundle:
+    """What evaluation needs from a trained work directory."""
+
+    params: Any
+    model_cfg: Any
+    train_cfg: Any
+    step: int
+    data_dir: Path | None
+    data_cfg: Any
+    prompt_encoder: Any
+    assets: dict
+
+
+def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = None) -> EvalBundle:
+    """Parameters (only), configs, data location and tokenizer of the latest (or ``step``) checkpoint of
+    ``workdir``, on the local devices (replicated)."""
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    from mindvla_jax import config as C
+    from mindvla_jax.sharding import make_mesh
+    from mindvla_jax.train import config as TC
+    from mindvla_jax.train import state as S
+    from mindvla_jax.train import trainer as T
+
+    directory = Path(workdir) / "checkpoints"
+    if not directory.is_dir():
+        raise FileNotFoundError(f"no checkpoints in {directory} (train first: mindvla train --workdir {workdir})")
+    ckpt = Checkpointer(directory, async_save=False)
+    try:
+        step = ckpt.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no complete checkpoint in {directory}")
+        assets = ckpt.mngr.restore(step, args=ocp.args.Composite(assets=AssetsRestore()))["assets"]
+        conf = assets["config.json"]
+        model_cfg = C.from_dict(C.ModelConfig, conf["model"])
+        train_cfg = TC.from_dict(conf["train"])
+        rep = NamedSharding(make_mesh(devices=jax.local_devices()[:1]), P())
+        abstract = jax.eval_shape(lambda k: S.init_params(k, model_cfg)[0], jax.random.PRNGKey(0))
+        target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=rep), abstract)
+        problems = tree_diff(getattr(ckpt.mngr.item_metadata(step)["params"], "tree", {}), target)
+        if problems:
+            raise CheckpointMismatchError(f"checkpoint {directory / str(step)} params do not match the saved "
+                                          "config:\n  " + "\n  ".join(problems[:40]))
+        params = ckpt.restore_params(step, target)
+    finally:
+        ckpt.close()
+    root = None if train_cfg.data == "random" else T.split_dir(T.synthetic_dir(train_cfg) if train_cfg.data ==
+                                                                 "synthetic" else Path(train_cfg.data_dir), split)
+    tok = assets.get("tokenizer_dir")
+    return EvalBundle(params=params, model_cfg=model_cfg, train_cfg=train_cfg, step=step, data_dir=root,
+                      data_cfg=train_cfg.data_config(split), prompt_encoder=T.prompt_encoder(tok, model_cfg),
+                      assets=assets)

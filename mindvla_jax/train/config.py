@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, replace
 
-from mindvla_jax.config import ORDERINGS, ConfigError, ModelConfig, get_model_config
+from mindvla_jax.config import ORDERINGS, ConfigError, DataConfig, ModelConfig, get_model_config
 
 DATA_KINDS = ("random", "synthetic", "wod")
 
@@ -31,13 +31,17 @@ def _check(cond: bool, name: str, msg: str) -> None:
 class TrainConfig:
     name: str = "tiny"
     model: str = "tiny"                                   # model preset (mindvla_jax.config.MODEL_PRESETS)
-    model_overrides: tuple[tuple[str, object], ...] = ()  # top-level ModelConfig fields, e.g. (("remat", "full"),)
+    model_overrides: tuple[tuple[str, object], ...] = ()  # see model_config(), e.g. (("remat", "full"),)
     # Data.
     data: str = "random"              # "random" (in-memory, tests) | "synthetic" | "wod"
     data_dir: str = ""                # TFRecord shards (wod) or the synthetic cache (synthetic, if cache_dir empty)
     cache_dir: str = ""               # synthetic: generated here on first use
     synth_sequences: int = 0          # synthetic: number of driving sequences to generate (0 = generator default)
     eval_split: str = "val"
+    stride: int = 0                   # windows start every `stride` frames; 0 = window (non-overlapping)
+    frame_step: int = 1
+    qa_mode: str = "driving"
+    data_workers: int = 0
     # Batch geometry: batch_size windows of `window` consecutive frames per optimizer step, split into
     # `microbatches` gradient-accumulation slices.
     batch_size: int = 8
@@ -64,12 +68,17 @@ class TrainConfig:
     keep_checkpoints: int = 3
     async_checkpointing: bool = True
     eval_every: int = 0               # 0 = only after training
-    eval_batches: int = 2             # windows per process per evaluation; 0 = no evaluation
+    eval_sequences: int = 2           # whole eval sequences streamed per evaluation; 0 = no evaluation
     eval_ordering: str = "vqa_first"
     eval_intent_source: str = "predicted"
     mesh: str = ""                    # default mesh, e.g. "fsdp=8" (the CLI's --mesh overrides)
 
     def __post_init__(self):
+        # Nested overrides may be given as dicts; store them as sorted (key, value) tuples so the config
+        # stays hashable (it is a static jit argument and an lru_cache key).
+        fixed = tuple((k, tuple(sorted((a, tuple(b) if isinstance(b, list) else b) for a, b in v.items()))
+                       if isinstance(v, dict) else v) for k, v in self.model_overrides)
+        object.__setattr__(self, "model_overrides", fixed)
         self.validate()
 
     def validate(self) -> None:
@@ -77,8 +86,8 @@ class TrainConfig:
         for f in ("batch_size", "window", "microbatches", "steps", "stats_windows", "log_every",
                   "keep_checkpoints"):
             _check(getattr(self, f) > 0, f, f"must be positive, got {getattr(self, f)}")
-        _check(self.checkpoint_every >= 0 and self.eval_every >= 0 and self.eval_batches >= 0, "checkpoint_every",
-               "checkpoint_every, eval_every and eval_batches must be >= 0 (0 = off)")
+        _check(self.checkpoint_every >= 0 and self.eval_every >= 0 and self.eval_sequences >= 0,
+               "checkpoint_every", "checkpoint_every, eval_every and eval_sequences must be >= 0 (0 = off)")
         _check(self.eval_ordering in ORDERINGS, "eval_ordering", f"one of {ORDERINGS}, got {self.eval_ordering!r}")
         _check(self.batch_size % self.microbatches == 0, "microbatches",
                f"batch_size={self.batch_size} is not divisible by microbatches={self.microbatches}")
@@ -92,6 +101,7 @@ class TrainConfig:
         _check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
         _check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
         _check(self.data != "wod" or bool(self.data_dir), "data_dir", "the wod data source needs data_dir")
+        _check(self.stride >= 0 and self.frame_step >= 1, "stride", "stride must be >= 0 and frame_step >= 1")
 
     @property
     def micro_batch(self) -> int:
@@ -102,23 +112,50 @@ class TrainConfig:
         n, k = self.micro_batch, len(self.orderings)
         return tuple(n // k + (1 if i < n % k else 0) for i in range(k))
 
+    def data_config(self, split: str = "train", batch_size: int | None = None) -> DataConfig:
+        """The pipeline's DataConfig; ``batch_size`` is per process. Training repeats forever, shuffled."""
+        train = split == "train"
+        return DataConfig(window=self.window, stride=self.stride or self.window, frame_step=self.frame_step,
+                          batch_size=batch_size or self.batch_size, drop_remainder=train, shuffle=train,
+                          seed=self.seed, num_epochs=None if train else 1, qa_mode=self.qa_mode,
+                          worker_count=self.data_workers)
+
     def model_config(self) -> ModelConfig:
-        return get_model_config(self.model, **dict(self.model_overrides))
+        """The model preset with ``model_overrides`` applied: ``(field, value)`` replaces a top-level field,
+        ``(field, {sub: value})`` fields of a nested config, e.g. ``(("memory", {"mode": "no_memory"}),)``."""
+        cfg = get_model_config(self.model)
+        kw = {}
+        for name, value in self.model_overrides:
+            if not hasattr(cfg, name):
+                raise ConfigError(f"train config field `model_overrides`: ModelConfig has no field {name!r}")
+            if dataclasses.is_dataclass(getattr(cfg, name)) and isinstance(value, tuple):
+                value = dict(value)  # the hashable form of a nested override
+            if isinstance(value, dict):
+                sub = getattr(cfg, name)
+                bad = [k for k in value if not hasattr(sub, k)]
+                if bad:
+                    raise ConfigError(f"train config field `model_overrides`: {type(sub).__name__} has no "
+                                      f"field(s) {bad}")
+                value = replace(sub, **{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+            kw[name] = value
+        return replace(cfg, **kw) if kw else cfg
 
     def replace(self, **kw) -> "TrainConfig":
         return replace(self, **kw)
 
 
 def _tiny() -> TrainConfig:
-    return TrainConfig(name="tiny", model="tiny", data="random", batch_size=4, window=2, steps=6, lr=1e-3,
-                       warmup_steps=2, orderings=("vqa_first", "action_only"), stats_windows=8,
-                       checkpoint_every=3, log_every=1, eval_batches=0)
+    # One ordering keeps the test compiles affordable on CPU (each ordering is its own token layout, i.e. its
+    # own backbone graph); two microbatches of 8 exercise gradient accumulation and split over 8 devices.
+    return TrainConfig(name="tiny", model="tiny", data="random", batch_size=16, microbatches=2, window=2, steps=6,
+                       lr=1e-3, warmup_steps=2, orderings=("vqa_first",), stats_windows=16, checkpoint_every=3,
+                       log_every=1, eval_sequences=0)
 
 
 def _synth_tiny() -> TrainConfig:
     return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
                        batch_size=8, window=2, steps=2000, lr=1e-3, warmup_steps=100, stats_windows=256,
-                       log_every=10, checkpoint_every=250, eval_every=0, eval_batches=8)
+                       log_every=10, checkpoint_every=250, eval_every=0, eval_sequences=8)
 
 
 def _wod_qwen3vl_2b() -> TrainConfig:
@@ -126,7 +163,7 @@ def _wod_qwen3vl_2b() -> TrainConfig:
     return TrainConfig(name="wod-qwen3vl-2b", model="qwen3vl-2b", data="wod", data_dir="data/wod_e2e",
                        batch_size=32, window=4, microbatches=4, steps=50_000, lr=1e-4, warmup_steps=1000,
                        stats_windows=2048, log_every=20, checkpoint_every=1000, eval_every=5000,
-                       eval_batches=64, mesh="fsdp=8")
+                       eval_sequences=64, mesh="fsdp=8")
 
 
 TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "wod-qwen3vl-2b": _wod_qwen3vl_2b}
@@ -141,7 +178,7 @@ def get_train_config(name: str, **overrides) -> TrainConfig:
 
 def to_dict(cfg: TrainConfig) -> dict:
     d = dataclasses.asdict(cfg)
-    d["model_overrides"] = [list(kv) for kv in cfg.model_overrides]
+    d["model_overrides"] = [[k, dict(v) if isinstance(v, tuple) else v] for k, v in cfg.model_overrides]
     return d
 
 
@@ -152,7 +189,7 @@ def from_dict(d: dict) -> TrainConfig:
         raise ConfigError(f"TrainConfig: unknown fields {sorted(unknown)}")
     d = dict(d)
     if "model_overrides" in d:
-        d["model_overrides"] = tuple(tuple(kv) for kv in d["model_overrides"])
+        d["model_overrides"] = tuple((k, v) for k, v in d["model_overrides"])
     if "orderings" in d:
         d["orderings"] = tuple(d["orderings"])
     return TrainConfig(**d)

@@ -17,7 +17,12 @@ from typing import Iterator
 import numpy as np
 
 from mindvla_jax.config import ModelConfig
-from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, NUM_RATERS, STATE_HZ
+from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, NUM_RATERS, SAMPLE_FIELDS, STATE_HZ
+
+# The fields the train step reads (the rest of a pipeline batch -- camera calibrations, string metadata --
+# stays on the host).
+TRAIN_KEYS = ("images", "past_states", "future_xy", "has_future", "intent", "question_ids", "question_mask",
+              "answer_ids", "answer_mask", "pose", "time", "valid")
 
 
 def _kinematic_window(rng: np.random.Generator, b: int, w: int):
@@ -104,7 +109,7 @@ class RandomSource(Iterator[dict]):
         rng = np.random.default_rng([self.seed, self.index])
         full = random_windows(self.cfg, rng, self.batch_size, self.window)
         self.index += 1
-        return {k: v[self.lo:self.lo + self.local] for k, v in full.items()}
+        return {k: full[k][self.lo:self.lo + self.local] for k in TRAIN_KEYS}
 
     def get_state(self) -> dict:
         return {"index": self.index, "seed": self.seed}
@@ -115,16 +120,38 @@ class RandomSource(Iterator[dict]):
         self.index = int(state["index"])
 
 
+class PipelineSource(Iterator[dict]):
+    """The grain window pipeline (:mod:`mindvla_jax.data.pipeline`) as a training source: this process's shard
+    of the windows, only the :data:`TRAIN_KEYS` fields, and grain's own iterator state."""
+
+    def __init__(self, data_dir, cfg: ModelConfig, data_cfg, prompt_encoder):
+        from mindvla_jax.data import pipeline
+
+        self.windows = pipeline.make_source(data_dir, data_cfg)
+        if len(self.windows) == 0:
+            raise ValueError(f"no windows of {data_cfg.window} frames in {data_dir}")
+        self.loader = pipeline.make_loader(self.windows, cfg.tokens, data_cfg, prompt_encoder)
+        self.it = iter(self.loader)
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        batch = next(self.it)
+        return {k: np.asarray(batch[k]) for k in TRAIN_KEYS}
+
+    def get_state(self):
+        return self.it.get_state()
+
+    def set_state(self, state) -> None:
+        self.it.set_state(state)
+
+
 def window_spec(cfg: ModelConfig, batch: int, window: int) -> dict[str, tuple[tuple[int, ...], str]]:
     """Concrete ``{field: (shape, dtype)}`` of a window batch ``[batch, window, ...]`` for ``cfg``, from the
     symbolic shapes of :data:`SAMPLE_FIELDS` (V views, H x W images, Lq / La token slots)."""
-    from mindvla_jax.data.schema import SAMPLE_FIELDS
-
     tk = cfg.tokens
     sizes = {"V": tk.num_views, "H": tk.image_size[0], "W": tk.image_size[1], "Lq": tk.question_len,
              "La": tk.answer_len}
-    return {name: ((batch, window) + tuple(sizes.get(d, d) for d in dims), dtype)
-            for name, (dtype, dims) in SAMPLE_FIELDS.items()}
+    return {name: ((batch, window) + tuple(sizes.get(d, d) for d in SAMPLE_FIELDS[name][1]), SAMPLE_FIELDS[name][0])
+            for name in TRAIN_KEYS}
 
 
 def check_windows(cfg: ModelConfig, batch: dict, window: int) -> None:

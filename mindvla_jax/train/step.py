@@ -68,6 +68,7 @@ def window_loss(params, cfg: ModelConfig, window, ordering: str, rng):
         from mindvla_jax.memory import empty_channel, scan_frames
         channel0 = empty_channel(cfg, b)
         _, outs = scan_frames(params["memory"], cfg, channel0, window, frame_fn, rng)
+        outs = {k: outs[k] for k in ("loss", "loss_ar", "loss_fm", "weight")}
     else:
         frames = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), window)  # [W, B, ...]
         keys = jax.random.split(rng, frames["valid"].shape[0])

@@ -71,9 +71,13 @@ def _enable_compilation_cache(path: str | None) -> None:
     if not path:
         return
     import jax
+    from jax.experimental.compilation_cache import compilation_cache
 
+    if jax.config.jax_compilation_cache_dir == str(path):
+        return
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    compilation_cache.reset_cache()  # re-read the setting even if an earlier compile already checked it
 
 
 def _host(x):
@@ -124,6 +128,11 @@ def data_root(tcfg: TrainConfig) -> Path | None:
     return ensure_synthetic_data(tcfg) if tcfg.data == "synthetic" else Path(tcfg.data_dir)
 
 
+def split_dir(root: Path, split: str) -> Path:
+    """``<root>/<split>`` when the data is laid out by split, else ``root`` itself."""
+    return root / split if (root / split).is_dir() else root
+
+
 def tokenizer_dir(tcfg: TrainConfig) -> str | None:
     root = data_root(tcfg)
     if root is not None and (root / "tokenizer").is_dir():
@@ -131,22 +140,35 @@ def tokenizer_dir(tcfg: TrainConfig) -> str | None:
     return None
 
 
-def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int = 0, batch_size: int | None = None):
+def prompt_encoder(tok_dir: str | None, cfg):
+    if tok_dir is None:
+        return None
+    from transformers import AutoTokenizer
+
+    from mindvla_jax.data.prompt import PromptEncoder
+
+    return PromptEncoder(AutoTokenizer.from_pretrained(tok_dir), cfg.tokens)
+
+
+def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int = 0):
     """The window source of this process (its ``1 / process_count`` share of every global batch)."""
+    import dataclasses
+
     import jax
 
-    from mindvla_jax.train.source import RandomSource
+    from mindvla_jax.train.source import PipelineSource, RandomSource
 
-    b = batch_size or tcfg.batch_size
     pi, pc = jax.process_index(), jax.process_count()
     if tcfg.data == "random":
-        return RandomSource(cfg, b, tcfg.window, seed=tcfg.seed + seed_offset + (7919 if split != "train" else 0),
+        return RandomSource(cfg, tcfg.batch_size, tcfg.window,
+                            seed=tcfg.seed + seed_offset + (7919 if split != "train" else 0),
                             process_index=pi, process_count=pc)
-    from mindvla_jax.data import pipeline
-
-    return pipeline.make_window_iterator(data_root(tcfg), split=split, cfg=cfg, batch_size=b // pc,
-                                         window=tcfg.window, seed=tcfg.seed + seed_offset, shuffle=split == "train",
-                                         shard_index=pi, shard_count=pc)
+    if tcfg.batch_size % pc:
+        raise ValueError(f"batch_size={tcfg.batch_size} is not divisible by {pc} processes")
+    data_cfg = tcfg.data_config(split, tcfg.batch_size // pc)
+    data_cfg = dataclasses.replace(data_cfg, seed=data_cfg.seed + seed_offset)
+    return PipelineSource(split_dir(data_root(tcfg), split), cfg, data_cfg,
+                          prompt_encoder(tokenizer_dir(tcfg), cfg))
 
 
 def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
@@ -173,6 +195,35 @@ def to_global(batch: dict, sharding):
     return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
 
 
+# -------------------------------------------------------------------------------------------- evaluation
+def make_evaluator(cfg, tcfg: TrainConfig, workdir: Path):
+    """The evaluation hook ``evaluate(state, step) -> rows``: streams the model over the eval split's
+    sequences (:func:`mindvla_jax.evaluation.evaluate`) and returns the metrics rows of the model and the
+    reference planners (constant velocity, logged future). Single-process only (the streaming evaluator
+    is not sharded); other process counts skip it."""
+    import jax
+
+    def evaluate(state, step):
+        if jax.process_count() > 1:
+            return {}
+        from mindvla_jax import evaluation
+
+        rows, _ = evaluation.evaluate(
+            state["params"], cfg, split_dir(data_root(tcfg), tcfg.eval_split),
+            tcfg.data_config(tcfg.eval_split), prompt_encoder(tokenizer_dir(tcfg), cfg),
+            out_dir=workdir / "eval" / f"step_{step}", ordering=tcfg.eval_ordering,
+            intent_source=tcfg.eval_intent_source, max_sequences=tcfg.eval_sequences)
+        return rows
+
+    return evaluate
+
+
+def print_results(rows: dict) -> None:
+    from mindvla_jax.metrics.report import format_table
+
+    print(format_table(rows, sub_rows=False))
+
+
 # ------------------------------------------------------------------------------------------------- setup
 def resolve_mesh(spec: str, devices=None):
     from mindvla_jax.sharding import make_mesh, parse_mesh
@@ -194,11 +245,24 @@ def _setup(tcfg: TrainConfig, mesh):
     from mindvla_jax.train import state as S
     from mindvla_jax.train import step as ST
 
+    import jax
+
     cfg = tcfg.model_config()
     abstract = S.abstract_state(cfg, tcfg)
     shardings = S.state_shardings(cfg, tcfg, mesh, abstract)
     step_fn = ST.jit_train_step(cfg, tcfg, mesh, shardings, abstract["params"])
-    return cfg, abstract, shardings, step_fn
+    init_fn = jax.jit(lambda k: S.init_state(cfg, tcfg, k), out_shardings=shardings)
+    return cfg, abstract, shardings, step_fn, init_fn
+
+
+def param_bytes(params) -> dict:
+    """Total parameter bytes and the bytes held by this process's first device (sharding at a glance)."""
+    import jax
+
+    dev = jax.local_devices()[0]
+    total = sum(x.nbytes for x in jax.tree.leaves(params))
+    local = sum(s.data.nbytes for x in jax.tree.leaves(params) for s in x.addressable_shards if s.device == dev)
+    return {"param_bytes_total": int(total), "param_bytes_device0": int(local)}
 
 
 def _assets(cfg, tcfg: TrainConfig, stats: dict) -> dict:
@@ -226,7 +290,7 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     _enable_compilation_cache(compilation_cache)
     workdir = Path(workdir)
     mesh = resolve_mesh(tcfg.mesh if mesh_spec is None else mesh_spec, devices)
-    cfg, abstract, shardings, step_fn = _setup(tcfg, mesh)
+    cfg, abstract, shardings, step_fn, init_fn = _setup(tcfg, mesh)
     ckpt = Checkpointer(workdir / "checkpoints", keep=tcfg.keep_checkpoints, async_save=tcfg.async_checkpointing)
     source = make_source(tcfg, cfg, "train") if source is None else source
     tok_dir = tokenizer_dir(tcfg)
@@ -235,15 +299,13 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         state, _ = ckpt.restore(latest, S.with_shardings(abstract, shardings), source)
         start = latest
     else:
-        state = S.create_state(cfg, tcfg, mesh, shardings)
+        state = init_fn(jax.random.PRNGKey(tcfg.seed))
         state = S.set_action_stats(state, compute_action_stats(tcfg, cfg), shardings)
         start = 0
     stats = {k: _host(v) for k, v in state["params"]["action_stats"].items()}
     assets = _assets(cfg, tcfg, stats)
-    if evaluate_fn is None and tcfg.eval_batches:
-        from mindvla_jax.train.evaluate import make_evaluator
-
-        evaluate_fn = make_evaluator(cfg, tcfg, mesh, lambda: make_source(tcfg, cfg, tcfg.eval_split))
+    if evaluate_fn is None and tcfg.eval_sequences and tcfg.data != "random":
+        evaluate_fn = make_evaluator(cfg, tcfg, workdir)
     base_rng = _host(state["rng"])
     logger = RunLogger(workdir, tcfg.steps, start, ST.tokens_per_step(cfg, tcfg), progress=progress)
     if start:
@@ -303,7 +365,7 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         if reason == "sigterm":
             logger.message(f"SIGTERM: saved checkpoint at step {step} in {ckpt.directory}; exiting")
         summary = {"step": step, "stopped": reason, "checkpoint": str(ckpt.directory / str(step)),
-                   "workdir": str(workdir)}
+                   "workdir": str(workdir), "mesh": dict(mesh.shape), **param_bytes(state["params"])}
         if reason == "done" and evaluate_fn is not None:
             results = evaluate_fn(state, step)
             logger.eval(step, results)
@@ -456,8 +518,6 @@ def cli(argv: list[str]) -> int:
         print(f"mindvla train: {e}", file=sys.stderr)
         return 2
     if summary.get("eval"):
-        from mindvla_jax.train.evaluate import print_results
-
         print_results(summary["eval"])
     print(json.dumps({k: v for k, v in summary.items() if k != "eval"}))
     return 0
