@@ -58,3 +58,71 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# ------------------------------------------------------------------------------------ shared by the tests
+import functools  # noqa: E402
+import os  # noqa: E402
+import tempfile  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@functools.lru_cache(maxsize=None)
+def compile_cache() -> str:
+    """One persistent XLA cache per test session, shared with the subprocesses, so a train step that one
+    process compiled is loaded, not recompiled, by the next."""
+    return tempfile.mkdtemp(prefix="mindvla-test-xla-cache-")
+
+
+def subprocess_env(devices: int | None = None) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["MINDVLA_COMPILATION_CACHE"] = compile_cache()
+    env["JAX_PLATFORMS"] = "cpu"
+    env.pop("XLA_FLAGS", None)
+    if devices:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    for k in ("MINDVLA_COORDINATOR", "MINDVLA_NUM_PROCESSES", "MINDVLA_PROCESS_ID"):
+        env.pop(k, None)
+    return env
+
+
+class Recorder:
+    """Wraps a source and keeps a fingerprint of every batch it hands out (to compare data orders)."""
+
+    def __init__(self, inner):
+        self.inner, self.seen = inner, []
+
+    def __next__(self):
+        b = next(self.inner)
+        self.seen.append(float(b["past_states"].sum()) + float(b["question_ids"].sum()))
+        return b
+
+    def get_state(self):
+        return self.inner.get_state()
+
+    def set_state(self, state):
+        self.inner.set_state(state)
+
+
+@functools.lru_cache(maxsize=None)
+def straight_run():
+    """The reference: the ``tiny`` preset trained for its 6 steps in one go on one device, in this process.
+    Returns (workdir, metrics records, batch fingerprints)."""
+    from mindvla_jax.train import trainer
+    from mindvla_jax.train.config import get_train_config
+    from mindvla_jax.train.logging import read_jsonl
+
+    tcfg = get_train_config("tiny")
+    workdir = Path(tempfile.mkdtemp(prefix="mindvla-test-straight-"))
+    src = Recorder(trainer.make_source(tcfg, tcfg.model_config()))
+    import jax
+
+    trainer.train(tcfg, workdir, mesh_spec="fsdp=1", devices=jax.devices()[:1], source=src, progress=False,
+                  compilation_cache=compile_cache())
+    return workdir, read_jsonl(workdir / "metrics.jsonl"), tuple(src.seen)
+
+
+def rel(a: float, b: float) -> float:
+    return abs(a - b) / max(abs(b), 1e-12)

@@ -149,7 +149,7 @@ def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: 
                 grads = jax.tree.map(lambda g, p: (g / m).astype(p.dtype), grads, params)
                 metrics = jax.tree.map(jnp.mean, mets)
             train_grads = jax.tree.map(lambda g, t: g if t else jnp.zeros_like(g), grads, trainable)
-            metrics["grad_norm"] = optax.global_norm(train_grads)
+            metrics["grad_norm"] = optax.tree.norm(train_grads)
             metrics["lr"] = schedule(state["step"])
             updates, opt_state = opt.update(grads, state["opt_state"], params)
             new_params = optax.apply_updates(params, updates)

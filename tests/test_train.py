@@ -1,0 +1,313 @@
+"""Training: presets, optimizer recipe, ordering split, statistics, checkpoints (exact resume, signals,
+unfinalized steps, mismatch errors), NaN handling.
+
+The compiled tests share one compiled ``tiny`` train step: :func:`_train_helpers.straight_run` trains it once
+in this process, later runs in this process reuse the executable, and subprocesses load it from a persistent
+XLA cache (``_train_helpers.compile_cache``).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from _train_helpers import ROOT, Recorder, compile_cache, rel, straight_run, subprocess_env
+from mindvla_jax.config import ORDERINGS, ConfigError
+from mindvla_jax.train import checkpoint as CK
+from mindvla_jax.train import config as TC
+from mindvla_jax.train import state as S
+from mindvla_jax.train import step as ST
+from mindvla_jax.train import trainer
+from mindvla_jax.train.logging import read_jsonl, truncate_jsonl
+from mindvla_jax.train.source import RandomSource, check_windows, random_windows
+
+
+# ----------------------------------------------------------------------------------------------- configs
+@pytest.mark.parametrize("name", sorted(TC.TRAIN_PRESETS))
+def test_presets_validate_and_round_trip(name):
+    tcfg = TC.get_train_config(name)
+    assert TC.from_dict(json.loads(json.dumps(TC.to_dict(tcfg)))) == tcfg
+    hash(tcfg)
+    tcfg.model_config()
+    assert sum(tcfg.ordering_sizes()) == tcfg.micro_batch
+
+
+def test_paper_optimisation_recipe():
+    t = TC.get_train_config("wod-qwen3vl-2b")
+    assert (t.lr, t.weight_decay, t.b1, t.b2, t.warmup_steps, t.min_lr_ratio, t.clip_norm) == \
+        (1e-4, 0.1, 0.9, 0.999, 1000, 0.1, 1.0)
+    assert t.orderings == ORDERINGS and t.model_config().vision.frozen
+
+
+def test_nested_model_overrides_and_errors():
+    t = TC.get_train_config("tiny", model_overrides={"memory": {"mode": "no_memory"}, "remat": "full"}.items())
+    cfg = t.model_config()
+    assert cfg.memory.mode == "no_memory" and cfg.remat == "full"
+    assert TC.from_dict(json.loads(json.dumps(TC.to_dict(t)))).model_config() == cfg
+    with pytest.raises(ConfigError, match="MemoryConfig has no field"):
+        TC.get_train_config("tiny", model_overrides=(("memory", {"nope": 1}),)).model_config()
+    with pytest.raises(ConfigError, match="`microbatches`"):
+        TC.get_train_config("tiny", batch_size=15)
+    with pytest.raises(ConfigError, match="`orderings`"):
+        TC.get_train_config("tiny", orderings=("vqa_first", "sideways"))
+    with pytest.raises(ConfigError, match="`batch_size`"):
+        TC.get_train_config("tiny", batch_size=6, microbatches=2, orderings=ORDERINGS)
+    with pytest.raises(ConfigError, match="unknown training preset"):
+        TC.get_train_config("nope")
+
+
+def test_lr_schedule_warmup_then_cosine_to_floor():
+    t = TC.get_train_config("tiny", lr=1.0, warmup_steps=10, steps=110, min_lr_ratio=0.1)
+    f = S.lr_schedule(t)
+    v = np.asarray([float(f(s)) for s in range(111)])
+    np.testing.assert_allclose(v[:10], (np.arange(10) + 1) / 10, rtol=1e-6)
+    assert v[10] == pytest.approx(1.0) and v[110] == pytest.approx(0.1) and v[60] == pytest.approx(0.55)
+    assert np.all(np.diff(v[10:]) <= 1e-7)
+
+
+# ------------------------------------------------------------------------------------------------- data
+def test_random_source_is_deterministic_sharded_and_matches_the_spec():
+    cfg = TC.get_train_config("tiny").model_config()
+    full = RandomSource(cfg, 4, 2, seed=3)
+    halves = [RandomSource(cfg, 4, 2, seed=3, process_index=i, process_count=2) for i in range(2)]
+    a = next(full)
+    b = [next(h) for h in halves]
+    check_windows(cfg, a, 2)
+    for k in a:
+        np.testing.assert_array_equal(a[k], np.concatenate([b[0][k], b[1][k]]))
+    full.set_state({"index": 0, "seed": 3})
+    np.testing.assert_array_equal(next(full)["images"], a["images"])
+    with pytest.raises(ValueError, match="seed"):
+        full.set_state({"index": 0, "seed": 4})
+    bad = dict(a, past_states=a["past_states"][:, :, :8])
+    with pytest.raises(ValueError, match="past_states"):
+        check_windows(cfg, bad, 2)
+
+
+def test_action_statistics_moments_add_up():
+    cfg = TC.get_train_config("tiny").model_config()
+    wins = [random_windows(cfg, np.random.default_rng(i), 3, 2) for i in range(3)]
+    wins[1]["valid"][0, 1] = False  # a padding frame is not counted
+    whole = S.action_moments(wins)
+    parts = S.action_moments(wins[:1]) + S.action_moments(wins[1:])
+    np.testing.assert_allclose(whole, parts)
+    assert whole[0] == (3 * 3 * 2 - 1) * 20
+    stats = S.action_statistics(whole)
+    from mindvla_jax.model.action import action_targets
+    a = np.concatenate([np.asarray(action_targets(w["future_xy"][w["valid"]], w["past_states"][w["valid"]]))
+                        for w in wins]).reshape(-1, 6)
+    np.testing.assert_allclose(stats["mean"], a.mean(0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(stats["std"], a.std(0), rtol=1e-3)
+
+
+def test_orderings_partition_every_batch(monkeypatch):
+    """Each ordering gets its static slice; together they cover every sample once, and the rng decides which
+    samples land where (sample i carries the id 2**i, so a slice's loss sum spells out its members)."""
+    tcfg = TC.get_train_config("tiny", batch_size=8, microbatches=1, orderings=ORDERINGS,
+                               model_overrides=(("memory", {"enabled": False}),))
+    cfg = tcfg.model_config()
+
+    def fake_frame_loss(params, cfg_, batch, memory_tokens, ordering, rng, train=True):
+        b = batch["pose"].shape[0]
+        loss = jnp.mean(batch["pose"][:, 0])
+        return loss, {"loss_ar": loss, "loss_fm": loss, "hidden": jnp.zeros((b, 1, cfg_.hidden)),
+                      "hidden_valid": jnp.ones((b, 1), bool)}
+
+    monkeypatch.setattr(ST.M, "frame_loss", fake_frame_loss)
+    batch = random_windows(cfg, np.random.default_rng(0), 8, 2)
+    batch["pose"][:, :, 0] = (2.0 ** np.arange(8))[:, None]
+    batch = jax.tree.map(jnp.asarray, batch)
+
+    def members(key, shuffle=True):
+        _, m = ST.batch_loss({}, cfg, tcfg.replace(shuffle_orderings=shuffle), batch, key)
+        sets = [int(round(float(m[f"loss/{o}"]) * n)) for o, n in zip(tcfg.orderings, tcfg.ordering_sizes())]
+        return [sorted(i for i in range(8) if s >> i & 1) for s in sets]
+
+    seen = set()
+    for seed in range(4):
+        groups = members(jax.random.PRNGKey(seed))
+        assert sorted(i for g in groups for i in g) == list(range(8))
+        assert [len(g) for g in groups] == list(tcfg.ordering_sizes())
+        seen.add(tuple(map(tuple, groups)))
+    assert len(seen) > 1
+    assert members(jax.random.PRNGKey(0), shuffle=False) == [[0, 1], [2, 3], [4, 5], [6, 7]]
+
+
+# -------------------------------------------------------------------------------------------- optimizer
+def test_frozen_vision_is_outside_the_optimizer():
+    tcfg = TC.get_train_config("tiny", model_overrides=(("vision", {"frozen": True}),))
+    cfg = tcfg.model_config()
+    abstract = S.abstract_state(cfg, tcfg)
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(abstract["opt_state"])]
+    assert paths and not any("'vision'" in p or "'action_stats'" in p for p in paths)
+    assert any("'text'" in p for p in paths)
+    params = jax.tree.map(lambda a: jnp.ones(a.shape, a.dtype), abstract["params"])
+    opt = S.make_optimizer(cfg, tcfg, params)
+    updates, _ = jax.jit(opt.update)(params, opt.init(params), params)
+    assert all(float(jnp.abs(u).max()) == 0 for u in jax.tree.leaves(updates["vision"]))
+    assert all(float(jnp.abs(u).max()) == 0 for u in jax.tree.leaves(updates["action_stats"]))
+    assert float(jnp.abs(updates["text"]["embed"]["embedding"]).max()) > 0
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+def test_data_state_encoding_round_trips():
+    for state in ({"index": 3, "seed": 1}, b"\x00grain-bytes\xff"):
+        assert CK.decode_state(CK.encode_state(state)) == state
+
+
+def test_truncate_jsonl_drops_steps_after_the_checkpoint(tmp_path):
+    p = tmp_path / "metrics.jsonl"
+    p.write_text("".join(json.dumps({"step": s, "loss": 1.0}) + "\n" for s in range(1, 6)) + '{"step": 6, "lo')
+    truncate_jsonl(p, 3)
+    assert [r["step"] for r in read_jsonl(p)] == [1, 2, 3]
+
+
+def _toy_state(x: float):
+    return {"step": jnp.asarray(1, jnp.int32), "params": {"w": jnp.full((4, 2), x), "b": jnp.zeros(2)},
+            "opt_state": {"mu": jnp.zeros((4, 2))}, "rng": jnp.zeros(2, jnp.uint32)}
+
+
+def test_unfinalized_step_is_never_loaded(tmp_path):
+    src = RandomSource(TC.get_train_config("tiny").model_config(), 2, 1)
+    ck = CK.Checkpointer(tmp_path, keep=2)
+    ck.save(1, _toy_state(1.0), src, {"config.json": {"x": 1}})
+    ck.close()
+    tmp = tmp_path / "2.orbax-checkpoint-tmp-1234567"  # what a save killed half-way leaves behind
+    (tmp / "params").mkdir(parents=True)
+    (tmp / "params" / "junk").write_text("half-written")
+    ck = CK.Checkpointer(tmp_path)
+    assert ck.latest_step() == 1 and ck.all_steps() == [1]
+    target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), _toy_state(0.0))
+    state, assets = ck.restore(1, target, src)
+    assert float(state["params"]["w"][0, 0]) == 1.0 and assets["config.json"] == {"x": 1}
+    ck.close()
+
+
+def test_restore_mismatch_is_one_clear_error(tmp_path):
+    src = RandomSource(TC.get_train_config("tiny").model_config(), 2, 1)
+    ck = CK.Checkpointer(tmp_path)
+    ck.save(1, _toy_state(1.0), src, {})
+    ck.wait()
+    target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), _toy_state(0.0))
+    target["params"] = {"w": jax.ShapeDtypeStruct((4, 3), jnp.float32), "extra": jax.ShapeDtypeStruct((5,), jnp.float32)}
+    with pytest.raises(CK.CheckpointMismatchError) as e:
+        ck.restore(1, target, src)
+    msg = str(e.value)
+    assert "3 problems" in msg
+    assert "missing in checkpoint: extra (5,)" in msg
+    assert "unexpected in checkpoint: b (2,)" in msg
+    assert "shape mismatch at w: checkpoint (4, 2), model (4, 3)" in msg
+    ck.close()
+
+
+# ----------------------------------------------------------------------------------- compiled training
+@pytest.mark.slow
+def test_stop_and_resume_is_exact(tmp_path):
+    """Six steps straight == three steps, a stop, three more (losses, gradient norms and data order)."""
+    _, ref, ref_seen = straight_run()
+    tcfg = TC.get_train_config("tiny")
+    dev = jax.devices()[:1]
+    s1 = trainer.train(tcfg, tmp_path, mesh_spec="fsdp=1", devices=dev, stop_after=3, progress=False,
+                       compilation_cache=compile_cache())
+    assert s1["step"] == 3 and s1["stopped"] == "stop_after"
+    src = Recorder(trainer.make_source(tcfg, tcfg.model_config()))
+    s2 = trainer.train(tcfg, tmp_path, mesh_spec="fsdp=1", devices=dev, source=src, progress=False)
+    assert s2["step"] == 6 and s2["stopped"] == "done"
+    recs = read_jsonl(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(recs[3:], ref[3:]):
+        assert rel(a["loss"], b["loss"]) < 1e-6 and rel(a["grad_norm"], b["grad_norm"]) < 1e-6
+    assert tuple(src.seen) == ref_seen[3:]
+    assert all(k in recs[0] for k in ("loss", "loss_ar", "loss_fm", "lr", "grad_norm", "tokens_per_s"))
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    assets = CK.Checkpointer(tmp_path / "checkpoints").mngr.restore(
+        6, args=CK.ocp.args.Composite(assets=CK.AssetsRestore()))["assets"]
+    assert assets["config.json"]["train"]["name"] == "tiny"
+    assert len(assets["action_stats.json"]["std"]) == 6 and min(assets["action_stats.json"]["std"]) > 0
+
+
+@pytest.mark.slow
+def test_nan_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
+    tcfg = TC.get_train_config("tiny")
+    straight_run()  # compiled once, shared
+
+    class PoisonAt5(Recorder):
+        def __next__(self):
+            b = next(self.inner)
+            if self.inner.index == 5:
+                b = dict(b, future_xy=np.full_like(b["future_xy"], np.nan))
+            return b
+
+    src = PoisonAt5(trainer.make_source(tcfg, tcfg.model_config()))
+    with pytest.raises(trainer.NonFiniteLossError, match=r"step 5: the loss is nan") as e:
+        trainer.train(tcfg, tmp_path, mesh_spec="fsdp=1", devices=jax.devices()[:1], source=src, progress=False)
+    assert "last good checkpoint is step 3" in str(e.value)
+    ck = CK.Checkpointer(tmp_path / "checkpoints")
+    assert ck.all_steps() == [3]
+    _, abstract, shardings, _, _ = trainer._setup(tcfg, trainer.resolve_mesh("fsdp=1", jax.devices()[:1]))
+    state, _ = ck.restore(3, S.with_shardings(abstract, shardings))
+    assert int(state["step"]) == 3
+    assert all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(state["params"]))
+    ck.close()
+
+
+def _wait_for(pred, proc, timeout=300.0):
+    t0 = time.time()
+    while not pred():
+        if proc.poll() is not None:
+            raise AssertionError(f"training exited early ({proc.returncode}):\n{proc.stdout.read()}")
+        if time.time() - t0 > timeout:
+            proc.kill()
+            raise AssertionError("timed out waiting for the training subprocess")
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_sigterm_and_sigkill_resume_exactly(tmp_path):
+    """SIGTERM saves and exits; SIGKILL loses only what came after the last complete checkpoint (an
+    unfinalized step directory is ignored); the final run equals the uninterrupted one."""
+    _, ref, _ = straight_run()
+    env = subprocess_env()
+    helper = [sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path)]
+    ckdir = tmp_path / "checkpoints"
+    metrics = tmp_path / "metrics.jsonl"
+
+    def logged():
+        return [r["step"] for r in read_jsonl(metrics)] if metrics.exists() else []
+
+    # 1. SIGTERM while step 4 waits for its batch: a checkpoint is written at that step and the process exits 0.
+    p = subprocess.Popen(helper + ["--delay-after", "3", "--delay", "2.0"], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    _wait_for(lambda: (ckdir / "3").is_dir() and 3 in logged(), p)
+    p.send_signal(signal.SIGTERM)
+    out = p.communicate(timeout=120)[0]
+    assert p.returncode == 0, out
+    summary = json.loads(out.strip().splitlines()[-1])
+    k = summary["step"]
+    assert summary["stopped"] == "sigterm" and 4 <= k <= 5 and (ckdir / str(k)).is_dir(), summary
+    if k == 4:
+        # 2. Resume, SIGKILL once step 5 is logged (step 6 waits for its batch), plant a half-written step.
+        p = subprocess.Popen(helper + ["--delay-after", "5", "--delay", "3.0"], env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
+        _wait_for(lambda: 5 in logged(), p)
+        p.kill()
+        p.wait(timeout=60)
+        assert CK.Checkpointer(ckdir).latest_step() == 4
+    (ckdir / "6.orbax-checkpoint-tmp-99").mkdir()
+    # 3. Resume to the end: equal to the uninterrupted run.
+    done = subprocess.run(helper, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"resumed from {ckdir / str(k)}" in done.stdout + done.stderr
+    recs = read_jsonl(metrics)
+    assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(recs, ref):
+        assert rel(a["loss"], b["loss"]) < 1e-6 and rel(a["grad_norm"], b["grad_norm"]) < 1e-6
