@@ -372,3 +372,13 @@ def test_pipeline_reads_the_synthetic_data(data):
             np.array([wod_intent_to_class(i) for i in s["intent"]])]).all()
         # every answer fits synth-tiny's answer length uncut: decoding gives the sidecar text back
         assert [encoder.decode(ids) for ids in s["answer_ids"]] == list(s["answer"])
+
+
+def test_generate_dataset_writes_the_splits_the_trainer_reads(tmp_path):
+    from mindvla_jax.data.synthetic import generate_dataset
+    from mindvla_jax.train.trainer import split_dir
+
+    out = generate_dataset(tmp_path, seed=2, sequences={"train": 1, "val": 1}, cameras=["FRONT"], image_size=(16, 16),
+                           frames_per_sequence=10, workers=1, supersample=1, report=False)
+    assert set(out) == {"train", "val"} and all(v["frames"] == 10 for v in out.values())
+    assert any(split_dir(tmp_path, "val").glob("*.tfrecord")) and (tmp_path / "tokenizer" / "tokenizer.json").is_file()

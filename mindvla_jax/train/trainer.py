@@ -112,8 +112,7 @@ def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
         if jax.process_index() == 0:
             from mindvla_jax.data import synthetic
 
-            kw = {"num_sequences": tcfg.synth_sequences} if tcfg.synth_sequences else {}
-            synthetic.generate(root, seed=tcfg.seed, **kw)
+            synthetic.generate_dataset(root, seed=tcfg.seed, sequences=tcfg.synth_sequences or None)
             (root / "DONE").write_text("ok\n")
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils

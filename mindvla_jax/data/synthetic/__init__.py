@@ -30,6 +30,6 @@ See ``docs/synthetic.md`` for the rules (probes, rated trajectories, intent clas
 """
 
 from mindvla_jax.data.synthetic.frames import generate_sequence
-from mindvla_jax.data.synthetic.generate import generate
+from mindvla_jax.data.synthetic.generate import generate, generate_dataset
 
-__all__ = ["generate", "generate_sequence"]
+__all__ = ["generate", "generate_dataset", "generate_sequence"]

@@ -126,3 +126,13 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
         (out / "report.json").write_text(json.dumps(rep, indent=1))
         stats["report"] = rep
     return stats
+
+
+def generate_dataset(out_dir: str | os.PathLike, seed: int = 0, splits: Sequence[str] = ("train", "val"),
+                     sequences: int | dict | None = None, **kw) -> dict:
+    """Generate several splits into one data set root (the trainer's first-use call).
+
+    ``sequences``: None (defaults per split), an int (the train split's count; the others keep their
+    defaults) or {split: count}. Other keywords go to :func:`generate`. Returns {split: stats}."""
+    counts = sequences if isinstance(sequences, dict) else {"train": sequences} if sequences else {}
+    return {split: generate(out_dir, counts.get(split), seed, split, **kw) for split in splits}
