@@ -54,6 +54,7 @@ class Agent:
     _event: int = 0
     _hold_until: float = -1.0
     _braking: bool = False
+    _return_d: float | None = None
 
     @property
     def is_cross(self) -> bool:
@@ -117,6 +118,7 @@ def agent_step(ag: Agent, t: float, snap: Snapshot, leaders: np.ndarray, ego: Mo
             ag.triggered = True
             st.shift = LaneShift(st.s, st.d_ref(), ag.d_after, max(20.0, 1.8 * st.v))
             ag.params = DriverParams(**{**ag.params.__dict__, "speed_factor": ag.factor_after})
+    _merge_around_closures(ag, leaders)
     seen = perceive(ag.route.path, snap, st.x, st.y, st.s, peds_only=True)
     seen.veh = leaders[:, :4]
     a, kind = longitudinal(st, ag.route, ag.length / 2, t, snap, seen, ag.params, is_cross=ag.is_cross)
@@ -128,6 +130,29 @@ def agent_step(ag: Agent, t: float, snap: Snapshot, leaders: np.ndarray, ego: Mo
     st.x, st.y, st.yaw = ag.pose()
     if st.s >= ag.route.path.length - 1.0:
         ag.alive = False
+
+
+def _merge_around_closures(ag: Agent, leaders: np.ndarray) -> None:
+    """Route vehicles in a closed lane merge into the lane next to it once that is clear, and back after."""
+    st = ag.st
+    if not ag.route.closures or not st.shift.done(st.s):
+        return
+    for c0, c1, dc in ag.route.closures:
+        if abs(st.shift.d_to - dc) < 0.5 and c0 - 60.0 < st.s < c1:
+            target = dc - 3.5
+            near = leaders[(np.abs(leaders[:, 1] - target) < 2.5) & (leaders[:, 0] > st.s - 15.0) &
+                           (leaders[:, 0] < st.s + 20.0)] if len(leaders) else leaders
+            if not len(near):
+                ag._return_d = dc
+                st.shift = LaneShift(st.s, st.d_ref(), target, max(25.0, 2.5 * st.v))
+            return
+        if ag._return_d is not None and st.s > c1 + 10.0 and abs(st.shift.d_to - (dc - 3.5)) < 0.5:
+            near = leaders[(np.abs(leaders[:, 1] - dc) < 2.5) & (leaders[:, 0] > st.s - 15.0) &
+                           (leaders[:, 0] < st.s + 20.0)] if len(leaders) else leaders
+            if not len(near):
+                st.shift = LaneShift(st.s, st.d_ref(), ag._return_d, max(25.0, 2.5 * st.v))
+                ag._return_d = None
+            return
 
 
 def _brake_event(ag: Agent, t: float, a: float) -> float:

@@ -34,8 +34,8 @@ from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.objects import LIGHT_ID, PED_ID, SIGN_ID, Furniture, frame_boxes
 from mindvla_jax.data.synthetic.planner import CORRIDOR, EGO_FRONT, OBSTACLES, Route, replay_seen, rollout, route_for
-from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, Alternative, barrier_boxes,
-                                               rated_alternatives, to_waypoints)
+from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, barrier_boxes, rated_alternatives,
+                                               to_waypoints)
 from mindvla_jax.data.synthetic.render import CameraRig
 from mindvla_jax.data.synthetic.road import GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms
 from mindvla_jax.data.synthetic.scenario import CLUSTERS, Scenario, build_scenario

@@ -65,6 +65,10 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
         raise ValueError(f"sequences must be >= 1, got {n}")
     if sequences_per_shard < 1:
         raise ValueError(f"sequences_per_shard must be >= 1, got {sequences_per_shard}")
+    if frames_per_sequence < 1:
+        raise ValueError(f"frames_per_sequence must be >= 1, got {frames_per_sequence}")
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
     cameras = list(cameras)
     CameraRig(cameras, tuple(image_size), supersample)            # validate the options before forking
     root = Path(out_dir)

@@ -29,9 +29,13 @@ trajectory's geometry alone by :func:`intent20` (first matching rule wins):
 3. ``u_turn_left/right``: the final heading differs from the initial one by >= 150 deg.
 4. ``turn_left/right_from_stop``: >= 45 deg with an initial speed < 1 m/s; 5. ``turn_left/right``: >= 45 deg.
 6. ``curve_left/right``: 12-45 deg.
-7. ``lane_change_left/right``: the end heading is within 5 deg of the start and the lateral offset not
-   explained by a circular arc through the end pose, ``y_end - x_end tan(dpsi / 2)``, is >= 2 m;
-   8. ``nudge_left/right``: the same with 1-2 m.
+7. ``lane_change_left/right``: the end heading is within 5 deg of the start, the heading (detrended by the
+   line from the initial to the final heading along the path) swerves >= 2 deg towards one side and comes
+   back, and the lateral offset not explained by a circular arc through the end pose,
+   ``y_end - x_end tan(dpsi / 2)``, is >= 2 m to that side; 8. ``nudge_left/right``: the same with 1-2 m.
+   Geometry alone cannot tell a lane change from a change of curvature (a curve running into a straight), so
+   on curved roads these two classes are approximate; rules 3-6 come first, so a lane change that ends in a
+   turn is labelled by the turn.
 9. ``starting`` (initial speed < 1 m/s), ``stopping`` (final < 0.5 m/s), ``accelerating`` / ``decelerating``
    (final minus initial speed >= +2 / <= -2 m/s), ``creeping`` (never above 3 m/s), otherwise ``cruising``.
 """
@@ -92,9 +96,14 @@ def intent20(future_xy: np.ndarray, v0: float, dt: float = 0.25) -> int:
     x_end, y_end = pts[-1]
     shift = y_end - x_end * math.tan(dpsi / 2)
     lside = "left" if shift > 0 else "right"
-    if a < 5.0 and abs(shift) >= 2.0:
+    # a lane change is a heading excursion towards the side of the shift that comes back (detrended by the
+    # straight line from the initial to the final heading along the path)
+    s_cum = np.concatenate([[0.0], np.cumsum(dist[moving])])
+    excursion = (heads - dpsi * s_cum / max(s_cum[-1], 1e-6)) * (1.0 if shift > 0 else -1.0)
+    swerve = a < 5.0 and math.degrees(float(excursion.max())) >= 2.0
+    if swerve and abs(shift) >= 2.0:
         return INTENT20.index(f"lane_change_{lside}")
-    if a < 5.0 and abs(shift) >= 1.0:
+    if swerve and abs(shift) >= 1.0:
         return INTENT20.index(f"nudge_{lside}")
     if v0 < 1.0:
         return INTENT20.index("starting")

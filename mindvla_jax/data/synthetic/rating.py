@@ -35,7 +35,7 @@ from mindvla_jax.data.synthetic.planner import (EGO_FRONT, EGO_WIDTH, DriverPara
                                                 replay_seen, rollout)
 from mindvla_jax.data.synthetic.render import BARRIER, Boxes
 from mindvla_jax.data.synthetic.road import LANE_WIDTH, World
-from mindvla_jax.data.synthetic.simulate import STATE_STEPS, SimLog, _obb_overlap, ego_box
+from mindvla_jax.data.synthetic.simulate import STATE_STEPS, SimLog, obb_overlap, ego_box
 
 RATED_EVERY = 10          # frames
 HORIZON_STEPS = 100       # 5 s at 20 Hz
@@ -62,17 +62,17 @@ def violation(poses: np.ndarray, k: int, log: SimLog, world: World, barriers: Bo
         for i in np.nonzero(log.veh[kk, :, 5] > 0.5)[0]:
             v = log.veh[kk, i]
             dx, dy = v[0] - c[0], v[1] - c[1]
-            if dx * dx + dy * dy < 100.0 and dx * fwd[0] + dy * fwd[1] > 0.0 and _obb_overlap(
+            if dx * dx + dy * dy < 100.0 and dx * fwd[0] + dy * fwd[1] > 0.0 and obb_overlap(
                     c, h, half, v[:2], v[2], (log.veh_size[i, 0] / 2, log.veh_size[i, 1] / 2)):
                 return "collision", j * log.dt
         for i in range(log.ped.shape[1]):
             p = log.ped[kk, i]
-            if (p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2 < 36.0 and _obb_overlap(
+            if (p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2 < 36.0 and obb_overlap(
                     c, h, half, p[:2], 0.0, (log.ped_size[i, 0] / 2, log.ped_size[i, 1] / 2)):
                 return "collision", j * log.dt
         for i in range(len(barriers.kind)):
             b = barriers.centre[i]
-            if (b[0] - c[0]) ** 2 + (b[1] - c[1]) ** 2 < 25.0 and _obb_overlap(
+            if (b[0] - c[0]) ** 2 + (b[1] - c[1]) ** 2 < 25.0 and obb_overlap(
                     c, h, half, b[:2], barriers.yaw[i], barriers.half[i, :2]):
                 return "collision", j * log.dt
         front = (x + EGO_FRONT * fwd[0], y + EGO_FRONT * fwd[1])

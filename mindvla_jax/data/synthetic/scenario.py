@@ -25,9 +25,9 @@ import numpy as np
 
 from mindvla_jax.data.synthetic.agents import PED_COLOURS, VEHICLE_COLOURS, Agent, Pedestrian
 from mindvla_jax.data.synthetic.planner import DriverParams, LaneShift, MoverState, Route, route_for
-from mindvla_jax.data.synthetic.road import (ARM_LENGTH, GO_LEFT, LANE_WIDTH, SHOULDER, STOP_OFFSET, Closure,
-                                             Crosswalk, RoadStyle, World, arms, build_world, draw_limits,
-                                             free_spot, kmh_to_ms, left_normal, path_from_points, right_normal)
+from mindvla_jax.data.synthetic.road import (ARM_LENGTH, LANE_WIDTH, SHOULDER, STOP_OFFSET, Closure, Crosswalk,
+                                             RoadStyle, World, arms, build_world, draw_limits, free_spot, kmh_to_ms,
+                                             path_from_points, right_normal)
 
 CLUSTERS = ("intersection", "pedestrian", "cut_in", "multi_lane_maneuver", "single_lane_maneuver", "construction")
 EGO_START_S = 40.0

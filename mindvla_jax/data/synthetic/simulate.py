@@ -127,7 +127,7 @@ def sequence_duration(frames: int) -> float:
 # ------------------------------------------------------------------------------------------------ safety checks
 
 
-def _obb_overlap(c1, yaw1, half1, c2, yaw2, half2) -> bool:
+def obb_overlap(c1, yaw1, half1, c2, yaw2, half2) -> bool:
     """Separating-axis test of two oriented rectangles (centre, heading, half extents)."""
     axes = [(math.cos(yaw1), math.sin(yaw1)), (-math.sin(yaw1), math.cos(yaw1)),
             (math.cos(yaw2), math.sin(yaw2)), (-math.sin(yaw2), math.cos(yaw2))]
@@ -157,12 +157,12 @@ def collisions(poses: np.ndarray, steps: np.ndarray, log: SimLog) -> list[tuple[
         c, h, half = ego_box(x, y, yaw)
         for j in np.nonzero(log.veh[k, :, 5] > 0.5)[0]:
             v = log.veh[k, j]
-            if math.hypot(v[0] - c[0], v[1] - c[1]) < 10.0 and _obb_overlap(
+            if math.hypot(v[0] - c[0], v[1] - c[1]) < 10.0 and obb_overlap(
                     c, h, half, v[:2], v[2], (log.veh_size[j, 0] / 2, log.veh_size[j, 1] / 2)):
                 hits.append((int(k), "vehicle", int(log.veh_id[j])))
         for j in range(log.ped.shape[1]):
             p = log.ped[k, j]
-            if math.hypot(p[0] - c[0], p[1] - c[1]) < 6.0 and _obb_overlap(
+            if math.hypot(p[0] - c[0], p[1] - c[1]) < 6.0 and obb_overlap(
                     c, h, half, p[:2], 0.0, (log.ped_size[j, 0] / 2, log.ped_size[j, 1] / 2)):
                 hits.append((int(k), "pedestrian", j))
     return hits
