@@ -19,7 +19,7 @@ cluster                     what it adds
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -54,7 +54,6 @@ class Scenario:
     agents: list[Agent]
     peds: list[Pedestrian]
     duration: float
-    signs: list = field(default_factory=list)
 
 
 def build_scenario(rng: np.random.Generator, cluster: str, duration: float) -> Scenario:
