@@ -104,17 +104,25 @@ def synthetic_dir(tcfg: TrainConfig) -> Path:
 
 
 def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
-    """Generate the synthetic driving data into the cache directory on first use (process 0 writes)."""
+    """Generate the synthetic driving data (train split and the eval split) into the cache directory on first
+    use, with the model's cameras and image size (process 0 writes, the others wait). A split is complete
+    when the generator has written its ``stats.json`` (last), so an interrupted generation is redone."""
     import jax
 
     root = synthetic_dir(tcfg)
-    if not (root / "DONE").exists():
+    splits = ("train", tcfg.eval_split)
+    if any(not (root / sp / "stats.json").is_file() for sp in splits):
         if jax.process_index() == 0:
-            from mindvla_jax.data import synthetic
+            from mindvla_jax.data.pipeline import default_cameras
+            from mindvla_jax.data.synthetic.generate import generate
 
-            kw = {"num_sequences": tcfg.synth_sequences} if tcfg.synth_sequences else {}
-            synthetic.generate(root, seed=tcfg.seed, **kw)
-            (root / "DONE").write_text("ok\n")
+            tk = tcfg.model_config().tokens
+            for sp in splits:
+                if (root / sp / "stats.json").is_file():
+                    continue
+                print(f"generating synthetic {sp} data into {root / sp} (once) ...", flush=True)
+                generate(root, sequences=tcfg.synth_sequences or None, seed=tcfg.seed, split=sp,
+                         cameras=default_cameras(tk.num_views), image_size=tuple(tk.image_size))
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 
@@ -381,9 +389,11 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
 
 
 # ------------------------------------------------------------------------------------------------ dry run
-def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path | None = None) -> dict:
+def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path | None = None,
+            compilation_cache: str | None = None) -> dict:
     """Compile the train step ahead of time for the mesh (abstract state, nothing allocated) and report
-    per-device memory from the compiled executable's ``memory_analysis()``."""
+    per-device memory from the compiled executable's ``memory_analysis()``. With a compilation cache the
+    executable is stored, so a training run on the same mesh loads it instead of compiling again."""
     import jax
     import numpy as np
 
@@ -392,6 +402,7 @@ def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path
     from mindvla_jax.train import step as ST
     from mindvla_jax.train.source import window_spec
 
+    _enable_compilation_cache(compilation_cache)
     spec = tcfg.mesh if mesh_spec is None else mesh_spec
     n = int(np.prod(list(parse_mesh(spec).values())))
     devices = jax.devices()
@@ -407,8 +418,10 @@ def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path
     batch = {k: jax.ShapeDtypeStruct(shape, dtype, sharding=bsh)
              for k, (shape, dtype) in window_spec(cfg, tcfg.batch_size, tcfg.window).items()}
     rng = jax.ShapeDtypeStruct((2,), np.uint32)
+    print(f"dry run: lowering the {tcfg.name} train step for mesh {dict(mesh.shape)} ...", flush=True)
     lowered = step_fn.lower(S.with_shardings(abstract, shardings), batch, rng)
     t_lower = time.perf_counter() - t0
+    print(f"dry run: lowered in {t_lower:.1f} s; compiling ...", flush=True)
     compiled = lowered.compile()
     t_compile = time.perf_counter() - t0 - t_lower
 
@@ -435,11 +448,18 @@ def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path
     return report
 
 
+def _human(b: int) -> str:
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if b >= scale:
+            return f"{b / scale:9.2f} {unit}"
+    return f"{b:9d} B"
+
+
 def _print_dry_run(r: dict) -> None:
-    gib = lambda b: f"{b / 2**30:8.3f} GiB"
+    gib = _human
     print(f"dry run: {r['config']} ({r['model']}, {r['parameters'] / 1e6:.1f} M parameters) on "
           f"{r['devices']} x {r['platform']} devices, mesh {r['mesh']}")
-    print(f"  lowered in {r['lower_s']} s, compiled in {r['compile_s']} s")
+    print(f"  lowered in {r['lower_s']} s, compiled in {r['compile_s']} s (this machine)")
     print(f"  per device: parameters {gib(r['param_bytes_per_device'])}, optimizer state "
           f"{gib(r['opt_state_bytes_per_device'])}")
     for k in ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
@@ -500,7 +520,7 @@ def cli(argv: list[str]) -> int:
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                        f" --xla_force_host_platform_device_count={n}").strip()
         try:
-            report = dry_run(tcfg, spec, args.workdir)
+            report = dry_run(tcfg, spec, args.workdir, args.compilation_cache)
         except (ValueError, ConfigError) as e:
             print(f"mindvla train --dry-run: {e}", file=sys.stderr)
             return 2

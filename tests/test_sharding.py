@@ -1,0 +1,109 @@
+"""Sharded training: the rules table on the train state, 8 simulated devices (data=2, fsdp=4) against one, the
+ahead-of-time dry run, and two processes on localhost against one process.
+
+Multi-device runs happen in subprocesses with ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` so this
+process keeps its single device; the one-device reference is :func:`_train_helpers.straight_run`.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+
+import jax
+import pytest
+from jax.sharding import PartitionSpec as P
+
+from _train_helpers import ROOT, rel, straight_run, subprocess_env
+from mindvla_jax.sharding import make_mesh
+from mindvla_jax.train import config as TC
+from mindvla_jax.train import state as S
+from mindvla_jax.train.logging import read_jsonl
+
+
+def test_optimizer_moments_follow_their_parameters():
+    tcfg = TC.get_train_config("tiny")
+    cfg = tcfg.model_config()
+    mesh = make_mesh(devices=jax.devices()[:1])
+    abstract = S.abstract_state(cfg, tcfg)
+    sh = S.state_shardings(cfg, tcfg, mesh, abstract)
+    emb = sh["params"]["text"]["embed"]["embedding"].spec
+    assert "fsdp" in jax.tree.leaves(tuple(emb))
+    adam = sh["opt_state"].inner_states["train"].inner_state[1][0]
+    assert adam.mu["text"]["embed"]["embedding"].spec == emb
+    assert adam.nu["text"]["layers"]["layer_0"]["group_0"]["q_proj"]["kernel"].spec == \
+        sh["params"]["text"]["layers"]["layer_0"]["group_0"]["q_proj"]["kernel"].spec
+    assert adam.count.spec == P() and sh["step"].spec == P() and sh["rng"].spec == P()
+
+
+def _run(cmd, env, timeout=600):
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return out
+
+
+@pytest.mark.slow
+def test_eight_devices_match_one_and_dry_run(tmp_path):
+    """data=2 x fsdp=4 on 8 simulated CPU devices: the first steps' losses and gradient norms equal one
+    device's within 1e-5, parameters are really sharded (a device holds about a quarter), and the dry run
+    compiles the same step ahead of time and reports its memory."""
+    _, ref, _ = straight_run()
+    env = subprocess_env(devices=8)
+    # The dry run goes first: it compiles the 8-device step into the shared cache that the training run loads.
+    dry = _run([sys.executable, "-m", "mindvla_jax", "train", "--config", "tiny", "--mesh", "data=2,fsdp=4",
+                "--dry-run", "--workdir", str(tmp_path / "dry")], env)
+    report = json.loads((tmp_path / "dry" / "dry_run.json").read_text())
+    assert "per device" in dry.stdout and report["devices"] == 8 and report["mesh"]["fsdp"] == 4
+    assert report["temp_size_in_bytes"] > 0 and report["argument_size_in_bytes"] > 0
+    total = report["parameters"] * 4
+    assert 0.2 < report["param_bytes_per_device"] / total < 0.35
+
+    out = _run([sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path / "w"), "--mesh",
+                "data=2,fsdp=4", "--stop-after", "3"], env)
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["mesh"] == {"data": 2, "fsdp": 4, "tensor": 1}
+    assert 0.2 < summary["param_bytes_device0"] / summary["param_bytes_total"] < 0.35
+    assert summary["param_bytes_total"] == total
+    recs = read_jsonl(tmp_path / "w" / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3]
+    for a, b in zip(recs, ref[:3]):
+        assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_match_one_process(tmp_path):
+    """jax.distributed over two CPU processes (gloo collectives), each reading its half of every batch and
+    saving its own data-iterator state: the losses are the single-process ones."""
+    _, ref, _ = straight_run()
+    port = _free_port()
+    procs = []
+    for i in range(2):
+        env = subprocess_env()
+        env.update(MINDVLA_COORDINATOR=f"localhost:{port}", MINDVLA_NUM_PROCESSES="2", MINDVLA_PROCESS_ID=str(i))
+        procs.append(subprocess.Popen([sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path),
+                                       "--stop-after", "3"], env=env, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True))
+    outs = []
+    for p in procs:
+        try:
+            outs.append(p.communicate(timeout=600)[0])
+        finally:
+            if p.poll() is None:
+                p.kill()
+    assert all(p.returncode == 0 for p in procs), "\n".join(o[-3000:] for o in outs)
+    summary = json.loads(outs[0].strip().splitlines()[-1])
+    assert summary["mesh"]["fsdp"] == 2 and summary["param_bytes_device0"] < summary["param_bytes_total"]
+    recs = read_jsonl(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3]
+    for a, b in zip(recs, ref[:3]):
+        assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5
+    data = sorted(p.name for p in (tmp_path / "checkpoints" / "3" / "data").glob("process_*.json"))
+    assert data == ["process_0-of-2.json", "process_1-of-2.json"]
