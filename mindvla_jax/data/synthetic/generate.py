@@ -74,8 +74,8 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     root = Path(out_dir)
     out = root / split
     out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob(f"{split}-*-of-*.tfrecord*"):
-        old.unlink()
+    for old in [*out.glob(f"{split}-*-of-*.tfrecord*"), out / "stats.json"]:
+        old.unlink(missing_ok=True)
     if not (root / "tokenizer" / "tokenizer.json").is_file():
         save_tokenizer(root / "tokenizer")
     workers = min(n, os.cpu_count() or 1, 2) if workers is None else max(1, int(workers))
@@ -123,11 +123,13 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
              "red_light_runs": sum(s["red_light_runs"] for s in per_seq),
              "max_over_limit": max(s["max_over_limit"] for s in per_seq),
              "per_sequence": per_seq}
-    (out / "stats.json").write_text(json.dumps(stats, indent=1))
     if report:
         from mindvla_jax.data.synthetic.report import reference_report
         rep = reference_report(merged)
         (out / "report.json").write_text(json.dumps(rep, indent=1))
+    # stats.json is written last: its presence marks a complete split (the trainer relies on it)
+    (out / "stats.json").write_text(json.dumps(stats, indent=1))
+    if report:
         stats["report"] = rep
     return stats
 
