@@ -6,7 +6,7 @@ Layout under ``out_dir``::
     <split>/<split>-00000-of-00006.tfrecord ...   E2EDFrame records, whole sequences per shard
     <split>/labels.jsonl             label sidecar (mindvla_jax.data.labels format)
     <split>/report.json              reference numbers (constant velocity, logged future)
-    <split>/stats.json               generation statistics and the driving self-checks
+    <split>/stats.json               generation statistics and the driving self-checks (written last)
 
 Everything is a function of ``(seed, split, sequence index)`` and the rendering options: sequences are
 generated independently (in a process pool when ``workers > 1``, results consumed in order), so the shards are
