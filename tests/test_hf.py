@@ -273,10 +273,11 @@ def test_driving_prompt_format(tmp_path):
     assert (tokens.pad_id, tokens.answer_start_id, tokens.eos_id) == (154, 155, 156)
     assert tokens.intent_token_ids == (157, 158, 159)
     assert prompt.image_placeholder_ids(tokens, 3) == [152, 150, 150, 150, 153]
-    q, qm = prompt.encode_question(tok, tokens, "what should the car do ?")
-    assert q.tolist() == [1, 2, 3, 4, 5, 6, 154, 154] and qm.sum() == 6
-    a, am = prompt.encode_answer(tok, tokens, 1, "turn left . slow down")
-    assert a.tolist() == [155, 158, 7, 8, 156] and am.all()  # truncated, eos kept
+    enc = prompt.prompt_encoder(tok, tokens)
+    out = enc.encode("what should the car do ?", "<|intent_left|> turn left . slow down")
+    assert out["question_ids"].tolist() == [1, 2, 3, 4, 5, 6, 154, 154] and out["question_mask"].sum() == 6
+    assert out["answer_ids"].tolist() == [155, 158, 7, 8, 156] and out["answer_mask"].all()  # eos kept
+    assert enc.decode_intent(out["answer_ids"]) == 1
     with pytest.raises(ValueError, match="embedding table"):
         prompt.add_intent_tokens(tok, vocab_size=158)
 

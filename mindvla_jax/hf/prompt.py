@@ -1,11 +1,12 @@
 """Tokenizer of a local Hugging Face checkpoint and the driving prompt format on top of it.
 
-The project's format (:mod:`mindvla_jax.data.prompt`): the model places the vision tokens of each view
-(``<|vision_start|>`` + n x ``<|image_pad|>`` + ``<|vision_end|>``, n = tokens per view); the question is
-plain text ids; the answer is ``[answer_start, intent token, answer words..., eos]``. With the Qwen3-VL
-tokenizer, answer start and eos are ``<|im_start|>`` and ``<|im_end|>``, padding is ``<|endoftext|>``, and the
-intent tokens (``<|intent_straight|>``...) are added as special tokens: Qwen's embedding table has spare rows
-beyond the tokenizer's vocabulary, so no resize is needed.
+The project's format (:mod:`mindvla_jax.data.prompt`, whose ``PromptEncoder`` turns question/answer strings
+into ids): the model places the vision tokens of each view (``<|vision_start|>`` + n x ``<|image_pad|>`` +
+``<|vision_end|>``, n = tokens per view); the question is plain text ids; the answer is
+``[answer_start, intent token, answer words..., eos]``. :func:`token_config` fills the TokenConfig ids from a
+Qwen3-VL tokenizer: answer start and eos are ``<|im_start|>`` and ``<|im_end|>``, padding is ``<|endoftext|>``,
+and the intent tokens (``<|intent_straight|>``...) are added as special tokens (Qwen's embedding table has spare
+rows beyond the tokenizer's vocabulary, so no resize is needed).
 
 :func:`chat_prompt` builds the stock Qwen chat prompt with images expanded exactly as ``Qwen3VLProcessor``
 expands them, for zero-shot use of a pretrained checkpoint.
@@ -14,8 +15,6 @@ expands them, for zero-shot use of a pretrained checkpoint.
 from __future__ import annotations
 
 import dataclasses
-
-import numpy as np
 
 from mindvla_jax.config import TokenConfig, VisionConfig
 from mindvla_jax.data.prompt import INTENT_TOKENS
@@ -95,29 +94,9 @@ def chat_prompt(question: str, n_tokens: list[int], answer: str | None = None) -
     return expand_image_placeholders(text, n_tokens)
 
 
-def _fit(ids: list[int], length: int, pad: int) -> tuple[np.ndarray, np.ndarray]:
-    ids = ids[:length]
-    out = np.full((length,), pad, np.int32)
-    out[:len(ids)] = ids
-    mask = np.zeros((length,), bool)
-    mask[:len(ids)] = True
-    return out, mask
+def prompt_encoder(tokenizer, tokens: TokenConfig):
+    """The data pipeline's :class:`~mindvla_jax.data.prompt.PromptEncoder` over this tokenizer (question and
+    answer id arrays; ``tokens`` from :func:`token_config`)."""
+    from mindvla_jax.data.prompt import PromptEncoder
 
-
-def encode_question(tokenizer, tokens: TokenConfig, question: str, length: int | None = None):
-    """Question ids [length] (right-padded with ``pad_id``, truncated) and their validity mask."""
-    ids = tokenizer.encode(question, add_special_tokens=False)
-    return _fit(ids, length or tokens.question_len, tokens.pad_id)
-
-
-def encode_answer(tokenizer, tokens: TokenConfig, intent_class: int, answer: str, length: int | None = None):
-    """Answer ids ``[answer_start, intent token, words..., eos]`` [length] and their mask. ``intent_class`` -1
-    (unknown) leaves the intent slot out. Truncation keeps the eos."""
-    length = length or tokens.answer_len
-    if not tokens.intent_token_ids:
-        raise ValueError("tokens.intent_token_ids is empty: build the TokenConfig with token_config()")
-    head = [tokens.answer_start_id]
-    if intent_class >= 0:
-        head.append(tokens.intent_token_ids[intent_class])
-    words = tokenizer.encode(answer, add_special_tokens=False)[:max(0, length - len(head) - 1)]
-    return _fit(head + words + [tokens.eos_id], length, tokens.pad_id)
+    return PromptEncoder(tokenizer, tokens)
