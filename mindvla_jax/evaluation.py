@@ -71,8 +71,11 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     rng = jax.random.PRNGKey(seed)
     rows: dict[str, list] = {}
     for n_batch, batch in enumerate(loader):
-        if max_sequences is not None and n_batch * ecfg.batch_size >= max_sequences:
-            break
+        if max_sequences is not None:
+            left = max_sequences - n_batch * ecfg.batch_size
+            if left <= 0:
+                break
+            batch = {k: v[:left] for k, v in batch.items()}
         b, w = batch["valid"].shape[:2]
         channel = empty_channel(cfg, b, cfg.hidden, jnp.float32)
         for i in range(w):
