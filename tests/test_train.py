@@ -60,7 +60,7 @@ def test_nested_model_overrides_and_errors():
     with pytest.raises(ConfigError, match="`orderings`"):
         TC.get_train_config("tiny", orderings=("vqa_first", "sideways"))
     with pytest.raises(ConfigError, match="`batch_size`"):
-        TC.get_train_config("tiny", batch_size=6, microbatches=2, orderings=ORDERINGS)
+        TC.get_train_config("tiny", batch_size=12, microbatches=2, orderings=ORDERINGS)
     with pytest.raises(ConfigError, match="unknown training preset"):
         TC.get_train_config("nope")
 
@@ -139,7 +139,10 @@ def test_orderings_partition_every_batch(monkeypatch):
         assert [len(g) for g in groups] == list(tcfg.ordering_sizes())
         seen.add(tuple(map(tuple, groups)))
     assert len(seen) > 1
-    assert members(jax.random.PRNGKey(0), shuffle=False) == [[0, 1], [2, 3], [4, 5], [6, 7]]
+    assert members(jax.random.PRNGKey(0), shuffle=False) == [[0, 4], [1, 5], [2, 6], [3, 7]]
+    # Each group of 4 neighbours (one device's rows) sends exactly one sample to every ordering.
+    for groups in seen:
+        assert all(sorted(i // 4 for i in g) == [0, 1] for g in groups)
 
 
 # -------------------------------------------------------------------------------------------- optimizer

@@ -94,9 +94,9 @@ class TrainConfig:
         _check(len(self.orderings) > 0 and all(o in ORDERINGS for o in self.orderings), "orderings",
                f"a non-empty subset of {ORDERINGS}, got {self.orderings}")
         _check(len(set(self.orderings)) == len(self.orderings), "orderings", f"duplicates in {self.orderings}")
-        _check(self.micro_batch >= len(self.orderings), "batch_size",
-               f"each microbatch ({self.micro_batch} samples) needs at least one sample per ordering "
-               f"({len(self.orderings)})")
+        _check(self.micro_batch % len(self.orderings) == 0, "batch_size",
+               f"each microbatch ({self.micro_batch} samples) must split evenly over the "
+               f"{len(self.orderings)} orderings")
         _check(0 <= self.warmup_steps, "warmup_steps", f"must be >= 0, got {self.warmup_steps}")
         _check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
         _check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
@@ -108,9 +108,8 @@ class TrainConfig:
         return self.batch_size // self.microbatches
 
     def ordering_sizes(self) -> tuple[int, ...]:
-        """Samples per ordering within one microbatch: an even split, the remainder to the first orderings."""
-        n, k = self.micro_batch, len(self.orderings)
-        return tuple(n // k + (1 if i < n % k else 0) for i in range(k))
+        """Samples per ordering within one microbatch (an even split)."""
+        return (self.micro_batch // len(self.orderings),) * len(self.orderings)
 
     def data_config(self, split: str = "train", batch_size: int | None = None) -> DataConfig:
         """The pipeline's DataConfig; ``batch_size`` is per process. Training repeats forever, shuffled."""
@@ -159,9 +158,10 @@ def _synth_tiny() -> TrainConfig:
 
 
 def _wod_qwen3vl_2b() -> TrainConfig:
-    # 8 x H200 in the paper (ZeRO-2 there; fully sharded parameters and optimizer state here).
+    # 8 x H200 in the paper (ZeRO-2 there; fully sharded parameters and optimizer state here). A microbatch of
+    # 32 windows puts one window of every ordering on each of the 8 devices.
     return TrainConfig(name="wod-qwen3vl-2b", model="qwen3vl-2b", data="wod", data_dir="data/wod_e2e",
-                       batch_size=32, window=4, microbatches=4, steps=50_000, lr=1e-4, warmup_steps=1000,
+                       batch_size=64, window=4, microbatches=2, steps=50_000, lr=1e-4, warmup_steps=1000,
                        stats_windows=2048, log_every=20, checkpoint_every=1000, eval_every=5000,
                        eval_sequences=64, mesh="fsdp=8")
 

@@ -85,43 +85,57 @@ def window_loss(params, cfg: ModelConfig, window, ordering: str, rng):
     return {k: jnp.sum(outs[k] * w) / norm for k in ("loss", "loss_ar", "loss_fm")}
 
 
+def split_orderings(batch, k: int, rng=None):
+    """Split a batch of ``b`` samples into ``k`` ordering slices of ``b / k`` samples each.
+
+    Sample ``i`` belongs to group ``i // k``; each group of ``k`` neighbouring samples (which live on the same
+    device when every device holds a multiple of ``k`` samples) sends one sample to every ordering. With
+    ``rng`` the assignment inside each group is a random permutation, so every sample meets every ordering
+    over training; the shuffle is a gather along an unsharded axis, i.e. local to each device.
+    Returns a list of ``k`` batches ``[b / k, ...]``."""
+    b = batch["past_states"].shape[0]
+    groups = jax.tree.map(lambda x: x.reshape((b // k, k) + x.shape[1:]), batch)
+    if rng is not None and k > 1:
+        perm = jnp.argsort(jax.random.uniform(rng, (b // k, k)), axis=1)
+        groups = jax.tree.map(
+            lambda x: jnp.take_along_axis(x, perm.reshape(perm.shape + (1,) * (x.ndim - 2)), axis=1), groups)
+    groups = jax.tree.map(lambda x: constrain(x, ("batch",) + (None,) * (x.ndim - 1)), groups)
+    return [jax.tree.map(lambda x: x[:, j], groups) for j in range(k)]
+
+
 def batch_loss(params, cfg: ModelConfig, tcfg: TrainConfig, batch, rng):
     """Loss of a (micro)batch with its samples split over the orderings. Returns (loss, metrics)."""
     b = batch["past_states"].shape[0]
-    sizes = tcfg.ordering_sizes()
-    if sum(sizes) != b:
-        raise ValueError(f"microbatch has {b} samples, the train config expects {sum(sizes)}")
+    k = len(tcfg.orderings)
+    if b % k:
+        raise ValueError(f"microbatch of {b} samples does not split over {k} orderings")
     k_perm, k_loss = jax.random.split(rng)
-    if tcfg.shuffle_orderings and len(sizes) > 1:
-        perm = jax.random.permutation(k_perm, b)
-        batch = jax.tree.map(lambda x: jnp.take(x, perm, axis=0), batch)
-    keys = jax.random.split(k_loss, len(sizes))
-    total = jnp.zeros((), jnp.float32)
-    parts = {"loss_ar": [0.0, 0], "loss_fm": [0.0, 0]}
-    metrics = {}
-    lo = 0
-    for i, (ordering, n) in enumerate(zip(tcfg.orderings, sizes)):
-        sl = jax.tree.map(lambda x: x[lo:lo + n], batch)
-        lo += n
-        out = window_loss(params, cfg, sl, ordering, keys[i])
-        total = total + out["loss"] * (n / b)
-        metrics[f"loss/{ordering}"] = out["loss"]
-        if ordering != "action_only":
-            parts["loss_ar"][0] += out["loss_ar"] * n
-            parts["loss_ar"][1] += n
-        if ordering != "vqa_only":
-            parts["loss_fm"][0] += out["loss_fm"] * n
-            parts["loss_fm"][1] += n
-    for k, (s, n) in parts.items():
-        metrics[k] = s / n if n else jnp.zeros((), jnp.float32)
-    metrics["loss"] = total
-    return total, metrics
+    slices = split_orderings(batch, k, k_perm if tcfg.shuffle_orderings else None)
+    keys = jax.random.split(k_loss, k)
+    outs = {o: window_loss(params, cfg, sl, o, keys[i]) for i, (o, sl) in enumerate(zip(tcfg.orderings, slices))}
+    metrics = {f"loss/{o}": out["loss"] for o, out in outs.items()}
+    metrics["loss"] = sum(out["loss"] for out in outs.values()) / k
+    zero = jnp.zeros((), jnp.float32)
+    ar = [out["loss_ar"] for o, out in outs.items() if o != "action_only"]
+    fm = [out["loss_fm"] for o, out in outs.items() if o != "vqa_only"]
+    metrics["loss_ar"] = sum(ar) / len(ar) if ar else zero
+    metrics["loss_fm"] = sum(fm) / len(fm) if fm else zero
+    return metrics["loss"], metrics
 
 
 # ------------------------------------------------------------------------------------------------ the step
-def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: Mesh | None = None):
-    """Build the pure ``train_step(state, batch, rng) -> (state, metrics)``."""
+def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: Mesh | None = None,
+                    param_shardings=None):
+    """Build the pure ``train_step(state, batch, rng) -> (state, metrics)``. ``param_shardings`` pins the
+    gradients (and the fp32 accumulator of gradient accumulation) to the parameters' shardings, so they are
+    reduce-scattered rather than held whole on every device."""
     opt = S.make_optimizer(cfg, tcfg, abstract_params)
+
+    def pin(tree):
+        if param_shardings is None:
+            return tree
+        return jax.tree.map(jax.lax.with_sharding_constraint, tree, param_shardings)
+
     schedule = S.lr_schedule(tcfg)
     trainable = M.trainable_mask(cfg, abstract_params)
     m = tcfg.microbatches
@@ -132,18 +146,19 @@ def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: 
             params = state["params"]
             if m == 1:
                 (_, metrics), grads = grad_fn(params, batch, rng)
+                grads = pin(grads)
             else:
                 def split(x):  # sample i -> microbatch i % m: each device keeps its own rows
                     y = jnp.swapaxes(x.reshape((x.shape[0] // m, m) + x.shape[1:]), 0, 1)
                     return constrain(y, (None, "batch") + (None,) * (y.ndim - 2))
 
                 micro = jax.tree.map(split, batch)
-                zeros = jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params)
+                zeros = pin(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params))
 
                 def body(acc, xs):
                     mb, key = xs
                     (_, mets), g = grad_fn(params, mb, key)
-                    return jax.tree.map(lambda a, x: a + x.astype(jnp.float32), acc, g), mets
+                    return pin(jax.tree.map(lambda a, x: a + x.astype(jnp.float32), acc, pin(g))), mets
 
                 grads, mets = jax.lax.scan(body, zeros, (micro, jax.random.split(rng, m)))
                 grads = jax.tree.map(lambda g, p: (g / m).astype(p.dtype), grads, params)
@@ -165,17 +180,21 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def check_batch_divisible(tcfg: TrainConfig, mesh: Mesh) -> None:
+    """Every device must hold whole ordering groups of every microbatch (else the ordering slices would be
+    resharded, or computed on a fraction of the devices)."""
     n = int(np.prod([mesh.shape[a] for a in BATCH_AXES]))
-    if tcfg.batch_size % (n * tcfg.microbatches):
+    k = len(tcfg.orderings)
+    if tcfg.batch_size % (n * tcfg.microbatches * k):
         raise ValueError(f"batch_size={tcfg.batch_size} must be divisible by microbatches={tcfg.microbatches} x "
-                         f"the batch-parallel devices (data x fsdp = {n})")
+                         f"orderings={k} x the batch-parallel devices (data x fsdp = {n}), i.e. by "
+                         f"{n * tcfg.microbatches * k}")
 
 
 def jit_train_step(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, shardings, abstract_params):
     """``train_step`` jitted over ``mesh`` with explicit in/out shardings; the state is donated."""
     check_batch_divisible(tcfg, mesh)
     rep = NamedSharding(mesh, P())
-    step = make_train_step(cfg, tcfg, abstract_params, mesh)
+    step = make_train_step(cfg, tcfg, abstract_params, mesh, shardings["params"])
     return jax.jit(step, in_shardings=(shardings, batch_sharding(mesh), rep), out_shardings=(shardings, rep),
                    donate_argnums=(0,))
 

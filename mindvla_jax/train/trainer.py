@@ -50,7 +50,7 @@ def maybe_initialize_distributed() -> bool:
     if getattr(maybe_initialize_distributed, "_done", False):
         return True
     coord = os.environ.get("MINDVLA_COORDINATOR")
-    auto = any(k in os.environ for k in ("JAX_COORDINATOR_ADDRESS", "OMPI_COMM_WORLD_SIZE")) or \
+    auto = "JAX_COORDINATOR_ADDRESS" in os.environ or int(os.environ.get("OMPI_COMM_WORLD_SIZE", "1")) > 1 or \
         int(os.environ.get("SLURM_NTASKS", "1")) > 1
     if not coord and not auto:
         return False
