@@ -50,10 +50,11 @@ def test_eight_devices_match_one_and_dry_run(tmp_path):
     device's within 1e-5, parameters are really sharded (a device holds about a quarter), and the dry run
     compiles the same step ahead of time and reports its memory."""
     _, ref, _ = straight_run()
-    env = subprocess_env(devices=8)
-    # The dry run goes first: it compiles the 8-device step into the shared cache that the training run loads.
+    # The dry run goes first, with no XLA_FLAGS: the CLI must ask for 8 host devices before importing jax. It
+    # compiles the 8-device step into the shared cache that the training run then loads.
     dry = _run([sys.executable, "-m", "mindvla_jax", "train", "--config", "tiny", "--mesh", "data=2,fsdp=4",
-                "--dry-run", "--workdir", str(tmp_path / "dry")], env)
+                "--dry-run", "--workdir", str(tmp_path / "dry")], subprocess_env())
+    env = subprocess_env(devices=8)
     report = json.loads((tmp_path / "dry" / "dry_run.json").read_text())
     assert "per device" in dry.stdout and report["devices"] == 8 and report["mesh"]["fsdp"] == 4
     assert report["temp_size_in_bytes"] > 0 and report["argument_size_in_bytes"] > 0

@@ -9,6 +9,7 @@ XLA cache (``_train_helpers.compile_cache``).
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -275,42 +276,53 @@ def _wait_for(pred, proc, timeout=300.0):
 
 
 @pytest.mark.slow
-def test_sigterm_and_sigkill_resume_exactly(tmp_path):
-    """SIGTERM saves and exits; SIGKILL loses only what came after the last complete checkpoint (an
-    unfinalized step directory is ignored); the final run equals the uninterrupted one."""
+def test_sigterm_saves_a_checkpoint_and_resumes_exactly(tmp_path):
+    _, ref, _ = straight_run()
+    tcfg = TC.get_train_config("tiny")
+    dev = jax.devices()[:1]
+
+    class TermBefore5(Recorder):
+        def __next__(self):
+            if self.inner.index == 4:
+                os.kill(os.getpid(), signal.SIGTERM)  # arrives while step 5 fetches its batch
+            return next(self.inner)
+
+    before = signal.getsignal(signal.SIGTERM)
+    s1 = trainer.train(tcfg, tmp_path, mesh_spec="fsdp=1", devices=dev, source=TermBefore5(
+        trainer.make_source(tcfg, tcfg.model_config())), progress=False)
+    assert s1["stopped"] == "sigterm" and s1["step"] == 5
+    assert CK.Checkpointer(tmp_path / "checkpoints").all_steps() == [3, 5]
+    assert signal.getsignal(signal.SIGTERM) == before  # the previous handler is back
+    s2 = trainer.train(tcfg, tmp_path, mesh_spec="fsdp=1", devices=dev, progress=False)
+    assert s2["step"] == 6
+    recs = read_jsonl(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(recs, ref):
+        assert rel(a["loss"], b["loss"]) < 1e-6 and rel(a["grad_norm"], b["grad_norm"]) < 1e-6
+
+
+@pytest.mark.slow
+def test_sigkill_resumes_from_the_last_complete_checkpoint(tmp_path):
+    """A process killed between checkpoints (with a half-written later step on disk) resumes, by running the
+    same command again, from its last complete checkpoint and ends where the uninterrupted run ends."""
     _, ref, _ = straight_run()
     env = subprocess_env()
-    helper = [sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path)]
-    ckdir = tmp_path / "checkpoints"
-    metrics = tmp_path / "metrics.jsonl"
-
-    def logged():
-        return [r["step"] for r in read_jsonl(metrics)] if metrics.exists() else []
-
-    # 1. SIGTERM while step 4 waits for its batch: a checkpoint is written at that step and the process exits 0.
-    p = subprocess.Popen(helper + ["--delay-after", "3", "--delay", "2.0"], env=env, stdout=subprocess.PIPE,
+    ckdir, metrics = tmp_path / "checkpoints", tmp_path / "metrics.jsonl"
+    logged = lambda: [r["step"] for r in read_jsonl(metrics)] if metrics.exists() else []
+    p = subprocess.Popen([sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path),
+                          "--delay-after", "4", "--delay", "5.0"], env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
-    _wait_for(lambda: (ckdir / "3").is_dir() and 3 in logged(), p)
-    p.send_signal(signal.SIGTERM)
-    out = p.communicate(timeout=120)[0]
-    assert p.returncode == 0, out
-    summary = json.loads(out.strip().splitlines()[-1])
-    k = summary["step"]
-    assert summary["stopped"] == "sigterm" and 4 <= k <= 5 and (ckdir / str(k)).is_dir(), summary
-    if k == 4:
-        # 2. Resume, SIGKILL once step 5 is logged (step 6 waits for its batch), plant a half-written step.
-        p = subprocess.Popen(helper + ["--delay-after", "5", "--delay", "3.0"], env=env, stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True)
-        _wait_for(lambda: 5 in logged(), p)
-        p.kill()
-        p.wait(timeout=60)
-        assert CK.Checkpointer(ckdir).latest_step() == 4
-    (ckdir / "6.orbax-checkpoint-tmp-99").mkdir()
-    # 3. Resume to the end: equal to the uninterrupted run.
-    done = subprocess.run(helper, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert f"resumed from {ckdir / str(k)}" in done.stdout + done.stderr
+    _wait_for(lambda: (ckdir / "3").is_dir() and 4 in logged(), p)
+    p.kill()
+    p.wait(timeout=60)
+    assert CK.Checkpointer(ckdir).all_steps() == [3] and 4 in logged()
+    (ckdir / "5.orbax-checkpoint-tmp-99" / "params").mkdir(parents=True)  # a save cut off half-way
+    done = subprocess.run([sys.executable, "-m", "mindvla_jax", "train", "--config", "tiny", "--workdir",
+                           str(tmp_path), "--no-progress"], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert f"resumed from {ckdir / '3'} (step 3)" in done.stdout
     recs = read_jsonl(metrics)
     assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
     for a, b in zip(recs, ref):
         assert rel(a["loss"], b["loss"]) < 1e-6 and rel(a["grad_norm"], b["grad_norm"]) < 1e-6
+    assert json.loads((tmp_path / "train_summary.json").read_text())["stopped"] == "done"
