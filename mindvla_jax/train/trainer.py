@@ -250,10 +250,10 @@ def _device_count(devices) -> int:
 def _setup(tcfg: TrainConfig, mesh):
     """Abstract state, shardings and the jitted step for one (config, mesh): built once per process, so
     a second run in the same process (tests, resume) reuses the compiled executable."""
+    import jax
+
     from mindvla_jax.train import state as S
     from mindvla_jax.train import step as ST
-
-    import jax
 
     cfg = tcfg.model_config()
     abstract = S.abstract_state(cfg, tcfg)
