@@ -363,12 +363,17 @@ def _qwen3vl_2b() -> ModelConfig:
 MODEL_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "qwen3vl-2b": _qwen3vl_2b}
 
 
-def get_model_config(name: str, **overrides) -> ModelConfig:
-    """Return a named preset, optionally with top-level fields replaced."""
-    if name not in MODEL_PRESETS:
-        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(MODEL_PRESETS)}")
-    cfg = MODEL_PRESETS[name]()
+def get_preset(presets: dict, name: str, kind: str, **overrides):
+    """Build preset ``name`` of a preset table, optionally with top-level fields replaced."""
+    if name not in presets:
+        raise ConfigError(f"unknown {kind} preset {name!r}; choose one of {sorted(presets)}")
+    cfg = presets[name]()
     return replace(cfg, **overrides) if overrides else cfg
+
+
+def get_model_config(name: str, **overrides) -> ModelConfig:
+    """Return a named model preset, optionally with top-level fields replaced."""
+    return get_preset(MODEL_PRESETS, name, "model", **overrides)
 
 
 def to_dict(cfg) -> dict:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, replace
 
-from mindvla_jax.config import ORDERINGS, ConfigError, DataConfig, ModelConfig, get_model_config
+from mindvla_jax.config import ORDERINGS, ConfigError, DataConfig, ModelConfig, get_model_config, get_preset
 
 DATA_KINDS = ("random", "synthetic", "wod")
 
@@ -170,10 +170,7 @@ TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "wod-qwen3vl-2b": _wo
 
 
 def get_train_config(name: str, **overrides) -> TrainConfig:
-    if name not in TRAIN_PRESETS:
-        raise ConfigError(f"unknown training preset {name!r}; choose one of {sorted(TRAIN_PRESETS)}")
-    cfg = TRAIN_PRESETS[name]()
-    return replace(cfg, **overrides) if overrides else cfg
+    return get_preset(TRAIN_PRESETS, name, "training", **overrides)
 
 
 def to_dict(cfg: TrainConfig) -> dict:
