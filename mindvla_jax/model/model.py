@@ -118,10 +118,11 @@ def prefix_embeddings(params, cfg: ModelConfig, batch, memory_tokens, dtype):
     return seg, deep
 
 
-def assemble(layout: tokens.Layout, segments: dict):
-    """Concatenate segment embeddings in the layout's order -> [B, T, H]."""
-    order = sorted(layout.segment.items(), key=lambda kv: kv[1][0])
-    parts = [segments[role] for role, (_, n) in order if n]
+def assemble(layout: tokens.Layout, segments: dict, lo: int = 0, hi: int | None = None):
+    """Concatenate, in the layout's order, the segment embeddings that lie in slots [lo, hi) -> [B, T, H]."""
+    hi = layout.length if hi is None else hi
+    parts = [segments[role] for role, (start, n) in sorted(layout.segment.items(), key=lambda kv: kv[1][0])
+             if n and start >= lo and start + n <= hi]
     return jnp.concatenate(parts, axis=1)
 
 

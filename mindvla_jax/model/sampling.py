@@ -35,15 +35,6 @@ from mindvla_jax.model import model as M
 from mindvla_jax.model.masks import attention_mask
 
 
-def _range_embeddings(layout: tokens.Layout, seg: dict, lo: int, hi: int):
-    """Concatenate the segments that lie in slots [lo, hi)."""
-    parts = []
-    for role, (start, n) in sorted(layout.segment.items(), key=lambda kv: kv[1][0]):
-        if n and start >= lo and start + n <= hi:
-            parts.append(seg[role])
-    return jnp.concatenate(parts, axis=1)
-
-
 def _forward_slots(p, cfg, layout, x, lo, hi, valid, pos, cache=None, deepstack=None):
     """Run slots [lo, hi) of the layout, attending to ``cache`` (slots [0, lo)) and to themselves."""
     q_blocks = layout.blocks[lo:hi]
@@ -193,7 +184,7 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
     else:
         first = sum(layout.segment["A"])        # vqa_only with a given answer: the whole sequence
     vidx = jnp.broadcast_to(jnp.asarray(layout.vision_index), (b, len(layout.vision_index)))
-    x_pre = _range_embeddings(layout, seg, 0, first)
+    x_pre = M.assemble(layout, seg, 0, first)
     h_pre, cache = _forward_slots(p, cfg, layout, x_pre, 0, first, valid, pos,
                                   deepstack=(vidx, jnp.ones(vidx.shape, bool), deep))
     # What the streaming memory writes back: the context slots of the prefix pass (see M.context_slots).
