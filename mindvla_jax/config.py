@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 
 ORDERINGS = ("vqa_first", "vqa_only", "action_first", "action_only")
 INTENT_SOURCES = ("none", "trajectory", "gt", "predicted")
+MEMORY_MODES = ("stream", "detached", "no_memory", "single_frame")
 # Modality letters used by the MoT grouping, as in the paper's "(V, L) + (M, S, A)":
 #   M memory, V vision, S ego-state, L language (question and answer), A action.
 MODALITIES = "MVSLA"
@@ -185,14 +186,15 @@ class MemoryConfig:
     dt_scale: float = 1.0       # seconds; the normalised time offset is dt / dt_scale
     pos_scale: float = 10.0     # metres; the modulation feature's translation is (dx, dy) / pos_scale
     # Ablation switches of the paper's streaming table.
-    mode: str = "stream"        # "stream" | "no_memory" (streaming schedule, empty channel) | "single_frame"
+    # "stream" | "detached" (gradient stopped at every write) | "no_memory" (streaming schedule, empty
+    # channel) | "single_frame" (no memory tokens); see mindvla_jax.memory.stream.
+    mode: str = "stream"
 
     def validate(self, hidden: int) -> None:
         _check(self.num_entries >= 1 and self.num_tokens >= 1, "memory.num_tokens", "must be positive")
         _check(hidden % self.num_heads == 0, "memory.num_heads",
                f"hidden size {hidden} not divisible by {self.num_heads} heads")
-        _check(self.mode in ("stream", "no_memory", "single_frame"), "memory.mode",
-               f"must be stream, no_memory or single_frame, got {self.mode!r}")
+        _check(self.mode in MEMORY_MODES, "memory.mode", f"must be one of {MEMORY_MODES}, got {self.mode!r}")
         _check(self.dt_scale > 0, "memory.dt_scale", f"must be positive seconds, got {self.dt_scale}")
         _check(self.pos_scale > 0, "memory.pos_scale", f"must be positive metres, got {self.pos_scale}")
         _check(self.num_layers >= 1 and self.mlp_ratio >= 1, "memory.num_layers",
@@ -235,7 +237,8 @@ class TokenConfig:
 class DataConfig:
     """Input pipeline (``mindvla_jax.data.pipeline``): windows of consecutive frames of WOD-E2E format shards.
 
-    A window is ``window`` frames ``frame_step`` apart (positions in the index-sorted sequence), one window every
+    A window is ``window`` frames ``frame_step`` apart (positions in the index-sorted sequence; ``frame_step_s`` > 0
+    gives the step in seconds instead), one window every
     ``stride`` positions; image size and number of views come from :class:`TokenConfig`.
     """
 
@@ -243,6 +246,7 @@ class DataConfig:
     window: int = 4
     stride: int = 4
     frame_step: int = 1
+    frame_step_s: float = 0.0      # > 0: the frame step in seconds (overrides frame_step; see data.streams)
     pad_short: bool = True         # a sequence shorter than one window gives one padded window
     batch_size: int = 8
     drop_remainder: bool = True
@@ -259,6 +263,7 @@ class DataConfig:
     def validate(self) -> None:
         for f in ("window", "stride", "frame_step", "batch_size"):
             _check(getattr(self, f) >= 1, f"data.{f}", f"must be >= 1, got {getattr(self, f)}")
+        _check(self.frame_step_s >= 0, "data.frame_step_s", f"must be >= 0 seconds, got {self.frame_step_s}")
         _check(self.worker_count >= 0, "data.worker_count", f"must be >= 0, got {self.worker_count}")
         _check(self.num_epochs is None or self.num_epochs >= 1, "data.num_epochs",
                f"must be None or >= 1, got {self.num_epochs}")

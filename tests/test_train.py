@@ -23,6 +23,7 @@ import pytest
 
 from _train_helpers import ROOT, Recorder, compile_cache, rel, straight_run, subprocess_env
 from mindvla_jax.config import ORDERINGS, ConfigError
+from mindvla_jax.memory import empty_channel
 from mindvla_jax.train import checkpoint as CK
 from mindvla_jax.train import config as TC
 from mindvla_jax.train import state as S
@@ -128,9 +129,12 @@ def test_orderings_partition_every_batch(monkeypatch):
     batch["pose"][:, :, 0] = (2.0 ** np.arange(8))[:, None]
     batch = jax.tree.map(jnp.asarray, batch)
 
+    channel = empty_channel(cfg, 8)
+
     def members(key, shuffle=True):
-        _, m = ST.batch_loss({}, cfg, tcfg.replace(shuffle_orderings=shuffle), batch, key)
-        sets = [int(round(float(m[f"loss/{o}"]) * n)) for o, n in zip(tcfg.orderings, tcfg.ordering_sizes())]
+        _, (sums, _) = ST.batch_loss({}, cfg, tcfg.replace(shuffle_orderings=shuffle), batch, channel, key)
+        # per frame: (mean of the slice's ids) x (its samples); two frames per window
+        sets = [int(round(float(sums[o]["loss"]) / 2)) for o in tcfg.orderings]
         return [sorted(i for i in range(8) if s >> i & 1) for s in sets]
 
     seen = set()

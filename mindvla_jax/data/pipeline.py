@@ -36,9 +36,9 @@ class WindowSource:
     ``labels=False``)."""
 
     def __init__(self, data, *, window: int = 1, stride: int = 1, frame_step: int = 1, pad_short: bool = True,
-                 on_corrupt: str = "raise", labels: str | os.PathLike | bool | None = None):
+                 on_corrupt: str = "raise", labels: str | os.PathLike | bool | None = None, frame_step_s: float = 0.0):
         self.index = WindowIndex(data, window=window, stride=stride, frame_step=frame_step, pad_short=pad_short,
-                                 on_corrupt=on_corrupt)
+                                 on_corrupt=on_corrupt, frame_step_s=frame_step_s)
         if labels is False:
             path = None
         elif labels is None or labels is True:
@@ -49,7 +49,7 @@ class WindowSource:
         self.labels: dict[str, FrameLabels] = read_labels(path) if path else {}
         self.probe_names = probe_names(self.labels)
         self._repr = (f"WindowSource(paths={[str(p) for p in self.index.paths]}, window={window}, stride={stride}, "
-                      f"frame_step={frame_step}, pad_short={pad_short}, on_corrupt={on_corrupt!r}, "
+                      f"frame_step={self.index.frame_step}, pad_short={pad_short}, on_corrupt={on_corrupt!r}, "
                       f"labels={self.labels_path!r}, windows={len(self.index)})")
 
     def __len__(self) -> int:
@@ -207,6 +207,7 @@ def make_loader(source: WindowSource, tokens, data_cfg, prompt_encoder: PromptEn
 def make_source(data, data_cfg, labels=None) -> WindowSource:
     """The :class:`WindowSource` of ``data`` (a directory of shards or a list of shard paths) for ``data_cfg``."""
     return WindowSource(data, window=data_cfg.window, stride=data_cfg.stride, frame_step=data_cfg.frame_step,
-                        pad_short=data_cfg.pad_short, on_corrupt=data_cfg.on_corrupt, labels=labels)
+                        pad_short=data_cfg.pad_short, on_corrupt=data_cfg.on_corrupt, labels=labels,
+                        frame_step_s=data_cfg.frame_step_s)
 
 

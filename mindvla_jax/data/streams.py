@@ -26,7 +26,8 @@ appendix "Full-Sequence Pose Recovery") with :func:`mindvla_jax.geometry.recover
   frames are inconsistent (wrong order, mixed sequences) and raises :class:`PoseRecoveryError`.
 
 **Windows.** A window is ``W`` frames ``s, s + k, ..., s + (W - 1) k`` of one sequence (``k`` = frame step, in
-positions of the sorted sequence), starting every ``stride`` positions. A sequence shorter than one window gives
+positions of the sorted sequence, or ``frame_step_s`` seconds converted with the data's frame period), starting
+every ``stride`` positions. A sequence shorter than one window gives
 one window padded with invalid frames when ``pad_short`` is set (otherwise none).
 """
 
@@ -271,9 +272,9 @@ class WindowIndex:
 
     def __init__(self, data: str | os.PathLike | Sequence[str | os.PathLike], *, window: int = 1,
                  stride: int = 1, frame_step: int = 1, pad_short: bool = True, on_corrupt: str = "raise",
-                 min_overlap: int = 4, max_residual: float = 0.25):
+                 min_overlap: int = 4, max_residual: float = 0.25, frame_step_s: float = 0.0):
         self.paths = shard_paths(data)
-        self.window, self.stride, self.frame_step = window, stride, frame_step
+        self.window, self.stride = window, stride
         self.readers = [RecordReader(p, on_corrupt, load_index(p, on_corrupt)) for p in self.paths]
         tables = [load_frame_table(r, on_corrupt) for r in self.readers]
         groups: dict[str, list[tuple[int, int, int, int, str]]] = {}
@@ -303,6 +304,10 @@ class WindowIndex:
                 sequence_id=seq, shard=np.asarray([r[1] for r in rows]), record=np.asarray([r[3] for r in rows]),
                 names=np.asarray([r[4] for r in rows], dtype=str), frame_index=np.asarray(idxs), time=times,
                 pose=pose, residual=residual, pose_source="frame.pose" if has_world else "stitched"))
+        # A frame step in seconds (``frame_step_s`` > 0) overrides the one in frames: the model's memory is
+        # trained and evaluated at one spacing in time, whatever the data's frame rate.
+        self.frame_step = frame_steps(frame_step_s, self.frame_period()) if frame_step_s > 0 else frame_step
+        frame_step = self.frame_step
         self.windows: list[tuple[int, np.ndarray]] = [
             (q, pos) for q, info in enumerate(self.sequences)
             for pos in window_starts(len(info.names), window, stride, frame_step, pad_short)]
@@ -323,6 +328,11 @@ class WindowIndex:
         Times are seconds since the sequence's first frame, poses in its ego frame (see the module docstring).
         """
         seq, positions = self.windows[i]
+        return self.window_at(seq, positions)
+
+    def window_at(self, seq: int, positions: np.ndarray) -> dict:
+        """The raw window of sequence number ``seq`` at ``positions`` [W] (-1 = padding), as :meth:`get_window`."""
+        positions = np.asarray(positions)
         info = self.sequences[seq]
         valid = positions >= 0
         safe = np.where(valid, positions, 0)
@@ -337,6 +347,12 @@ class WindowIndex:
                 "time": np.where(valid, info.time[safe], 0.0).astype(np.float32),
                 "valid": valid}
 
+    def frame_period(self) -> float:
+        """The median time between consecutive frames over all sequences, in seconds (0.1 s for WOD-E2E and
+        the synthetic world); what a frame step given in seconds is converted with."""
+        gaps = np.concatenate([np.diff(s.time) for s in self.sequences if len(s.time) > 1] or [np.zeros(0)])
+        return float(np.median(gaps)) if len(gaps) else 0.0
+
     def summary(self) -> dict:
         res = [float(s.residual.max()) if len(s.residual) else 0.0 for s in self.sequences]
         return {"shards": len(self.paths), "sequences": len(self.sequences),
@@ -344,6 +360,95 @@ class WindowIndex:
                 "max_join_residual_m": max(res, default=0.0)}
 
 
+def frame_steps(seconds: float, period: float) -> int:
+    """Frames per step of ``seconds`` at a frame ``period`` (s); at least 1."""
+    if seconds <= 0:
+        raise ValueError(f"frame step must be positive seconds, got {seconds}")
+    return max(1, int(round(seconds / period))) if period > 0 else 1
+
+
 def frames_dir(data: str | os.PathLike | Sequence[str | os.PathLike]) -> Path:
     """The directory holding the shards (where ``labels.jsonl`` is looked for)."""
     return shard_paths(data)[0].parent
+
+
+# ------------------------------------------------------------------------------------------ stream schedule
+
+
+class StreamSchedule:
+    """Which window of which sequence every batch row reads at every training step (stateful streaming).
+
+    Each row of the global batch follows one sequence through consecutive windows, so the memory channel the
+    row ends window k with is the channel it starts window k + 1 with; when a sequence is used up the row
+    moves on to its next sequence and its channel is reset. A row's stream of one sequence is the frames
+    ``o, o + k, o + 2k, ...`` (``k`` = frame step in positions, ``o`` a per-visit offset in ``[0, k)`` so that
+    every frame is used over the epochs), cut into windows of ``window`` frames; the last window of a visit is
+    padded (-1) where the sequence ends.
+
+    Visits are dealt deterministically: visit ``v`` is epoch ``v // S`` (a seeded permutation of the ``S``
+    sequences) position ``v % S``, and row ``r`` takes visits ``r, r + B, r + 2B, ...``. So the plan of step
+    ``i`` is a pure function of ``(seed, i)``: any process computes the rows it owns with no communication, a
+    resumed run continues exactly, and the rows of different processes never read the same visit.
+    """
+
+    def __init__(self, lengths, batch_size: int, window: int, frame_step: int, seed: int = 0,
+                 rows: range | None = None, shuffle: bool = True, random_offset: bool = True):
+        self.lengths = np.asarray(lengths, np.int64)
+        if len(self.lengths) == 0 or np.any(self.lengths < 1):
+            raise ValueError(f"stream schedule: need at least one non-empty sequence, got lengths {list(lengths)}")
+        if window < 1 or frame_step < 1 or batch_size < 1:
+            raise ValueError(f"stream schedule: window={window}, frame_step={frame_step}, batch_size={batch_size} "
+                             "must all be >= 1")
+        self.batch_size, self.window, self.frame_step, self.seed = batch_size, window, frame_step, seed
+        self.shuffle, self.random_offset = shuffle, random_offset
+        self.rows = range(batch_size) if rows is None else rows
+        self._epochs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._cum: dict[int, list[int]] = {r: [0] for r in self.rows}  # row -> cumulative windows per visit
+        import threading
+        self._lock = threading.Lock()
+
+    # visits
+    def _epoch(self, e: int):
+        got = self._epochs.get(e)
+        if got is None:
+            s = len(self.lengths)
+            rng = np.random.default_rng([self.seed, e])
+            order = rng.permutation(s) if self.shuffle else np.arange(s)
+            span = np.minimum(self.frame_step, self.lengths[order])
+            offsets = rng.integers(0, span) if self.random_offset else np.zeros(s, np.int64)
+            got = self._epochs[e] = (order, offsets)
+        return got
+
+    def visit(self, v: int) -> tuple[int, int]:
+        """(sequence number, frame offset) of visit ``v``."""
+        order, offsets = self._epoch(v // len(self.lengths))
+        j = v % len(self.lengths)
+        return int(order[j]), int(offsets[j])
+
+    def windows_of_visit(self, v: int) -> int:
+        seq, off = self.visit(v)
+        frames = -(-(int(self.lengths[seq]) - off) // self.frame_step)
+        return -(-frames // self.window)
+
+    # rows
+    def locate(self, row: int, step: int) -> tuple[int, int]:
+        """(visit, window within the visit) that ``row`` reads at ``step``."""
+        with self._lock:
+            cum = self._cum[row]
+            while cum[-1] <= step:
+                cum.append(cum[-1] + self.windows_of_visit(row + (len(cum) - 1) * self.batch_size))
+            j = int(np.searchsorted(cum, step, side="right")) - 1
+        return row + j * self.batch_size, step - cum[j]
+
+    def plan(self, step: int) -> list[dict]:
+        """One entry per owned row: ``row``, ``sequence`` (number), ``visit``, ``window`` (index within the
+        visit), ``positions`` [W] (-1 = padding) and ``start`` (the row begins a new sequence: reset its
+        channel)."""
+        out = []
+        for r in self.rows:
+            v, w = self.locate(r, step)
+            seq, off = self.visit(v)
+            pos = off + (w * self.window + np.arange(self.window)) * self.frame_step
+            pos = np.where(pos < self.lengths[seq], pos, -1)
+            out.append({"row": r, "sequence": seq, "visit": v, "window": w, "positions": pos, "start": w == 0})
+        return out

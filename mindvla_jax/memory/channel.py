@@ -35,16 +35,17 @@ class MemoryChannel(NamedTuple):
     valid: jax.Array
 
 
-def empty_channel(cfg: ModelConfig, batch: int, hidden: int | None = None, dtype=None) -> MemoryChannel:
-    """An all-invalid channel of ``cfg.memory.num_entries`` slots, what the first frame of a sequence reads.
+# The one dtype of the channel's tokens, in training, evaluation and benchmarks alike. The channel is state
+# carried across frames (and across train steps), so it is kept in fp32 whatever the compute dtype: a bf16
+# channel would round every carried entry once per frame.
+CHANNEL_DTYPE = jnp.float32
 
-    ``hidden`` defaults to the model width, ``dtype`` (of the tokens) to the compute dtype ``cfg.dtype``.
-    """
+
+def empty_channel(cfg: ModelConfig, batch: int) -> MemoryChannel:
+    """An all-invalid channel of ``cfg.memory.num_entries`` slots, what the first frame of a sequence reads."""
     m = cfg.memory
-    hidden = cfg.hidden if hidden is None else hidden
-    dtype = jnp.dtype(cfg.dtype) if dtype is None else dtype
     return MemoryChannel(
-        tokens=jnp.zeros((batch, m.num_entries, m.num_tokens, hidden), dtype),
+        tokens=jnp.zeros((batch, m.num_entries, m.num_tokens, cfg.hidden), CHANNEL_DTYPE),
         pose=jnp.zeros((batch, m.num_entries, 3), jnp.float32),
         time=jnp.zeros((batch, m.num_entries), jnp.float32),
         valid=jnp.zeros((batch, m.num_entries), bool),
@@ -79,3 +80,36 @@ def push(channel: MemoryChannel, tokens, pose, time, valid_frame) -> MemoryChann
         return jnp.where(keep.reshape((b,) + (1,) * (old.ndim - 1)), new, old)
 
     return MemoryChannel(*(select(n, o) for n, o in zip(pushed, channel)))
+
+
+def reset(channel: MemoryChannel, start) -> MemoryChannel:
+    """Empty the channels of the batch rows whose ``start`` [B] bool is set (a row that begins a new sequence
+    must not read the previous sequence's memory); other rows keep theirs."""
+    b = channel.valid.shape[0]
+    start = jnp.asarray(start, bool)
+    if start.shape != (b,):
+        raise ValueError(f"reset: start has shape {start.shape}, the channel holds {b} rows")
+
+    def keep(x):
+        return jnp.where(start.reshape((b,) + (1,) * (x.ndim - 1)), jnp.zeros_like(x), x)
+
+    return MemoryChannel(*(keep(x) for x in channel))
+
+
+def to_state(channel: MemoryChannel) -> dict:
+    """The channel as a plain dict (how the train state and its checkpoint hold it)."""
+    return dict(channel._asdict())
+
+
+def from_state(d: dict) -> MemoryChannel:
+    missing = [f for f in MemoryChannel._fields if f not in d]
+    if missing:
+        raise KeyError(f"memory channel state is missing {missing} (has {sorted(d)})")
+    return MemoryChannel(**{f: d[f] for f in MemoryChannel._fields})
+
+
+def channel_bytes(cfg: ModelConfig, batch: int = 1) -> int:
+    """Bytes of the carried state of ``batch`` streams (tokens, poses, times, flags)."""
+    m = cfg.memory
+    n = m.num_entries
+    return batch * (n * m.num_tokens * cfg.hidden * jnp.dtype(CHANNEL_DTYPE).itemsize + n * 3 * 4 + n * 4 + n)

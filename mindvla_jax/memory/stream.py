@@ -1,36 +1,39 @@
-"""The streaming read-forward-write loop, one frame at a time (inference) or scanned over a window (training).
+"""The streaming read-forward-write loop: ONE step, called per arriving frame (deployment, evaluation,
+benchmarks) and scanned over a window of frames (training).
 
 Per frame i (paper "Streaming Paradigm"):
 
     m_i          = READ(channel, pose_i, time_i)              # [B, N_m, H], prepended by the model
-    out_i        = frame_fn(m_i, frame_i, rng_i)              # backbone pass, loss, outputs h_i
+    out_i        = frame_fn(m_i, frame_i, rng_i)              # backbone pass (+ loss, or sampling)
     channel      = push(channel, WRITE(h_i), pose_i, time_i)  # oldest entry evicted; padding frames skipped
 
 :func:`stream_step` is that step; :func:`scan_frames` runs the same step as the body of a ``jax.lax.scan``
 over the frame axis, so training and inference share one code path and gradients flow through the channel:
-the loss at frame i reaches the WRITE (and the backbone pass) of frames i-1, i-2, ..., never of frames > i.
-Frames may be spaced irregularly; the ``time`` field enters the modulation's dt channel.
+the loss at frame i reaches the WRITE (and the backbone pass) of frames i-1, i-2, ... of the window, never
+of frames > i. Frames may be spaced irregularly; the ``time`` field enters the modulation's dt channel.
 
-``frame_fn(memory_tokens [B, N_m, H], frame: dict of [B, ...] arrays, rng) -> out`` is supplied by the model;
-``out`` must hold ``loss`` (scalar: this frame's loss, mean over the batch elements whose frame is valid),
-``hidden`` [B, T, H] (the backbone outputs h_i) and ``hidden_valid`` [B, T] bool; other entries are passed
-through. ``frame`` holds the keys of :data:`mindvla_jax.data.schema.SAMPLE_FIELDS`, of which this module uses
+This package knows nothing of the model: ``frame_fn(memory_tokens [B, N_m, H], frame: dict of [B, ...]
+arrays, rng) -> out`` is supplied from the layer above (:mod:`mindvla_jax.streaming` composes the model's
+frame loss for training and its sampler for deployment). ``out`` must hold ``hidden`` [B, T, H] (the
+backbone outputs h_i) and ``hidden_valid`` [B, T] bool when the channel is written, and a scalar ``loss``
+when it is trained through :func:`scan_frames`; other entries are passed through. ``frame`` holds at least
 ``pose`` [B, 3], ``time`` [B] and ``valid`` [B].
 
-Ablations (``MemoryConfig.mode``, the paper's streaming table):
+Memory modes (``MemoryConfig.mode``, the paper's streaming table plus one row it does not run):
 
-* ``stream``       -- the full model.
+* ``stream``       -- the full model: gradients flow through the channel across the frames of a window.
+* ``detached``     -- as ``stream``, but the gradient is stopped at every WRITE: the channel carries the same
+                      content forward, the READ and the backbone still learn to use it, but no loss ever
+                      reaches the WRITE of an earlier frame (so the propagation transformer's write side is
+                      trained by nothing). Says whether gradient through the scan matters.
 * ``no_memory``    -- the streaming schedule (frames scanned in order, N_m memory tokens prepended, the same
                       sequence length and backbone cost) but the channel is never written: every frame reads
                       the empty channel, so m_i is the learned all-invalid read (a function of the parameters
                       only) and carries no history. Isolates what the channel's *content* contributes.
-* ``single_frame`` -- chunk-wise training: no scan and no memory tokens at all (``memory_tokens`` has
-                      N_m = 0 rows, so ``frame_fn`` must accept an empty memory segment); frames are
-                      independent samples, processed in parallel by ``jax.vmap`` over the frame axis. The
-                      propagation transformer is not run. Differs from ``no_memory`` in the token layout
-                      (no M segment, shorter sequence) and in having no sequential dependency between frames.
-                      This matches the model's layout (``mindvla_jax.model.tokens.memory_len`` is 0 there).
-                      ``MemoryConfig.enabled = False`` behaves the same way (no memory parameters needed).
+* ``single_frame`` -- chunk-wise training: no memory tokens at all (``memory_tokens`` has N_m = 0 rows, so
+                      ``frame_fn`` must accept an empty memory segment); frames are independent samples,
+                      processed in parallel by ``jax.vmap`` over the frame axis. The propagation transformer
+                      is not run. ``MemoryConfig.enabled = False`` behaves the same way (no memory parameters).
 """
 
 from __future__ import annotations
@@ -50,7 +53,16 @@ FrameFn = Callable[[jax.Array, dict, Any], dict]
 # Outputs of frame_fn consumed by the WRITE and not stacked over frames by scan_frames (they are the size of
 # a whole backbone pass per frame).
 _CONSUMED = ("hidden", "hidden_valid")
-_REMAT_POLICIES = {"full": None, "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}
+
+
+def mode_of(cfg: ModelConfig) -> str:
+    """The effective memory mode (a disabled memory is ``single_frame``)."""
+    return cfg.memory.mode if cfg.memory.enabled else "single_frame"
+
+
+def writes(cfg: ModelConfig) -> bool:
+    """Whether frames write the channel (so the frame function must return ``hidden``)."""
+    return mode_of(cfg) in ("stream", "detached")
 
 
 def init_memory(key, cfg: ModelConfig) -> nn.Params:
@@ -89,11 +101,11 @@ def _check_frame(frame: dict, where: str) -> int:
     return b
 
 
-def _check_out(out: dict, b: int, hidden: int, need_hidden: bool) -> None:
-    if not isinstance(out, dict) or "loss" not in out:
-        raise ValueError(f"frame_fn must return a dict with a 'loss' entry, got {type(out).__name__} "
-                         f"{sorted(out) if isinstance(out, dict) else ''}")
-    if jnp.ndim(out["loss"]) != 0:
+def _check_out(out: dict, b: int, hidden: int, need_hidden: bool, need_loss: bool) -> None:
+    if not isinstance(out, dict) or (need_loss and "loss" not in out):
+        raise ValueError(f"frame_fn must return a dict{' with a loss entry' if need_loss else ''}, got "
+                         f"{type(out).__name__} {sorted(out) if isinstance(out, dict) else ''}")
+    if need_loss and jnp.ndim(out["loss"]) != 0:
         raise ValueError(f"frame_fn: 'loss' must be a scalar (mean over the batch), got shape {jnp.shape(out['loss'])}")
     if not need_hidden:
         return
@@ -104,24 +116,26 @@ def _check_out(out: dict, b: int, hidden: int, need_hidden: bool) -> None:
 
 
 def stream_step(mem_params: nn.Params, cfg: ModelConfig, channel: MemoryChannel, frame: dict, frame_fn: FrameFn,
-                rng=None) -> tuple[MemoryChannel, dict]:
-    """One read-forward-write step (the inference loop calls it per arriving frame and keeps ``channel``).
+                rng=None, *, need_loss: bool = False) -> tuple[MemoryChannel, dict]:
+    """One read-forward-write step: the deployed loop calls it per arriving frame and keeps ``channel``;
+    :func:`scan_frames` scans it over a training window.
 
     Returns (channel after this frame, frame_fn's output dict). ``rng`` is handed to ``frame_fn`` unchanged.
     """
     b = _check_frame(frame, "stream_step")
-    mode = cfg.memory.mode if cfg.memory.enabled else "single_frame"
+    mode = mode_of(cfg)
     if mode == "single_frame":
         empty = jnp.zeros((b, 0, cfg.hidden), jnp.dtype(cfg.dtype))
         out = frame_fn(empty, frame, rng)
-        _check_out(out, b, cfg.hidden, need_hidden=False)
+        _check_out(out, b, cfg.hidden, need_hidden=False, need_loss=need_loss)
         return channel, out
     memory = read_memory(mem_params, cfg, channel, frame["pose"], frame["time"])
     out = frame_fn(memory, frame, rng)
-    _check_out(out, b, cfg.hidden, need_hidden=mode == "stream")
-    if mode == "stream":
-        channel = write_memory(mem_params, cfg, channel, out["hidden"], out["hidden_valid"], frame["pose"],
+    _check_out(out, b, cfg.hidden, need_hidden=writes(cfg), need_loss=need_loss)
+    if writes(cfg):
+        written = write_memory(mem_params, cfg, channel, out["hidden"], out["hidden_valid"], frame["pose"],
                                frame["time"], frame["valid"])
+        channel = jax.lax.stop_gradient(written) if mode == "detached" else written
     return channel, out
 
 
@@ -148,52 +162,40 @@ def frames_to_time_major(frames: dict) -> tuple[dict, int]:
 
 
 def scan_frames(mem_params: nn.Params, cfg: ModelConfig, channel0: MemoryChannel, frames: dict, frame_fn: FrameFn,
-                rng=None) -> tuple[MemoryChannel, dict]:
-    """Training: :func:`stream_step` scanned over the W frames of ``frames`` (a dict of [B, W, ...] arrays).
+                rng=None, *, keys=None, remat_policy=None, remat: bool = False) -> tuple[MemoryChannel, dict]:
+    """Training: :func:`stream_step` scanned over the W frames of ``frames`` (a dict of [B, W, ...] arrays),
+    starting from ``channel0`` (the empty channel at a sequence start, or the channel carried from the
+    previous window of the same sequence).
 
     ``rng`` is split into W keys, frame w getting ``jax.random.split(rng, W)[w]`` (so a Python loop of
-    ``stream_step`` with those keys gives the same result). With ``cfg.remat`` "full" or "dots" each frame
-    step is rematerialised: the backward pass stores only the channel and the inputs per frame, so memory
-    grows with W by one channel per frame rather than one backbone pass per frame.
+    ``stream_step`` with those keys gives the same result); ``keys`` [W] gives the frames' keys directly
+    (chained windows of one sequence draw from one split). With ``remat`` each frame step is
+    rematerialised under ``remat_policy`` (a ``jax.checkpoint`` policy; None saves nothing): the backward
+    pass stores only the channel and the inputs per frame. The policy is chosen once, by the caller.
 
     Returns (final channel, per-frame outputs): every entry of frame_fn's output except ``hidden`` and
     ``hidden_valid``, stacked with the frame axis first ([W, ...]), with ``loss`` [W] zeroed on frames where
-    every batch element is padding, plus ``frame_valid`` [W, B]. The sequence loss is
-    :func:`sequence_loss` (the sum over frames).
+    every batch element is padding, plus ``frame_valid`` [W, B].
     """
     xs, w = frames_to_time_major(frames)
-    keys = None if rng is None else jax.random.split(rng, w)
-    if cfg.memory.mode == "single_frame" or not cfg.memory.enabled:
+    if keys is None:
+        keys = None if rng is None else jax.random.split(rng, w)
+    if mode_of(cfg) == "single_frame":
         def independent(frame, key):
-            _, out = stream_step(mem_params, cfg, channel0, frame, frame_fn, key)
+            _, out = stream_step(mem_params, cfg, channel0, frame, frame_fn, key, need_loss=True)
             return _per_frame(out, frame)
         return channel0, jax.vmap(independent)(xs, keys)
 
     def body(channel, x):
         frame, key = x
-        channel, out = stream_step(mem_params, cfg, channel, frame, frame_fn, key)
+        channel, out = stream_step(mem_params, cfg, channel, frame, frame_fn, key, need_loss=True)
         return channel, _per_frame(out, frame)
 
-    if cfg.remat in _REMAT_POLICIES:
-        body = jax.checkpoint(body, policy=_REMAT_POLICIES[cfg.remat], prevent_cse=False)
+    if remat:
+        body = jax.checkpoint(body, policy=remat_policy, prevent_cse=False)
     return jax.lax.scan(body, channel0, (xs, keys))
 
 
 def sequence_loss(per_frame: dict):
-    """The training loss of a window: the per-frame losses summed over frames (padding frames contribute 0)."""
+    """The per-frame losses of a window summed over frames (padding frames contribute 0)."""
     return jnp.sum(per_frame["loss"])
-
-
-def model_frame_fn(params: nn.Params, cfg: ModelConfig, ordering: str = "vqa_first", train: bool = True) -> FrameFn:
-    """The frame_fn of the real model: :func:`mindvla_jax.model.model.frame_loss` under one ordering.
-
-    ``params`` is the whole model's (unboxed) tree; its ``"memory"`` subtree is what :func:`scan_frames`
-    takes as ``mem_params``. Build the closure inside the differentiated function to train every parameter.
-    """
-    from mindvla_jax.model.model import frame_loss  # the model imports this package; avoid the cycle
-
-    def frame_fn(memory_tokens, frame, rng):
-        loss, aux = frame_loss(params, cfg, frame, memory_tokens, ordering, rng, train)
-        return {"loss": loss, **aux}
-
-    return frame_fn

@@ -8,7 +8,8 @@ functions of ``(params, batch, memory_tokens, rng)``; ``cfg`` and ``ordering`` a
 Parameter tree::
 
     {"text": backbone params, "vision": vision tower, "action": state encoder + action head + intent table,
-     "action_stats": {"mean", "std"} (dataset statistics, never trained), "memory": propagation transformer}
+     "action_stats": {"mean", "std"} (dataset statistics, never trained),
+     "memory": propagation transformer (added by mindvla_jax.streaming, which composes model and memory)}
 """
 
 from __future__ import annotations
@@ -27,19 +28,21 @@ from mindvla_jax.model.masks import ROLE, attention_mask
 NON_TRAINABLE = ("action_stats",)
 
 
-def init_params(key, cfg: ModelConfig, with_memory: bool = True):
-    """Return (params, logical_axes) for the whole model."""
-    k_text, k_vis, k_act, k_mem = jax.random.split(key, 4)
-    boxed = {
+def init_boxed(key, cfg: ModelConfig) -> nn.Params:
+    """Boxed parameters of the frame model (backbone, vision, action modules, statistics) without the
+    streaming memory, which :func:`mindvla_jax.streaming.init_params` adds from the layer above."""
+    k_text, k_vis, k_act = jax.random.split(key, 3)
+    return {
         "text": backbone.init_backbone(k_text, cfg),
         "vision": vision.init_vision(k_vis, cfg.vision),
         "action": act.init_action_modules(k_act, cfg),
         "action_stats": act.init_action_stats(cfg.action.dim),
     }
-    if with_memory and cfg.memory.enabled:
-        from mindvla_jax.memory import init_memory  # the streaming memory lives in its own package
-        boxed["memory"] = init_memory(k_mem, cfg)
-    return nn.unbox(boxed)
+
+
+def init_params(key, cfg: ModelConfig):
+    """Return (params, logical_axes) of the frame model alone (no ``memory`` subtree)."""
+    return nn.unbox(init_boxed(key, cfg))
 
 
 # ------------------------------------------------------------------------------------------ input checking

@@ -38,14 +38,18 @@ class TrainConfig:
     cache_dir: str = ""               # synthetic: generated here on first use
     synth_sequences: int = 0          # synthetic: number of driving sequences to generate (0 = generator default)
     eval_split: str = "val"
-    stride: int = 0                   # windows start every `stride` frames; 0 = window (non-overlapping)
-    frame_step: int = 1
+    frame_step_s: float = 0.5         # seconds between the frames a stream reads (training and evaluation)
     qa_mode: str = "driving"
     data_workers: int = 0
-    # Batch geometry: batch_size windows of `window` consecutive frames per optimizer step, split into
-    # `microbatches` gradient-accumulation slices.
+    # Batch geometry: batch_size rows, each streaming one sequence; per optimizer step every row reads its
+    # next `chain_windows` windows of `window` frames (frame_step_s apart), split into `microbatches`
+    # gradient-accumulation slices. The memory channel is carried from window to window of a row's sequence
+    # (train/step.py). Gradients flow through the channel inside a window; across the windows of a chain
+    # only when truncate_bptt is False; never across steps (truncated backpropagation through time).
     batch_size: int = 8
     window: int = 2
+    chain_windows: int = 1
+    truncate_bptt: bool = True
     microbatches: int = 1
     orderings: tuple[str, ...] = ORDERINGS   # sampled across the samples of every batch
     shuffle_orderings: bool = True           # randomise which samples get which ordering at every step
@@ -83,7 +87,7 @@ class TrainConfig:
 
     def validate(self) -> None:
         _check(self.data in DATA_KINDS, "data", f"one of {DATA_KINDS}, got {self.data!r}")
-        for f in ("batch_size", "window", "microbatches", "steps", "stats_windows", "log_every",
+        for f in ("batch_size", "window", "chain_windows", "microbatches", "steps", "stats_windows", "log_every",
                   "keep_checkpoints"):
             _check(getattr(self, f) > 0, f, f"must be positive, got {getattr(self, f)}")
         _check(self.checkpoint_every >= 0 and self.eval_every >= 0 and self.eval_sequences >= 0,
@@ -101,7 +105,12 @@ class TrainConfig:
         _check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
         _check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
         _check(self.data != "wod" or bool(self.data_dir), "data_dir", "the wod data source needs data_dir")
-        _check(self.stride >= 0 and self.frame_step >= 1, "stride", "stride must be >= 0 and frame_step >= 1")
+        _check(self.frame_step_s > 0, "frame_step_s", f"must be positive seconds, got {self.frame_step_s}")
+
+    @property
+    def frames_per_step(self) -> int:
+        """Frames every row reads per optimizer step (the data window of the step)."""
+        return self.window * self.chain_windows
 
     @property
     def micro_batch(self) -> int:
@@ -112,9 +121,12 @@ class TrainConfig:
         return (self.micro_batch // len(self.orderings),) * len(self.orderings)
 
     def data_config(self, split: str = "train", batch_size: int | None = None) -> DataConfig:
-        """The pipeline's DataConfig; ``batch_size`` is per process. Training repeats forever, shuffled."""
+        """The pipeline's DataConfig; ``batch_size`` is per process. Training repeats forever, shuffled; its
+        window is the frames of one step, read ``frame_step_s`` apart (evaluation streams whole sequences at
+        the same spacing)."""
         train = split == "train"
-        return DataConfig(window=self.window, stride=self.stride or self.window, frame_step=self.frame_step,
+        f = self.frames_per_step
+        return DataConfig(window=f, stride=f, frame_step_s=self.frame_step_s,
                           batch_size=batch_size or self.batch_size, drop_remainder=train, shuffle=train,
                           seed=self.seed, num_epochs=None if train else 1, qa_mode=self.qa_mode,
                           worker_count=self.data_workers)
@@ -152,16 +164,22 @@ def _tiny() -> TrainConfig:
 
 
 def _synth_tiny() -> TrainConfig:
+    # Stateful streaming (docs/training.md, "Streaming training"): 8 rows each stream whole 20 s sequences,
+    # 2 frames 1 s apart per step (the cost of the former 2-frame window), the channel carried from window
+    # to window: it is full from the second window on, spans 2 s of direct history, and a cue seen earlier
+    # reaches later frames only by being re-written, which the carried state lets training learn.
     return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
-                       batch_size=8, window=2, steps=2000, lr=1e-3, warmup_steps=100, stats_windows=256,
-                       log_every=10, checkpoint_every=250, eval_every=0, eval_sequences=8)
+                       batch_size=8, window=2, frame_step_s=1.0, steps=2000, lr=1e-3, warmup_steps=100,
+                       stats_windows=256, log_every=10, checkpoint_every=250, eval_every=0, eval_sequences=8)
 
 
 def _wod_qwen3vl_2b() -> TrainConfig:
     # 8 x H200 in the paper (ZeRO-2 there; fully sharded parameters and optimizer state here). A microbatch of
     # 32 windows puts one window of every ordering on each of the 8 devices.
+    # Streaming: windows of 4 frames 0.5 s apart (gradient through 1.5 s of the channel), state carried over
+    # the whole ~20 s segment.
     return TrainConfig(name="wod-qwen3vl-2b", model="qwen3vl-2b", data="wod", data_dir="data/wod_e2e",
-                       batch_size=64, window=4, microbatches=2, steps=50_000, lr=1e-4, warmup_steps=1000,
+                       batch_size=64, window=4, frame_step_s=0.5, microbatches=2, steps=50_000, lr=1e-4, warmup_steps=1000,
                        stats_windows=2048, log_every=20, checkpoint_every=1000, eval_every=5000,
                        eval_sequences=64, mesh="fsdp=8")
 

@@ -22,7 +22,10 @@ from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, NUM_RATERS, SAMPLE_FIE
 # The fields the train step reads (the rest of a pipeline batch -- camera calibrations, string metadata --
 # stays on the host).
 TRAIN_KEYS = ("images", "past_states", "future_xy", "has_future", "intent", "question_ids", "question_mask",
-              "answer_ids", "answer_mask", "pose", "time", "valid")
+              "answer_ids", "answer_mask", "pose", "time", "valid", "reset")
+# ``reset`` [B] bool is per window, not per frame: the row starts a new sequence, so its carried memory
+# channel is emptied before the window.
+WINDOW_KEYS = ("reset",)
 
 
 def _kinematic_window(rng: np.random.Generator, b: int, w: int):
@@ -53,8 +56,9 @@ def _kinematic_window(rng: np.random.Generator, b: int, w: int):
     return past, fut + noise, intent
 
 
-def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int) -> dict[str, np.ndarray]:
-    """One random window batch ``[b, w, ...]`` with the shapes and special tokens of ``cfg``."""
+def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int, t0=0.0) -> dict[str, np.ndarray]:
+    """One random window batch ``[b, w, ...]`` with the shapes and special tokens of ``cfg``; frame times
+    start at ``t0`` ([b] or scalar seconds) and are 0.5 s apart, poses 2 m apart along x."""
     tk = cfg.tokens
     h, wd = tk.image_size
     specials = {tk.pad_id, tk.vision_start_id, tk.vision_end_id, tk.image_pad_id, tk.answer_start_id, tk.eos_id,
@@ -73,7 +77,7 @@ def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int) -
         answer_ids[..., 1] = np.asarray(tk.intent_token_ids)[intent - 1][:, None]
     np.put_along_axis(answer_ids, (a_len - 1)[..., None], tk.eos_id, axis=-1)
     answer_ids = np.where(answer_mask, answer_ids, tk.pad_id)
-    times = np.arange(w, dtype=np.float32) * 0.5
+    times = np.broadcast_to(np.arange(w, dtype=np.float32) * 0.5, (b, w)) + np.asarray(t0, np.float32)[..., None]
     rater_xy = np.repeat(fut[:, :, None], NUM_RATERS, 2) + rng.normal(0, 0.3, (b, w, NUM_RATERS, NUM_FUTURE, 2))
     return {
         "images": rng.integers(0, 256, (b, w, tk.num_views, h, wd, 3), dtype=np.uint8),
@@ -87,27 +91,34 @@ def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int) -
         "question_mask": question_mask,
         "answer_ids": answer_ids.astype(np.int32),
         "answer_mask": answer_mask,
-        "pose": np.concatenate([np.cumsum(np.full((b, w, 1), 2.0), 1), np.zeros((b, w, 2))], -1).astype(np.float32),
-        "time": np.broadcast_to(times, (b, w)).copy(),
+        "pose": np.concatenate([4.0 * times[..., None] + 2.0, np.zeros((b, w, 2))], -1).astype(np.float32),
+        "time": np.ascontiguousarray(times),
         "valid": np.ones((b, w), bool),
     }
 
 
 class RandomSource(Iterator[dict]):
-    """Deterministic random windows; global batch ``i`` depends only on ``(seed, i)``."""
+    """Deterministic random windows; global batch ``i`` depends only on ``(seed, i)``.
+
+    Rows stream pseudo-sequences of ``sequence_windows`` windows, staggered by row (row ``r`` starts a new
+    one when ``(i + r) % sequence_windows == 0``: ``reset``), with times that continue across the windows of
+    a pseudo-sequence, so the carried memory channel sees what a real stream would show it."""
 
     def __init__(self, cfg: ModelConfig, batch_size: int, window: int, seed: int = 0, process_index: int = 0,
-                 process_count: int = 1):
+                 process_count: int = 1, sequence_windows: int = 3):
         if batch_size % process_count:
             raise ValueError(f"batch_size={batch_size} is not divisible by {process_count} processes")
         self.cfg, self.batch_size, self.window, self.seed = cfg, batch_size, window, seed
+        self.sequence_windows = sequence_windows
         self.local = batch_size // process_count
         self.lo = process_index * self.local
         self.index = 0
 
     def __next__(self) -> dict[str, np.ndarray]:
         rng = np.random.default_rng([self.seed, self.index])
-        full = random_windows(self.cfg, rng, self.batch_size, self.window)
+        k = (self.index + np.arange(self.batch_size)) % self.sequence_windows
+        full = random_windows(self.cfg, rng, self.batch_size, self.window, t0=k * self.window * 0.5)
+        full["reset"] = k == 0
         self.index += 1
         return {k: full[k][self.lo:self.lo + self.local] for k in TRAIN_KEYS}
 
@@ -120,28 +131,81 @@ class RandomSource(Iterator[dict]):
         self.index = int(state["index"])
 
 
-class PipelineSource(Iterator[dict]):
-    """The grain window pipeline (:mod:`mindvla_jax.data.pipeline`) as a training source: this process's shard
-    of the windows, only the :data:`TRAIN_KEYS` fields, and grain's own iterator state."""
+class StreamSource(Iterator[dict]):
+    """Stateful streaming windows from the data pipeline: row ``r`` of step ``i`` is the window that
+    :class:`mindvla_jax.data.streams.StreamSchedule` assigns it, decoded by the pipeline's own transforms
+    (:class:`~mindvla_jax.data.pipeline.DecodeWindow`, :class:`~mindvla_jax.data.pipeline.EncodePrompt`).
 
-    def __init__(self, data_dir, cfg: ModelConfig, data_cfg, prompt_encoder):
+    Each batch carries ``reset`` [B_local] bool (the row starts a new sequence) beside the frame fields. The
+    pipeline is a grain ``MapDataset`` over step indices (``plan -> decode``) read with prefetch threads, so
+    the iterator state is the next step index; :meth:`get_state` adds each row's position (sequence id,
+    visit, window), which :meth:`set_state` checks against the plan so a checkpoint taken on other data is
+    refused rather than silently resumed. This process owns rows ``[p * B_local, (p + 1) * B_local)``.
+    """
+
+    def __init__(self, data_dir, cfg: ModelConfig, data_cfg, prompt_encoder, *, global_batch: int,
+                 process_index: int = 0, process_count: int = 1, threads: int = 2):
+        import grain
+
         from mindvla_jax.data import pipeline
+        from mindvla_jax.data.streams import StreamSchedule
 
+        if global_batch % process_count:
+            raise ValueError(f"batch_size={global_batch} is not divisible by {process_count} processes")
         self.windows = pipeline.make_source(data_dir, data_cfg)
-        if len(self.windows) == 0:
-            raise ValueError(f"no windows of {data_cfg.window} frames in {data_dir}")
-        self.loader = pipeline.make_loader(self.windows, cfg.tokens, data_cfg, prompt_encoder)
-        self.it = iter(self.loader)
+        index = self.windows.index
+        if not index.sequences:
+            raise ValueError(f"no sequences in {data_dir}")
+        local = global_batch // process_count
+        self.schedule = StreamSchedule([len(q.names) for q in index.sequences], global_batch, data_cfg.window,
+                                       index.frame_step, seed=data_cfg.seed,
+                                       rows=range(process_index * local, (process_index + 1) * local),
+                                       shuffle=data_cfg.shuffle)
+        self.seed = data_cfg.seed
+        cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
+        self.decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, self.windows.probe_names)
+        self.prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+        self.sequence_ids = [q.sequence_id for q in index.sequences]
+        ds = grain.MapDataset.range(0, 2 ** 40).map(self._load)
+        self._ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, threads), prefetch_buffer_size=2))
+        self.it = iter(self._ds)
+        self.next_step = 0
+
+    def _load(self, step: int) -> dict:
+        rows = []
+        for entry in self.schedule.plan(int(step)):
+            raw = self.windows.index.window_at(entry["sequence"], entry["positions"])
+            raw["labels"] = [self.windows.labels.get(n) if n else None for n in raw["names"]]
+            sample = self.decode.map(raw)
+            sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, int(step), entry["row"]]))
+            rows.append(sample)
+        batch = {k: np.stack([r[k] for r in rows]) for k in TRAIN_KEYS if k != "reset"}
+        batch["reset"] = np.asarray([e["start"] for e in self.schedule.plan(int(step))], bool)
+        return batch
 
     def __next__(self) -> dict[str, np.ndarray]:
         batch = next(self.it)
-        return {k: np.asarray(batch[k]) for k in TRAIN_KEYS}
+        self.next_step += 1
+        return batch
 
-    def get_state(self):
-        return self.it.get_state()
+    def rows_at(self, step: int) -> list[dict]:
+        """Each owned row's position at ``step``: row, sequence id, visit, window."""
+        return [{"row": e["row"], "sequence_id": self.sequence_ids[e["sequence"]], "visit": e["visit"],
+                 "window": e["window"]} for e in self.schedule.plan(step)]
 
-    def set_state(self, state) -> None:
-        self.it.set_state(state)
+    def get_state(self) -> dict:
+        return {"next_step": self.next_step, "seed": self.seed, "rows": self.rows_at(self.next_step)}
+
+    def set_state(self, state: dict) -> None:
+        if state.get("seed", self.seed) != self.seed:
+            raise ValueError(f"data state was saved with seed {state['seed']}, this run uses {self.seed}")
+        step = int(state["next_step"])
+        if "rows" in state and state["rows"] != self.rows_at(step):
+            raise ValueError(f"the checkpoint's stream positions at step {step} ({state['rows'][:2]} ...) do not "
+                             f"match this data's schedule ({self.rows_at(step)[:2]} ...): the data changed since "
+                             "the checkpoint was written")
+        self.it.set_state({"next_index": step})
+        self.next_step = step
 
 
 def window_spec(cfg: ModelConfig, batch: int, window: int) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -150,8 +214,10 @@ def window_spec(cfg: ModelConfig, batch: int, window: int) -> dict[str, tuple[tu
     tk = cfg.tokens
     sizes = {"V": tk.num_views, "H": tk.image_size[0], "W": tk.image_size[1], "Lq": tk.question_len,
              "La": tk.answer_len}
-    return {name: ((batch, window) + tuple(sizes.get(d, d) for d in SAMPLE_FIELDS[name][1]), SAMPLE_FIELDS[name][0])
-            for name in TRAIN_KEYS}
+    spec = {name: ((batch, window) + tuple(sizes.get(d, d) for d in SAMPLE_FIELDS[name][1]), SAMPLE_FIELDS[name][0])
+            for name in TRAIN_KEYS if name not in WINDOW_KEYS}
+    spec["reset"] = ((batch,), "bool")
+    return spec
 
 
 def check_windows(cfg: ModelConfig, batch: dict, window: int) -> None:

@@ -1,8 +1,11 @@
 """The train state, its optimizer and its shardings.
 
-The state is a plain dict pytree ``{"step", "params", "opt_state", "rng"}``: ``params`` are the fp32 master
-weights (``cfg.param_dtype``; the step casts them to ``cfg.dtype`` for compute), ``rng`` a raw uint32 key
-from which every step's randomness is folded in (so a resumed run draws exactly the same numbers).
+The state is a plain dict pytree ``{"step", "params", "opt_state", "rng", "stream"}``: ``params`` are the fp32
+master weights (``cfg.param_dtype``; the step casts them to ``cfg.dtype`` for compute), ``rng`` a raw uint32
+key from which every step's randomness is folded in (so a resumed run draws exactly the same numbers), and
+``stream`` the memory channel every batch row carries from one window of its sequence to the next
+(:func:`mindvla_jax.memory.to_state` form, ``[B, ...]`` sharded like the batch rows). The channel is part
+of the checkpoint, so a resumed run continues every row's stream where it stopped.
 
 Optimizer (paper appendix "Implementation details"): gradient clipping at global norm 1.0, AdamW (lr 1e-4,
 weight decay 0.1, betas 0.9 / 0.999) under linear warmup then cosine annealing to ``min_lr_ratio`` x peak.
@@ -25,25 +28,14 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from mindvla_jax import memory as mem
 from mindvla_jax import nn
+from mindvla_jax import streaming
 from mindvla_jax.config import ModelConfig
 from mindvla_jax.model import action as act
 from mindvla_jax.model import model as M
 from mindvla_jax.sharding import tree_shardings
 from mindvla_jax.train.config import TrainConfig
-
-
-def memory_available() -> bool:
-    """Whether the streaming memory package provides its model (it lands separately)."""
-    try:
-        from mindvla_jax.memory import init_memory, scan_frames  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def use_memory(cfg: ModelConfig) -> bool:
-    return cfg.memory.enabled and memory_available()
 
 
 # --------------------------------------------------------------------------------------------- optimizer
@@ -79,7 +71,7 @@ def make_optimizer(cfg: ModelConfig, tcfg: TrainConfig, params_like) -> optax.Gr
 
 # ------------------------------------------------------------------------------------------------- state
 def init_params(key, cfg: ModelConfig):
-    params, axes = M.init_params(key, cfg, with_memory=use_memory(cfg))
+    params, axes = streaming.init_params(key, cfg)
     dt = nn.DTYPES[cfg.param_dtype]
     return jax.tree.map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params), axes
 
@@ -101,7 +93,8 @@ def init_state(cfg: ModelConfig, tcfg: TrainConfig, key):
     params, _ = init_params(key, cfg)
     opt = make_optimizer(cfg, tcfg, params)
     return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": opt.init(params),
-            "rng": jax.random.fold_in(key, 1)}
+            "rng": jax.random.fold_in(key, 1),
+            "stream": mem.to_state(mem.empty_channel(cfg, tcfg.batch_size))}
 
 
 def abstract_state(cfg: ModelConfig, tcfg: TrainConfig):
@@ -116,7 +109,9 @@ def state_shardings(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, abstract=No
     p_sh = tree_shardings(mesh, axes, abstract["params"])
     rep = NamedSharding(mesh, P())
     o_sh = _follow_params(abstract["opt_state"], abstract["params"], p_sh, rep)
-    return {"step": rep, "params": p_sh, "opt_state": o_sh, "rng": rep}
+    rows = NamedSharding(mesh, P(("data", "fsdp")))  # the carried channels follow their batch rows
+    stream = jax.tree.map(lambda _: rows, abstract["stream"])
+    return {"step": rep, "params": p_sh, "opt_state": o_sh, "rng": rep, "stream": stream}
 
 
 def _dict_keys(path) -> tuple[str, ...]:

@@ -1,24 +1,34 @@
 """The train step: ONE pure function ``train_step(state, batch, rng) -> (state, metrics)``.
 
-A batch holds B windows of W consecutive frames (``[B, W, ...]``). Within a step:
+A batch holds B windows of ``tcfg.frames_per_step`` consecutive frames (``[B, F, ...]``) plus ``reset`` [B];
+row r of every batch continues row r's sequence (:class:`mindvla_jax.data.streams.StreamSchedule`). Within a
+step:
 
-1. Orderings. The batch is split into one static slice per ordering of ``tcfg.orderings`` (each slice is its
+1. Carried state. Row r starts from the memory channel it ended the previous step with
+   (``state["stream"]``), emptied where ``reset`` says the row begins a new sequence. The carried channel
+   enters the step as data: gradients never cross a step boundary (truncated backpropagation through time).
+2. Orderings. The batch is split into one static slice per ordering of ``tcfg.orderings`` (each slice is its
    own token layout, so shapes stay static); when ``shuffle_orderings`` is on, a random permutation of the
-   samples (drawn from the step's rng) decides which samples land in which slice, so every sample sees every
-   ordering over training.
-2. Streaming. Each window is scanned frame by frame through the streaming memory
-   (:func:`mindvla_jax.memory.scan_frames`: read -> frame forward -> write, gradients through the channel).
-   Without the memory package (or with the memory disabled) the scan runs with zero memory tokens.
-   Padding frames (``valid`` False) contribute no loss.
-3. Loss. Per slice, the per-frame losses L = L_AR + L_FM are averaged over the frames weighted by their
-   valid samples; slices are weighted by their number of samples.
-4. Gradient accumulation. ``tcfg.microbatches`` > 1 reshapes the batch into microbatches (sample ``i``
-   goes to microbatch ``i % m``, so every device keeps its own rows) and sums gradients in fp32 over a
-   ``lax.scan``.
-5. Update. Clip + AdamW on the trainable leaves (:mod:`mindvla_jax.train.state`).
+   samples inside each group of k neighbours (drawn from the step's rng) decides which samples land in which
+   slice, so every sample sees every ordering over training. The channels travel with their rows and are
+   put back in row order afterwards.
+3. Streaming. Each slice's frames are cut into ``tcfg.chain_windows`` windows of ``tcfg.window`` frames,
+   each scanned frame by frame through the memory (:func:`mindvla_jax.streaming.window_loss`: read -> frame
+   forward -> write). Between the windows of a chain the channel is passed on with its gradient
+   (``truncate_bptt=False``: the chain is one window of ``chain x window`` frames) or through
+   ``stop_gradient`` (``truncate_bptt=True``). Padding frames (``valid`` False) contribute no loss.
+4. Loss. L = L_AR + L_FM per frame, summed over frames, slices and microbatches weighted by each frame's
+   number of valid samples, divided once by the total weight: the per-sample mean over every valid frame
+   of the step, whatever the split into microbatches and orderings (padding included).
+5. Gradient accumulation. ``tcfg.microbatches`` > 1 reshapes the batch (and the channels) into microbatches
+   (sample ``i`` goes to microbatch ``i % m``, so every device keeps its own rows) and sums the gradients of
+   the loss sums in fp32 over a ``lax.scan``.
+6. Update. Clip + AdamW on the trainable leaves (:mod:`mindvla_jax.train.state`); the new channels are
+   stored in ``state["stream"]``.
 
-:func:`jit_train_step` wraps it with in/out NamedShardings on a mesh: the state's from the logical axes,
-the batch over ``("data", "fsdp")``, rng and metrics replicated; the state is donated.
+:func:`jit_train_step` wraps it with in/out NamedShardings on a mesh: the state's from the logical axes (the
+channels over the batch axes), the batch over ``("data", "fsdp")``, rng and metrics replicated; the state is
+donated.
 """
 
 from __future__ import annotations
@@ -29,6 +39,8 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from mindvla_jax import memory as mem
+from mindvla_jax import streaming
 from mindvla_jax.config import ModelConfig
 from mindvla_jax.model import model as M
 from mindvla_jax.model import tokens
@@ -37,90 +49,100 @@ from mindvla_jax.train import state as S
 from mindvla_jax.train.config import TrainConfig
 
 BATCH_AXES = ("data", "fsdp")
+_SUMS = streaming.LOSS_PARTS + ("weight",)
 
 
-# --------------------------------------------------------------------------------------------- one window
-def _frame_inputs(frame):
-    """Fold frame validity into the loss masks: a padding frame has no answer tokens and no future."""
-    v = frame["valid"]
-    out = dict(frame)
-    out["answer_mask"] = frame["answer_mask"] & v[:, None]
-    out["has_future"] = frame["has_future"] & v
-    return out
+# --------------------------------------------------------------------------------------------- one slice
+def chain_loss(params, cfg: ModelConfig, tcfg: TrainConfig, frames: dict, channel: mem.MemoryChannel,
+               ordering: str, rng):
+    """Loss sums of ``frames`` ([B, chain x W, ...]) under one ordering, from ``channel``; returns (sums,
+    final channel). The frames' keys are ``jax.random.split(rng, chain x W)`` in order, so a chain of two
+    untruncated windows of W frames is exactly one window of 2W frames."""
+    c, w = tcfg.chain_windows, tcfg.window
+    keys = jax.random.split(rng, c * w)
+    if c == 1:
+        return streaming.window_loss(params, cfg, frames, channel, ordering, keys)
+    b = frames["valid"].shape[0]
+    chunks = jax.tree.map(lambda x: jnp.swapaxes(x.reshape((b, c, w) + x.shape[2:]), 0, 1), frames)
+    zero = {k: jnp.zeros((), jnp.float32) for k in _SUMS}
+
+    def body(carry, xs):
+        ch, acc = carry
+        window, ks = xs
+        sums, ch = streaming.window_loss(params, cfg, window, ch, ordering, ks)
+        if tcfg.truncate_bptt:
+            ch = jax.lax.stop_gradient(ch)
+        return (ch, {k: acc[k] + sums[k] for k in _SUMS}), None
+
+    (channel, sums), _ = jax.lax.scan(body, (channel, zero), (chunks, keys.reshape((c, w) + keys.shape[1:])))
+    return sums, channel
 
 
-def _zero_memory(cfg: ModelConfig, b: int):
-    n = tokens.memory_len(cfg)
-    return jnp.zeros((b, n, cfg.hidden), jnp.float32) if n else None
-
-
-def window_loss(params, cfg: ModelConfig, window, ordering: str, rng):
-    """Mean loss of ``window`` ([B, W, ...]) under one ordering, and its parts (fp32 scalars)."""
-    b = window["past_states"].shape[0]
-
-    def frame_fn(memory_tokens, frame, key):
-        loss, aux = M.frame_loss(params, cfg, _frame_inputs(frame), memory_tokens, ordering, key, train=True)
-        return {"loss": loss, "loss_ar": aux["loss_ar"], "loss_fm": aux["loss_fm"], "hidden": aux["hidden"],
-                "hidden_valid": aux["hidden_valid"] & frame["valid"][:, None],
-                "weight": jnp.sum(frame["valid"].astype(jnp.float32))}
-
-    if S.use_memory(cfg):
-        from mindvla_jax.memory import empty_channel, scan_frames
-        channel0 = empty_channel(cfg, b)
-        _, outs = scan_frames(params["memory"], cfg, channel0, window, frame_fn, rng)
-        outs = {k: outs[k] for k in ("loss", "loss_ar", "loss_fm", "weight")}
-    else:
-        frames = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), window)  # [W, B, ...]
-        keys = jax.random.split(rng, frames["valid"].shape[0])
-        mem = _zero_memory(cfg, b)
-
-        def body(_, xs):
-            frame, key = xs
-            out = frame_fn(mem, frame, key)
-            return None, {k: out[k] for k in ("loss", "loss_ar", "loss_fm", "weight")}
-
-        _, outs = jax.lax.scan(body, None, (frames, keys))
-    w = outs["weight"]
-    norm = jnp.maximum(jnp.sum(w), 1.0)
-    return {k: jnp.sum(outs[k] * w) / norm for k in ("loss", "loss_ar", "loss_fm")}
-
-
-def split_orderings(batch, k: int, rng=None):
-    """Split a batch of ``b`` samples into ``k`` ordering slices of ``b / k`` samples each.
+def split_orderings(tree, k: int, rng=None):
+    """Split a tree of ``[b, ...]`` arrays (a batch and its channels) into ``k`` ordering slices of ``b / k``.
 
     Sample ``i`` belongs to group ``i // k``; each group of ``k`` neighbouring samples (which live on the same
     device when every device holds a multiple of ``k`` samples) sends one sample to every ordering. With
     ``rng`` the assignment inside each group is a random permutation, so every sample meets every ordering
     over training; the shuffle is a gather along an unsharded axis, i.e. local to each device.
-    Returns a list of ``k`` batches ``[b / k, ...]``."""
-    b = batch["past_states"].shape[0]
-    groups = jax.tree.map(lambda x: x.reshape((b // k, k) + x.shape[1:]), batch)
+    Returns (list of ``k`` trees ``[b / k, ...]``, perm [b / k, k] or None); :func:`merge_orderings` inverts it."""
+    b = jax.tree.leaves(tree)[0].shape[0]
+    groups = jax.tree.map(lambda x: x.reshape((b // k, k) + x.shape[1:]), tree)
+    perm = None
     if rng is not None and k > 1:
         perm = jnp.argsort(jax.random.uniform(rng, (b // k, k)), axis=1)
-        groups = jax.tree.map(
-            lambda x: jnp.take_along_axis(x, perm.reshape(perm.shape + (1,) * (x.ndim - 2)), axis=1), groups)
+        groups = _take(groups, perm)
     groups = jax.tree.map(lambda x: constrain(x, ("batch",) + (None,) * (x.ndim - 1)), groups)
-    return [jax.tree.map(lambda x: x[:, j], groups) for j in range(k)]
+    return [jax.tree.map(lambda x: x[:, j], groups) for j in range(k)], perm
 
 
-def batch_loss(params, cfg: ModelConfig, tcfg: TrainConfig, batch, rng):
-    """Loss of a (micro)batch with its samples split over the orderings. Returns (loss, metrics)."""
-    b = batch["past_states"].shape[0]
+def _take(groups, idx):
+    return jax.tree.map(lambda x: jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1),
+                        groups)
+
+
+def merge_orderings(slices: list, perm):
+    """Inverse of :func:`split_orderings`: ``k`` trees ``[b / k, ...]`` back to ``[b, ...]`` in row order."""
+    groups = jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *slices)
+    if perm is not None:
+        groups = _take(groups, jnp.argsort(perm, axis=1))
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), groups)
+
+
+def batch_loss(params, cfg: ModelConfig, tcfg: TrainConfig, batch, channel: mem.MemoryChannel, rng):
+    """Loss sums of a (micro)batch with its samples split over the orderings.
+
+    Returns (loss sum, (per-ordering sums, channels after the step in row order))."""
     k = len(tcfg.orderings)
+    b = batch["past_states"].shape[0]
     if b % k:
         raise ValueError(f"microbatch of {b} samples does not split over {k} orderings")
     k_perm, k_loss = jax.random.split(rng)
-    slices = split_orderings(batch, k, k_perm if tcfg.shuffle_orderings else None)
+    frames = {key: v for key, v in batch.items() if key != "reset"}
+    slices, perm = split_orderings({"frames": frames, "channel": channel}, k,
+                                   k_perm if tcfg.shuffle_orderings else None)
     keys = jax.random.split(k_loss, k)
-    outs = {o: window_loss(params, cfg, sl, o, keys[i]) for i, (o, sl) in enumerate(zip(tcfg.orderings, slices))}
-    metrics = {f"loss/{o}": out["loss"] for o, out in outs.items()}
-    metrics["loss"] = sum(out["loss"] for out in outs.values()) / k
-    zero = jnp.zeros((), jnp.float32)
-    ar = [out["loss_ar"] for o, out in outs.items() if o != "action_only"]
-    fm = [out["loss_fm"] for o, out in outs.items() if o != "vqa_only"]
-    metrics["loss_ar"] = sum(ar) / len(ar) if ar else zero
-    metrics["loss_fm"] = sum(fm) / len(fm) if fm else zero
-    return metrics["loss"], metrics
+    sums, channels = {}, []
+    for i, (o, sl) in enumerate(zip(tcfg.orderings, slices)):
+        sums[o], ch = chain_loss(params, cfg, tcfg, sl["frames"], sl["channel"], o, keys[i])
+        channels.append(ch)
+    total = sum(s["loss"] for s in sums.values())
+    return total, (sums, merge_orderings(channels, perm))
+
+
+def step_metrics(sums: dict, tcfg: TrainConfig) -> dict:
+    """Per-sample means from the per-ordering loss sums of a whole step."""
+    def mean(orderings, part):
+        num = sum(sums[o][part] for o in orderings)
+        den = sum(sums[o]["weight"] for o in orderings)
+        return num / jnp.maximum(den, 1.0) if orderings else jnp.zeros((), jnp.float32)
+
+    metrics = {f"loss/{o}": mean([o], "loss") for o in tcfg.orderings}
+    metrics["loss"] = mean(list(tcfg.orderings), "loss")
+    metrics["loss_ar"] = mean([o for o in tcfg.orderings if o != "action_only"], "loss_ar")
+    metrics["loss_fm"] = mean([o for o in tcfg.orderings if o != "vqa_only"], "loss_fm")
+    metrics["frames"] = sum(sums[o]["weight"] for o in tcfg.orderings)
+    return metrics
 
 
 # ------------------------------------------------------------------------------------------------ the step
@@ -139,37 +161,45 @@ def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: 
     schedule = S.lr_schedule(tcfg)
     trainable = M.trainable_mask(cfg, abstract_params)
     m = tcfg.microbatches
-    grad_fn = jax.value_and_grad(lambda p, bt, r: batch_loss(p, cfg, tcfg, bt, r), has_aux=True)
+    grad_fn = jax.value_and_grad(lambda p, bt, ch, r: batch_loss(p, cfg, tcfg, bt, ch, r), has_aux=True)
 
     def train_step(state, batch, rng):
         with use_mesh(mesh):
             params = state["params"]
+            channel = mem.reset(mem.from_state(state["stream"]), batch["reset"])
             if m == 1:
-                (_, metrics), grads = grad_fn(params, batch, rng)
-                grads = pin(grads)
+                (_, (sums, channel)), grads = grad_fn(params, batch, channel, rng)
+                grads = pin(jax.tree.map(lambda g: g.astype(jnp.float32), grads))
             else:
                 def split(x):  # sample i -> microbatch i % m: each device keeps its own rows
                     y = jnp.swapaxes(x.reshape((x.shape[0] // m, m) + x.shape[1:]), 0, 1)
                     return constrain(y, (None, "batch") + (None,) * (y.ndim - 2))
 
-                micro = jax.tree.map(split, batch)
+                def unsplit(y):
+                    return jnp.swapaxes(y, 0, 1).reshape((-1,) + y.shape[2:])
+
+                micro = jax.tree.map(split, (batch, channel))
                 zeros = pin(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params))
 
                 def body(acc, xs):
-                    mb, key = xs
-                    (_, mets), g = grad_fn(params, mb, key)
-                    return pin(jax.tree.map(lambda a, x: a + x.astype(jnp.float32), acc, pin(g))), mets
+                    (mb, ch), key = xs
+                    (_, (sums, ch)), g = grad_fn(params, mb, ch, key)
+                    return pin(jax.tree.map(lambda a, x: a + x.astype(jnp.float32), acc, pin(g))), (sums, ch)
 
-                grads, mets = jax.lax.scan(body, zeros, (micro, jax.random.split(rng, m)))
-                grads = jax.tree.map(lambda g, p: (g / m).astype(p.dtype), grads, params)
-                metrics = jax.tree.map(jnp.mean, mets)
+                grads, (sums, channel) = jax.lax.scan(body, zeros, (micro, jax.random.split(rng, m)))
+                sums = jax.tree.map(jnp.sum, sums)
+                channel = jax.tree.map(unsplit, channel)
+            metrics = step_metrics(sums, tcfg)
+            # The loss sums' gradient over the step's total weight: the gradient of the per-sample mean.
+            norm = jnp.maximum(metrics["frames"], 1.0)
+            grads = jax.tree.map(lambda g, p: (g / norm).astype(p.dtype), grads, params)
             train_grads = jax.tree.map(lambda g, t: g if t else jnp.zeros_like(g), grads, trainable)
             metrics["grad_norm"] = optax.tree.norm(train_grads)
             metrics["lr"] = schedule(state["step"])
             updates, opt_state = opt.update(grads, state["opt_state"], params)
             new_params = optax.apply_updates(params, updates)
             new_state = {"step": state["step"] + 1, "params": new_params, "opt_state": opt_state,
-                         "rng": state["rng"]}
+                         "rng": state["rng"], "stream": mem.to_state(jax.lax.stop_gradient(channel))}
         return new_state, metrics
 
     return train_step
@@ -207,4 +237,4 @@ def step_rng(base_rng, step: int) -> np.ndarray:
 def tokens_per_step(cfg: ModelConfig, tcfg: TrainConfig) -> int:
     """Backbone tokens processed by one optimizer step (for the tokens/s readout)."""
     per = sum(n * tokens.build_layout(cfg, o).length for o, n in zip(tcfg.orderings, tcfg.ordering_sizes()))
-    return per * tcfg.window * tcfg.microbatches
+    return per * tcfg.frames_per_step * tcfg.microbatches

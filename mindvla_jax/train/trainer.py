@@ -159,24 +159,26 @@ def prompt_encoder(tok_dir: str | None, cfg):
 
 
 def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int = 0):
-    """The window source of this process (its ``1 / process_count`` share of every global batch)."""
+    """The stream source of this process: rows ``[p * B / P, (p + 1) * B / P)`` of every global batch, each
+    row continuing its own sequence from step to step (:class:`~mindvla_jax.train.source.StreamSource`)."""
     import dataclasses
 
     import jax
 
-    from mindvla_jax.train.source import PipelineSource, RandomSource
+    from mindvla_jax.train.source import RandomSource, StreamSource
 
     pi, pc = jax.process_index(), jax.process_count()
     if tcfg.data == "random":
-        return RandomSource(cfg, tcfg.batch_size, tcfg.window,
+        return RandomSource(cfg, tcfg.batch_size, tcfg.frames_per_step,
                             seed=tcfg.seed + seed_offset + (7919 if split != "train" else 0),
                             process_index=pi, process_count=pc)
     if tcfg.batch_size % pc:
         raise ValueError(f"batch_size={tcfg.batch_size} is not divisible by {pc} processes")
     data_cfg = tcfg.data_config(split, tcfg.batch_size // pc)
     data_cfg = dataclasses.replace(data_cfg, seed=data_cfg.seed + seed_offset)
-    return PipelineSource(split_dir(data_root(tcfg), split), cfg, data_cfg,
-                          prompt_encoder(tokenizer_dir(tcfg), cfg))
+    return StreamSource(split_dir(data_root(tcfg), split), cfg, data_cfg, prompt_encoder(tokenizer_dir(tcfg), cfg),
+                        global_batch=tcfg.batch_size, process_index=pi, process_count=pc,
+                        threads=max(1, tcfg.data_workers))
 
 
 def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
@@ -416,7 +418,7 @@ def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path
     step_fn = ST.jit_train_step(cfg, tcfg, mesh, shardings, abstract["params"])
     bsh = ST.batch_sharding(mesh)
     batch = {k: jax.ShapeDtypeStruct(shape, dtype, sharding=bsh)
-             for k, (shape, dtype) in window_spec(cfg, tcfg.batch_size, tcfg.window).items()}
+             for k, (shape, dtype) in window_spec(cfg, tcfg.batch_size, tcfg.frames_per_step).items()}
     rng = jax.ShapeDtypeStruct((2,), np.uint32)
     print(f"dry run: lowering the {tcfg.name} train step for mesh {dict(mesh.shape)} ...", flush=True)
     lowered = step_fn.lower(S.with_shardings(abstract, shardings), batch, rng)

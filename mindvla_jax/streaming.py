@@ -1,0 +1,108 @@
+"""The frame step: the model composed with the streaming memory, from the layer above both.
+
+``mindvla_jax.model`` (one frame through the backbone, its losses, its sampler) and ``mindvla_jax.memory``
+(the FIFO channel and the read-forward-write loop) do not import each other. This module joins them, and
+training, evaluation and the benchmarks use what it builds:
+
+* :func:`init_params` -- the whole parameter tree (model + ``memory``).
+* :func:`window_loss` -- training: the model's frame loss as the ``frame_fn`` of
+  :func:`mindvla_jax.memory.scan_frames`, over a window that starts from a carried channel; returns loss
+  *sums* (so windows, orderings and microbatches combine into exactly the mean over all valid frames) and the
+  channel the window ends with.
+* :func:`make_deployed_step` -- deployment and evaluation: the model's cached sampler (prefix cache, answer
+  decoding, Intent-CFG Euler steps) as the ``frame_fn`` of :func:`mindvla_jax.memory.stream_step`.
+
+Both run the same :func:`mindvla_jax.memory.stream_step`: one read-forward-write loop.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mindvla_jax import memory as mem
+from mindvla_jax import nn
+from mindvla_jax.config import ModelConfig
+from mindvla_jax.model import model as M
+from mindvla_jax.model import sampling
+
+LOSS_PARTS = ("loss", "loss_ar", "loss_fm")
+
+
+def init_params(key, cfg: ModelConfig):
+    """(params, logical axes) of the whole model: the frame model plus, when the memory is enabled, the
+    streaming memory's modulation MLP and propagation transformer under ``"memory"``."""
+    k_model, k_mem = jax.random.split(key)
+    boxed = M.init_boxed(k_model, cfg)
+    if cfg.memory.enabled:
+        boxed["memory"] = mem.init_memory(k_mem, cfg)
+    return nn.unbox(boxed)
+
+
+REMAT_POLICIES = {"full": None, "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}
+
+
+def frame_remat(cfg: ModelConfig):
+    """(remat on?, policy) of the per-frame step of the training scan, from ``cfg.remat``."""
+    if cfg.remat == "none":
+        return False, None
+    return True, REMAT_POLICIES[cfg.remat]
+
+
+def _frame_inputs(frame):
+    """Fold frame validity into the loss masks: a padding frame has no answer tokens and no future."""
+    v = frame["valid"]
+    out = dict(frame)
+    out["answer_mask"] = frame["answer_mask"] & v[:, None]
+    out["has_future"] = frame["has_future"] & v
+    return out
+
+
+def training_frame_fn(params, cfg: ModelConfig, ordering: str):
+    """The model's frame loss as a ``frame_fn``: ``loss`` and its parts (means over the frame's valid batch
+    elements), ``weight`` (their number), and the backbone outputs the memory writes."""
+
+    def frame_fn(memory_tokens, frame, key):
+        loss, aux = M.frame_loss(params, cfg, _frame_inputs(frame), memory_tokens, ordering, key, train=True)
+        return {"loss": loss, "loss_ar": aux["loss_ar"], "loss_fm": aux["loss_fm"], "hidden": aux["hidden"],
+                "hidden_valid": aux["hidden_valid"] & frame["valid"][:, None],
+                "weight": jnp.sum(frame["valid"].astype(jnp.float32))}
+
+    return frame_fn
+
+
+def window_loss(params, cfg: ModelConfig, window: dict, channel0: mem.MemoryChannel, ordering: str, keys):
+    """Loss sums of ``window`` ([B, W, ...] frames) under one ordering, starting from ``channel0``.
+
+    ``keys`` [W] are the frames' rng keys. Returns (sums, channel): ``sums`` holds ``loss``, ``loss_ar``,
+    ``loss_fm`` each summed over frames weighted by the frame's number of valid batch elements, and
+    ``weight`` (that number summed); the per-sample mean is ``sums[k] / sums["weight"]``.
+    """
+    remat, policy = frame_remat(cfg)
+    frame_fn = training_frame_fn(params, cfg, ordering)
+    channel, outs = mem.scan_frames(params.get("memory"), cfg, channel0, window, frame_fn, keys=keys,
+                                    remat=remat, remat_policy=policy)
+    w = outs["weight"]
+    sums = {k: jnp.sum(outs[k] * w) for k in LOSS_PARTS}
+    sums["weight"] = jnp.sum(w)
+    return sums, channel
+
+
+def make_deployed_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_scale: float, steps: int,
+                       answer: str | None = None):
+    """The deployed frame step, jitted: ``step(params, channel, frame, rng) -> (channel, out)`` reads the
+    channel, samples with the cached sampler (the answer decoded, except in ``action_only``), and writes
+    the frame's context back. ``out`` holds the sampler's outputs (``trajectory``, ``intent``, answer ids)."""
+    answer = answer or ("decode" if ordering != "action_only" else "given")
+
+    def frame_fn(memory_tokens, frame, key, params):
+        return sampling.sample(params, cfg, frame, memory_tokens, key, ordering=ordering,
+                               intent_source=intent_source, cfg_scale=cfg_scale, steps=steps, answer=answer)
+
+    @jax.jit
+    def step(params, channel, frame, rng):
+        channel, out = mem.stream_step(params.get("memory"), cfg, channel, frame,
+                                       lambda m, f, k: frame_fn(m, f, k, params), rng)
+        return channel, {k: v for k, v in out.items() if k not in ("hidden", "hidden_valid")}
+
+    return step
