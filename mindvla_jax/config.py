@@ -84,7 +84,8 @@ class VisionConfig:
     # Pixel normalisation after rescaling to [0, 1] (the Qwen3-VL checkpoints' preprocessor_config.json).
     image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
     image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    # Frozen in training (pretrained backbones); the CPU presets have no pretrained weights and train it.
+    # Frozen ViT in training (pretrained backbones; the merger and DeepStack mergers train either way, as in the
+    # paper); the CPU presets have no pretrained weights and train the whole tower.
     frozen: bool = True
 
     def validate(self) -> None:

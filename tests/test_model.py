@@ -239,24 +239,112 @@ def test_cfg_scale_one_and_batched_cfg(setup):
     assert np.abs(np.asarray(batched["action_norm"]) - np.asarray(s1["action_norm"])).max() > 1e-4
 
 
+FROZEN = CFG.replace(vision=dataclasses.replace(CFG.vision, frozen=True))
+
+
+def _grads(cfg, batch, mem):
+    params, _ = M.init_params(jax.random.PRNGKey(0), cfg, with_memory=False)
+    loss = lambda p: M.frame_loss(p, cfg, batch, mem, "vqa_first", jax.random.PRNGKey(1))[0]
+    return params, jax.jit(jax.grad(loss))(params)
+
+
+def _dead_trainable(cfg, params, grads):
+    mask = M.trainable_mask(cfg, params)
+    flat_g = jax.tree_util.tree_leaves_with_path(grads)
+    return [jax.tree_util.keystr(p) for (p, g), m in zip(flat_g, jax.tree.leaves(mask)) if m and not np.any(g)]
+
+
+def _is_vit(path) -> bool:
+    keys = [getattr(k, "key", None) for k in path]
+    return keys[0] == "vision" and keys[1] not in ("merger", "deepstack")
+
+
 @pytest.mark.slow
 def test_every_trainable_parameter_gets_gradient(setup):
     _, _, batch, mem = setup
-    for frozen in (False, True):
-        cfg = CFG.replace(vision=dataclasses.replace(CFG.vision, frozen=frozen))
-        params, _ = M.init_params(jax.random.PRNGKey(0), cfg, with_memory=False)
-        grads = jax.jit(jax.grad(lambda p: M.frame_loss(p, cfg, batch, mem, "vqa_first", jax.random.PRNGKey(1))[0]))(
-            params)
-        mask = M.trainable_mask(cfg, params)
-        flat_g = jax.tree_util.tree_leaves_with_path(grads)
-        flat_m = jax.tree.leaves(mask)
-        dead = [jax.tree_util.keystr(p) for (p, g), m in zip(flat_g, flat_m) if m and not np.any(np.asarray(g))]
-        assert not dead, f"no gradient reaches {dead}"
-        if frozen:
-            vis = jax.tree.leaves(grads["vision"])
-            assert all(not np.any(np.asarray(g)) for g in vis)
-            assert not any(jax.tree.leaves(mask["vision"]))
-        assert not any(jax.tree.leaves(mask["action_stats"]))
+    params, grads = _grads(CFG, batch, mem)
+    assert not _dead_trainable(CFG, params, grads), "no gradient reaches these leaves"
+    mask = M.trainable_mask(CFG, params)
+    assert all(jax.tree.leaves(mask["vision"])) and not any(jax.tree.leaves(mask["action_stats"]))
+
+
+@pytest.mark.slow
+def test_frozen_vit_trains_only_the_merger(setup):
+    """Paper appendix: the vision encoder is frozen, the visual merger trains. Every merger and DeepStack
+    merger leaf gets a gradient, every ViT leaf (patch embedding, position table, blocks) exactly none."""
+    _, _, batch, mem = setup
+    params, grads = _grads(FROZEN, batch, mem)
+    assert not _dead_trainable(FROZEN, params, grads)
+    flat = jax.tree_util.tree_leaves_with_path(grads["vision"])
+    head = [(p, g) for p, g in flat if getattr(p[0], "key") in ("merger", "deepstack")]
+    assert {getattr(p[0], "key") for p, _ in head} == {"merger", "deepstack"}
+    assert all(np.any(g) for _, g in head), [jax.tree_util.keystr(p) for p, g in head if not np.any(g)]
+    vit = [(p, g) for p, g in jax.tree_util.tree_leaves_with_path(grads) if _is_vit(p)]
+    assert {getattr(p[1], "key") for p, _ in vit} == {"patch_embed", "pos_embed", "blocks"}
+    assert not [jax.tree_util.keystr(p) for p, g in vit if np.any(g)], "gradient reaches the frozen ViT"
+    mask = M.trainable_mask(FROZEN, params)
+    assert all(m == (not _is_vit(p)) for p, m in jax.tree_util.tree_leaves_with_path(mask)
+               if getattr(p[0], "key") == "vision")
+
+
+def test_frozen_vit_has_no_optimizer_moments():
+    """The optimizer holds Adam moments for the merger and none for the ViT (``set_to_zero`` keeps no state)."""
+    from mindvla_jax.train.config import TrainConfig
+    from mindvla_jax.train.state import make_optimizer
+
+    params = _abstract_params(FROZEN)
+    opt_state = jax.eval_shape(make_optimizer(FROZEN, TrainConfig(), params).init, params)
+    # Every array leaf of the optimizer state, by its trailing dict keys (mu/nu mirror the parameter tree).
+    state_paths = [tuple(k.key for k in p if isinstance(k, jax.tree_util.DictKey))
+                   for p, _ in jax.tree_util.tree_leaves_with_path(opt_state)]
+    vision_leaves = [tuple(k.key for k in p) for p, _ in jax.tree_util.tree_leaves_with_path(params["vision"])]
+
+    def moments(leaf):
+        return sum(1 for sp in state_paths if sp[-len(leaf) - 1:] == ("vision",) + leaf)
+
+    vit = [leaf for leaf in vision_leaves if leaf[0] not in ("merger", "deepstack")]
+    head = [leaf for leaf in vision_leaves if leaf[0] in ("merger", "deepstack")]
+    assert vit and head
+    assert all(moments(leaf) == 0 for leaf in vit), [leaf for leaf in vit if moments(leaf)]
+    assert all(moments(leaf) == 2 for leaf in head), [(leaf, moments(leaf)) for leaf in head]  # mu and nu
+
+
+def _abstract_params(cfg):
+    return jax.eval_shape(lambda k: M.init_params(k, cfg, with_memory=False)[0], jax.random.PRNGKey(0))
+
+
+@pytest.mark.slow
+def test_frozen_vit_forward_is_not_recomputed_in_backward():
+    """Remat with ``vit_saving_policy`` keeps the frozen ViT's outputs: in the compiled value-and-grad program
+    the ViT runs once. Measured as XLA FLOPs: the blocks added by doubling the ViT depth cost as much in the
+    value-and-grad program as in the forward (no ViT backward: frozen; no recompute: saved). Without the
+    policy the backward re-runs them and they cost twice as much. The function is the model's own vision path
+    (``prefix_embeddings``) so that the compile stays small; the full ``frame_loss`` shows the same ratios."""
+    from mindvla_jax.model import vision
+
+    def flops(fn, params):
+        cost = jax.jit(fn).lower(params).compile().cost_analysis()
+        return float((cost[0] if isinstance(cost, list) else cost)["flops"])
+
+    batch = make_batch()
+    mem = jnp.zeros((B, CFG.memory.num_tokens, CFG.hidden))
+    cost = {}
+    for depth in (2, 4):
+        cfg = FROZEN.replace(vision=dataclasses.replace(FROZEN.vision, depth=depth))
+        params = _abstract_params(cfg)
+
+        def loss(p, cfg=cfg):
+            seg, deep = M.prefix_embeddings(p, cfg, batch, mem, jnp.float32)
+            return jnp.sum(jnp.square(seg["V"])) + jnp.sum(jnp.square(deep))
+
+        cost[depth] = {"forward": flops(loss, params),
+                       "saved": flops(jax.value_and_grad(jax.checkpoint(loss, policy=vision.vit_saving_policy(None))),
+                                      params),
+                       "plain": flops(jax.value_and_grad(jax.checkpoint(loss)), params)}
+    extra = {k: cost[4][k] - cost[2][k] for k in cost[2]}
+    assert extra["forward"] > 0
+    assert abs(extra["saved"] / extra["forward"] - 1.0) < 0.1, (extra, cost)
+    assert abs(extra["plain"] / extra["forward"] - 2.0) < 0.2, (extra, cost)
 
 
 def test_losses_are_answer_only_and_weighted():

@@ -7,7 +7,8 @@ functions of ``(params, batch, memory_tokens, rng)``; ``cfg`` and ``ordering`` a
 
 Parameter tree::
 
-    {"text": backbone params, "vision": vision tower, "action": state encoder + action head + intent table,
+    {"text": backbone params, "vision": vision tower (ViT + merger; with ``vision.frozen`` only the merger
+     trains), "action": state encoder + action head + intent table,
      "action_stats": {"mean", "std"} (dataset statistics, never trained), "memory": propagation transformer}
 """
 
@@ -91,10 +92,8 @@ def prefix_embeddings(params, cfg: ModelConfig, batch, memory_tokens, dtype):
     images = batch["images"]
     v = tk.num_views
     flat = images.reshape((b * v,) + images.shape[2:])
-    vis_params = params["vision"]
-    if cfg.vision.frozen:
-        vis_params = jax.lax.stop_gradient(vis_params)
-    emb, ds = vision.encode_images(vis_params, cfg.vision, flat, dtype)
+    # Frozen: the ViT gets no gradient and its outputs are remat-tagged; the mergers train either way.
+    emb, ds = vision.encode_images(params["vision"], cfg.vision, flat, dtype, freeze_vit=cfg.vision.frozen)
     n_tok = emb.shape[1]
     emb = emb.reshape(b, v, n_tok, -1)
     vs = backbone.embed_tokens(text, jnp.full((b, v, 1), tk.vision_start_id), dtype)
@@ -225,14 +224,19 @@ def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rn
 
 
 def trainable_mask(cfg: ModelConfig, params) -> dict:
-    """Pytree of bools: which leaves the optimizer updates. The dataset statistics never train, and the vision
-    tower stays outside the optimizer when it is frozen (pretrained backbones)."""
+    """Pytree of bools: which leaves the optimizer updates. The dataset statistics never train. With
+    ``cfg.vision.frozen`` (the paper's setup: "the vision encoder is frozen; the visual merger ... [is] jointly
+    trained") only ``vision/merger`` and ``vision/deepstack`` of the vision tower train; the ViT leaves
+    (patch embedding, position table, blocks) stay outside the optimizer."""
+    def key(k):
+        return k.key if hasattr(k, "key") else str(k)
+
     def flag(path, _):
-        top = path[0].key if hasattr(path[0], "key") else str(path[0])
+        top = key(path[0])
         if top in NON_TRAINABLE:
             return False
         if top == "vision" and cfg.vision.frozen:
-            return False
+            return len(path) > 1 and key(path[1]) in vision.TRAINED_KEYS
         return True
 
     return jax.tree_util.tree_map_with_path(flag, params)

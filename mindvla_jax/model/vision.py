@@ -14,11 +14,20 @@ Two entry points share one tower:
 * :func:`encode_images` -- the driving model: same-size camera views as a batch ``[N, H, W, 3]``; the batch axis
   is the block diagonal, so no mask is materialised. Preprocessing is the Qwen3-VL image processor's.
 
+Frozen ViT, trained merger (paper appendix "Architectural and Optimization Details": the vision encoder is
+frozen, the visual merger trains). The tower is two functions: :func:`_vit` (patch embedding, position
+embedding, blocks) returns the last hidden states and the DeepStack taps (the hidden states after the blocks in
+``deepstack_visual_indexes``); :func:`merge_features` (``merger``, ``deepstack/merger_j``) maps them to the
+language-model embeddings and the DeepStack features. With ``freeze_vit`` the ViT parameters go through
+``stop_gradient`` and its outputs are tagged :data:`FROZEN_VIT`, so that a remat policy built by
+:func:`vit_saving_policy` keeps them as residuals and the backward pass never re-runs the ViT.
+
 Numerics follow Hugging Face ``Qwen3VLVisionModel``: LayerNorms (eps 1e-6) in fp32, tanh-GELU in the blocks
 (``hidden_act``) but *exact* GELU in the mergers, rotary embedding applied in fp32, attention logits and softmax in
 fp32. Everything else computes in the dtype of the input; matmuls accumulate in fp32 (:func:`nn.dot`).
 
-Parameter tree (kernels are ``[in, out]``)::
+Parameter tree (kernels are ``[in, out]``); the first three subtrees are the ViT, the last two
+(``TRAINED_KEYS``) the merger::
 
     patch_embed   {kernel [C*tp*p*p, Dv], bias [Dv]}      # Conv3d with stride = kernel, as a matmul
     pos_embed     {embedding [num_position_embeddings, Dv]}
@@ -34,12 +43,18 @@ from functools import lru_cache
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from mindvla_jax import nn
 from mindvla_jax.config import VisionConfig
 from mindvla_jax.sharding import constrain
 
 Grid = tuple[tuple[int, int, int], ...]
+
+# Remat name of the frozen ViT's outputs (final hidden states and DeepStack taps); see vit_saving_policy.
+FROZEN_VIT = "frozen_vit"
+# Top-level parameter subtrees that train when the ViT is frozen (the paper's "visual merger").
+TRAINED_KEYS = ("merger", "deepstack")
 
 
 # --------------------------------------------------------------------------------------------------- params
@@ -181,31 +196,68 @@ def _merge(p, cfg: VisionConfig, x, postshuffle: bool):
     return nn.dense(p["fc2"], nn.gelu_exact(nn.dense(p["fc1"], x)))
 
 
-def _tower(params, cfg: VisionConfig, patches, pos, cos, sin, mask):
-    """patches [B, L, patch_dim] in merge order, pos [L, D] -> (embeds [B, L/4, out], ds [n_ds, B, L/4, out])."""
+def _vit(params, cfg: VisionConfig, patches, pos, cos, sin, mask):
+    """The frozen part: patches [B, L, patch_dim] in merge order, pos [L, D] -> (hidden [B, L, D] after the last
+    block, taps [n_ds, B, L, D] after each block in ``deepstack_visual_indexes``, in block order)."""
     x = nn.dense(params["patch_embed"], patches) + pos[None]
     cos, sin = jnp.asarray(cos), jnp.asarray(sin)
-    deepstack = []
+    taps = []
     for i in range(cfg.depth):
         x = _block(params["blocks"][f"block_{i}"], cfg, x, cos, sin, mask)
         if i in cfg.deepstack_visual_indexes:
-            j = cfg.deepstack_visual_indexes.index(i)
-            deepstack.append(_merge(params["deepstack"][f"merger_{j}"], cfg, x, postshuffle=True))
-    embeds = _merge(params["merger"], cfg, x, postshuffle=False)
-    if deepstack:
-        ds = jnp.stack(deepstack)
-    else:
-        ds = jnp.zeros((0,) + embeds.shape, embeds.dtype)
-    return embeds, ds
+            taps.append(x)
+    return x, (jnp.stack(taps) if taps else jnp.zeros((0,) + x.shape, x.dtype))
 
 
-def encode_packed(params, cfg: VisionConfig, pixel_values, grid_thw: Grid):
+def merge_features(params, cfg: VisionConfig, hidden, taps):
+    """The trained part: the final merger on ``hidden`` [B, L, D] and one DeepStack merger per tap
+    [n_ds, B, L, D] -> (embeds [B, L/4, out], deepstack [n_ds, B, L/4, out]). Reads only
+    ``params["merger"]`` and ``params["deepstack"]``."""
+    embeds = _merge(params["merger"], cfg, hidden, postshuffle=False)
+    # Taps come in block order; merger_j belongs to the j-th entry of deepstack_visual_indexes.
+    blocks = sorted(set(cfg.deepstack_visual_indexes))
+    ds = [_merge(params["deepstack"][f"merger_{cfg.deepstack_visual_indexes.index(i)}"], cfg, taps[k],
+                 postshuffle=True) for k, i in enumerate(blocks)]
+    return embeds, (jnp.stack(ds) if ds else jnp.zeros((0,) + embeds.shape, embeds.dtype))
+
+
+def split_params(params) -> tuple[dict, dict]:
+    """(ViT params, merger params): everything outside ``TRAINED_KEYS`` is the ViT."""
+    vit = {k: v for k, v in params.items() if k not in TRAINED_KEYS}
+    return vit, {k: v for k, v in params.items() if k in TRAINED_KEYS}
+
+
+def _tower(params, cfg: VisionConfig, patches, pos_fn, cos, sin, mask, freeze_vit: bool):
+    """ViT then mergers. ``pos_fn(vit_params)`` builds the position embedding from the (possibly stopped) ViT
+    parameters, so that with ``freeze_vit`` no gradient reaches any ViT leaf, the learned position table
+    included, while the mergers still train."""
+    vit, head = split_params(params)
+    if freeze_vit:
+        vit = jax.lax.stop_gradient(vit)
+    hidden, taps = _vit(vit, cfg, patches, pos_fn(vit), cos, sin, mask)
+    if freeze_vit:
+        hidden, taps = checkpoint_name(hidden, FROZEN_VIT), checkpoint_name(taps, FROZEN_VIT)
+    return merge_features(head, cfg, hidden, taps)
+
+
+def vit_saving_policy(base=None):
+    """A remat policy that saves the frozen ViT's outputs (``FROZEN_VIT``) on top of what ``base`` saves
+    (``None``: nothing else). The backward pass then starts the vision tower at the mergers instead of
+    re-running every ViT block, which would cost a second ViT forward and buy nothing: the frozen ViT has no
+    gradient to compute, and its outputs are a few [B, L, D] arrays."""
+    save_vit = jax.checkpoint_policies.save_only_these_names(FROZEN_VIT)
+    if base is None:
+        return save_vit
+    return jax.checkpoint_policies.save_from_both_policies(save_vit, base)
+
+
+def encode_packed(params, cfg: VisionConfig, pixel_values, grid_thw: Grid, freeze_vit: bool = False):
     """Encode images packed in the Hugging Face processor layout.
 
     pixel_values [N_patches, C*tp*p*p] (each image's patches in merge order, images concatenated);
     grid_thw: static ((t, h, w), ...) in patches per image. Attention is block-diagonal per image and frame.
     Returns (embeds [N_merged, out_hidden], deepstack [n_deepstack, N_merged, out_hidden]),
-    N_merged = N_patches / spatial_merge_size^2.
+    N_merged = N_patches / spatial_merge_size^2. ``freeze_vit``: as in :func:`encode_images`.
     """
     grid_thw = tuple(tuple(int(v) for v in g) for g in grid_thw)
     total = sum(t * h * w for t, h, w in grid_thw)
@@ -221,7 +273,8 @@ def encode_packed(params, cfg: VisionConfig, pixel_values, grid_thw: Grid):
                     [h * w for t, h, w in grid_thw for _ in range(t)])
     mask = None if len(grid_thw) == 1 and grid_thw[0][0] == 1 else jnp.asarray(seg[:, None] == seg[None, :])[None]
     dtype = pixel_values.dtype
-    embeds, ds = _tower(params, cfg, pixel_values[None], _pos_embed(params, idx, wgt, dtype), cos, sin, mask)
+    embeds, ds = _tower(params, cfg, pixel_values[None], lambda p: _pos_embed(p, idx, wgt, dtype), cos, sin, mask,
+                        freeze_vit)
     return embeds[0], ds[:, 0]
 
 
@@ -250,14 +303,19 @@ def preprocess(cfg: VisionConfig, images, dtype=None):
     return x.reshape(n, gh * gw, c * tp * p * p).astype(dtype)
 
 
-def encode_images(params, cfg: VisionConfig, images, dtype=None):
+def encode_images(params, cfg: VisionConfig, images, dtype=None, freeze_vit: bool = False):
     """Encode same-size camera views: images [N, H, W, 3] (uint8 or float in [0, 255], already resized to a
     multiple of patch_size * spatial_merge_size). Each view attends only to itself (the batch axis).
     Returns (embeds [N, n_tok, out_hidden], deepstack [n_deepstack, N, n_tok, out_hidden]),
     n_tok = (H / (p m)) * (W / (p m)). Equals :func:`encode_packed` on the same images.
+
+    ``freeze_vit`` (the paper's training setup): no gradient flows into the ViT parameters (patch embedding,
+    position table, blocks) while the mergers train, and the ViT outputs are tagged ``FROZEN_VIT`` for
+    :func:`vit_saving_policy`. The values are the same either way.
     """
     patches = preprocess(cfg, images, dtype)
     gh, gw = images.shape[1] // cfg.patch_size, images.shape[2] // cfg.patch_size
     idx, wgt, pos = _grid_tables(cfg, 1, gh, gw)
     cos, sin = _rotary(cfg, pos)
-    return _tower(params, cfg, patches, _pos_embed(params, idx, wgt, patches.dtype), cos, sin, None)
+    return _tower(params, cfg, patches, lambda p: _pos_embed(p, idx, wgt, patches.dtype), cos, sin, None,
+                  freeze_vit)

@@ -7,9 +7,9 @@ from which every step's randomness is folded in (so a resumed run draws exactly 
 Optimizer (paper appendix "Implementation details"): gradient clipping at global norm 1.0, AdamW (lr 1e-4,
 weight decay 0.1, betas 0.9 / 0.999) under linear warmup then cosine annealing to ``min_lr_ratio`` x peak.
 Weight decay applies to matrices and embeddings only (norm scales and biases are not decayed), the usual
-choice that the paper does not contradict. Leaves outside :func:`model.trainable_mask` (the frozen vision
-tower, the dataset statistics) go through ``optax.set_to_zero`` inside ``optax.multi_transform``, so they
-carry no optimizer state at all.
+choice that the paper does not contradict. Leaves outside :func:`model.trainable_mask` (the frozen ViT of
+the vision tower -- its merger trains, as in the paper -- and the dataset statistics) go through
+``optax.set_to_zero`` inside ``optax.multi_transform``, so they carry no optimizer state at all.
 
 Shape-first initialisation: :func:`abstract_state` is ``jax.eval_shape`` of :func:`init_state`;
 :func:`state_shardings` derives NamedShardings from the parameters' logical axes (optimizer moments follow
