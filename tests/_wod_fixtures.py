@@ -50,14 +50,16 @@ def _to_local(pose, vec, translate: bool):
 
 
 def make_frame(seq: str, index: int, t: float, *, with_future=True, with_pose=False, cameras=(1, 2, 3),
-               raters=((7.5,), (3.0,), (-1.0,)), t0: float = 100.0) -> DrivingFrame:
-    """Frame `index` of sequence `seq` at drive time t (seconds); states exact in float64."""
+               raters=((7.5,), (3.0,), (-1.0,)), t0: float = 100.0, with_future_vel=False) -> DrivingFrame:
+    """Frame `index` of sequence `seq` at drive time t (seconds); states exact in float64. ``with_future_vel``
+    also logs the future velocities (which the official release leaves out)."""
     pose = drive_pose(t)
     past_t = t + np.arange(-15, 1) * 0.25
     fut_t = t + np.arange(1, 21) * 0.25
     past = np.concatenate([_to_local(pose, drive_xy(past_t), True), _to_local(pose, drive_vel(past_t), False),
                            _to_local(pose, drive_acc(past_t), False)], -1)
     future = _to_local(pose, drive_xy(fut_t), True) if with_future else None
+    future_vel = _to_local(pose, drive_vel(fut_t), False) if with_future and with_future_vel else None
     prefs = []
     for r, (score,) in enumerate(raters):
         if future is not None:
@@ -73,7 +75,7 @@ def make_frame(seq: str, index: int, t: float, *, with_future=True, with_pose=Fa
     return DrivingFrame(name=f"{seq}-{index:03d}", timestamp_micros=int(round((t0 + t) * 1e6)),
                         images={c: tiny_jpeg(1000 * index + c) for c in cameras}, calibrations=cals,
                         past_states=past, future_states=future, intent=1 + index % 3,
-                        preference_trajectories=prefs, pose=world)
+                        preference_trajectories=prefs, pose=world, future_vel=future_vel)
 
 
 def make_sequence(seq: str, n: int, dt: float, start: float = 0.0, **kw) -> list[DrivingFrame]:
@@ -99,6 +101,9 @@ def assert_frames_equal(a: DrivingFrame, b: DrivingFrame, atol=0.0):
     assert (a.pose is None) == (b.pose is None)
     if a.pose is not None:
         np.testing.assert_array_equal(a.pose, b.pose)
+    assert (a.future_vel is None) == (b.future_vel is None)
+    if a.future_vel is not None:
+        np.testing.assert_allclose(a.future_vel, b.future_vel, atol=atol, rtol=0)
 
 
 def float32_frame(f: DrivingFrame) -> DrivingFrame:
@@ -107,6 +112,7 @@ def float32_frame(f: DrivingFrame) -> DrivingFrame:
     return dataclasses.replace(
         f, past_states=f.past_states.astype(np.float32),
         future_states=None if f.future_states is None else f.future_states.astype(np.float32),
+        future_vel=None if f.future_vel is None else f.future_vel.astype(np.float32),
         preference_trajectories=[(x.astype(np.float32), float(np.float32(s))) for x, s in f.preference_trajectories])
 
 

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from mindvla_jax import config as C
+from mindvla_jax.model import action as act
 from mindvla_jax.model import backbone, masks, sampling, tokens
 from mindvla_jax.model import model as M
 
@@ -394,3 +395,87 @@ def test_intent_fanout_coincides_at_scale_zero(setup):
     np.testing.assert_allclose(traj[0, 0], traj[1, 0], atol=1e-6)
     np.testing.assert_allclose(traj[0, 0], traj[2, 0], atol=1e-6)
     assert np.abs(traj[0, 1] - traj[1, 1]).max() > 1e-4  # guidance separates the intents
+
+
+# ------------------------------------------------------------------------------------------- action targets
+DT = 1.0 / act.STATE_HZ
+T_FUT = np.arange(1, 21) * DT
+
+
+def _past_with_velocity(v0):
+    past = np.zeros((len(v0), 16, 6), np.float32)
+    past[:, -1, 2:4] = v0
+    return past
+
+
+def test_central_differences_exact_for_constant_acceleration():
+    """p(t) = v0 t + a t^2 / 2: velocity v0 + a t_k and acceleration a at every point (central differences inside,
+    second-order one-sided at the end, v_0 from the current state); the delta channel is p_k - p_{k-1}."""
+    rng = np.random.default_rng(0)
+    v0, a = rng.uniform(-10, 10, (4, 1, 2)), rng.uniform(-3, 3, (4, 1, 2))
+    t = T_FUT[None, :, None]
+    xy = v0 * t + 0.5 * a * t ** 2
+    with jax.default_matmul_precision("highest"):
+        raw = np.asarray(act.action_targets(jnp.asarray(xy, jnp.float32), _past_with_velocity(v0[:, 0])))
+    np.testing.assert_allclose(raw[..., :2], np.diff(xy, axis=1, prepend=0.0), atol=1e-4)
+    np.testing.assert_allclose(raw[..., 2:4], v0 + a * t, atol=2e-3)
+    np.testing.assert_allclose(raw[..., 4:6], np.broadcast_to(a, raw[..., 4:6].shape), atol=2e-2)
+
+
+def test_velocity_channel_is_not_the_delta_channel():
+    """The velocity target carries its own signal. Exactly: two straight drives with the same first
+    displacement (2.5 m) but different velocity at t = 0.25 s (10 m/s cruising; 9.5 m/s + 4 m/s^2 reaches
+    10.5 m/s), so no function of the delta channel, normalised or not, gives the velocity. Statistically: over
+    accelerating, curving drives the best affine fit of velocity on delta leaves a residual (the old target,
+    delta x 4 Hz, left none)."""
+    t = T_FUT[:, None]
+    cruise = np.concatenate([10.0 * t, 0 * t], -1)
+    accel = np.concatenate([9.5 * t + 2.0 * t ** 2, 0 * t], -1)
+    raw = np.asarray(act.action_targets(jnp.asarray(np.stack([cruise, accel]), jnp.float32),
+                                        _past_with_velocity(np.array([[10.0, 0], [9.5, 0]]))))
+    np.testing.assert_allclose(raw[:, 0, 0], [2.5, 2.5], atol=1e-5)
+    np.testing.assert_allclose(raw[:, 0, 2], [10.0, 10.5], atol=1e-4)
+
+    rng = np.random.default_rng(1)
+    n = 64
+    fine = np.linspace(0.0, 5.0, 2001)[None]
+    speed = np.maximum(rng.uniform(2, 15, (n, 1)) + rng.uniform(-4, 3, (n, 1)) * fine
+                       + rng.uniform(-0.8, 0.8, (n, 1)) * fine ** 2, 0.0)
+    yaw = rng.uniform(-0.3, 0.3, (n, 1)) * fine + rng.uniform(-0.05, 0.05, (n, 1)) * fine ** 2
+    vel = np.stack([speed * np.cos(yaw), speed * np.sin(yaw)], -1)                    # [n, 2001, 2]
+    step = fine[0, 1]
+    xy = np.concatenate([np.zeros((n, 1, 2)), np.cumsum((vel[:, 1:] + vel[:, :-1]) / 2 * step, 1)], 1)[:, 100::100]
+    raw = np.asarray(act.action_targets(jnp.asarray(xy, jnp.float32), _past_with_velocity(vel[:, 0])))
+    flat = raw.reshape(-1, 6)
+    for c in range(2):
+        d, v = flat[:, c], flat[:, 2 + c]
+        fit = np.polyfit(d, v, 1)
+        resid = np.std(v - np.polyval(fit, d)) / np.std(v)
+        assert resid > 0.01, (c, resid)
+    # and the targets are the better velocity: closer to the true one than delta x 4 Hz
+    true = vel[:, 100::100]
+    assert np.abs(raw[..., 2:4] - true).max() < 0.5 * np.abs(raw[..., :2] * act.STATE_HZ - true).max()
+
+
+def test_logged_velocities_are_used_where_present():
+    """Per sample: logged velocities where has_future_vel, central differences elsewhere; the acceleration is
+    the central difference of whichever velocity is used."""
+    rng = np.random.default_rng(2)
+    xy = jnp.asarray(np.cumsum(rng.normal(size=(2, 20, 2)), 1), jnp.float32)
+    logged = rng.normal(size=(2, 20, 2)).astype(np.float32)
+    past = _past_with_velocity(rng.normal(size=(2, 2)))
+    mixed = np.asarray(act.action_targets(xy, past, logged, np.array([True, False])))
+    estimated = np.asarray(act.action_targets(xy, past))
+    all_logged = np.asarray(act.action_targets(xy, past, logged))
+    np.testing.assert_array_equal(mixed[0, :, 2:4], logged[0])
+    np.testing.assert_array_equal(mixed[1], estimated[1])
+    np.testing.assert_array_equal(mixed[0], all_logged[0])
+    np.testing.assert_array_equal(mixed[:, :, :2], estimated[:, :, :2])
+    v = np.concatenate([past[0, -1:, 2:4], logged[0]])
+    np.testing.assert_allclose(mixed[0, :-1, 4:6], (v[2:] - v[:-2]) * act.STATE_HZ / 2, rtol=1e-5, atol=1e-5)
+    # the dataset statistics see the same targets as the loss
+    from mindvla_jax.train.state import action_moments
+    window = {"future_xy": np.asarray(xy)[:, None], "past_states": past[:, None], "future_vel": logged[:, None],
+              "has_future_vel": np.array([[True], [False]])}
+    m = action_moments([window])
+    np.testing.assert_allclose(m[1:7], mixed.reshape(-1, 6).sum(0), rtol=1e-5)

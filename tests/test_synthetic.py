@@ -93,6 +93,14 @@ def test_frames_pass_the_reader(data):
             assert all(0.0 <= s <= 10.0 for _, s in f.preference_trajectories)
         else:
             assert not f.preference_trajectories
+    # The written future velocities are the positions' derivative, in the same (ego) frame: central differences
+    # of the positions agree to well under the velocities' spread (a rotation or frame slip would not).
+    from mindvla_jax.model.action import action_targets
+    fut = np.stack([f.future_states for f in frames]).astype(np.float32)
+    logged = np.stack([f.future_vel for f in frames])
+    est = np.asarray(action_targets(fut, np.stack([f.past_states for f in frames]).astype(np.float32)))[..., 2:4]
+    assert logged.shape == fut.shape and np.abs(logged).max() > 1.0
+    assert np.abs(est - logged).max() < 0.1 * np.abs(logged).max(), np.abs(est - logged).max()
     # frame times are 10 Hz within a sequence
     seq0 = sorted((f for f in frames if f.sequence_id == frames[0].sequence_id), key=lambda f: f.frame_index)
     assert np.all(np.diff([f.timestamp_micros for f in seq0]) == 100_000)

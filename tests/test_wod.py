@@ -98,6 +98,7 @@ def _mutated(mutate) -> bytes:
     (lambda m: m.ClearField("past_states"), "past_states", "missing"),
     (lambda m: m.past_states.vel_x.pop(), "past_states.vel_x", "15 values, expected 16"),
     (lambda m: m.future_states.pos_y.append(1.0), "future_states.pos_y", "21 values"),
+    (lambda m: m.future_states.vel_x.append(1.0), "future_states.vel_x", "1 values, expected 20"),
     (lambda m: m.past_states.pos_x.__setitem__(3, float("nan")), "past_states.pos_x", "NaN"),
     (lambda m: m.frame.context.ClearField("name"), "frame.context.name", "missing"),
     (lambda m: setattr(m.frame.context, "name", "noindex"), "frame.context.name", "not of the form"),
@@ -117,6 +118,28 @@ def test_invalid_frames_name_source_and_field(mutate, field, what):
         wod.decode_frame(_mutated(mutate), source="shard-7:1234")
     msg = str(e.value)
     assert msg.startswith("shard-7:1234: field `") and field in msg and what in msg
+
+
+def test_future_velocities_roundtrip(tmp_path):
+    """Logged future velocities survive encode -> shard -> decode -> sample; frames without them (the official
+    release) decode with none and samples say so."""
+    logged = make_sequence("seqV", 2, 0.5, with_future_vel=True)
+    plain = make_sequence("seqW", 1, 0.5)
+    path = tmp_path / "v.tfrecord"
+    wod.write_shard(path, logged + plain)
+    got = list(wod.read_shard(path))
+    for a, b in zip(logged + plain, got):
+        assert_frames_equal(float32_frame(a), b)
+    assert got[0].future_vel.shape == (20, 2) and got[2].future_vel is None
+    msg = e2e_pb2.E2EDFrame.FromString(wod.encode_frame(logged[0]))
+    assert len(msg.future_states.vel_x) == len(msg.future_states.vel_y) == 20
+    s_logged = wod.frame_to_sample(got[0], (1,), (8, 8))
+    s_plain = wod.frame_to_sample(got[2], (1,), (8, 8))
+    assert s_logged["has_future_vel"] and not s_plain["has_future_vel"] and not s_plain["future_vel"].any()
+    np.testing.assert_array_equal(s_logged["future_vel"], got[0].future_vel)
+    assert s_logged["future_vel"].dtype == np.float32
+    with pytest.raises(wod.FrameFormatError, match="future_vel.*without future_states"):
+        wod.encode_frame(dataclasses.replace(logged[0], future_states=None))
 
 
 def test_garbage_bytes_and_shard_offsets(tmp_path):

@@ -71,6 +71,8 @@ def _empty_frame(num_views: int, image_size: tuple[int, int]) -> dict[str, np.nd
         "past_states": np.zeros((NUM_PAST, 6), np.float32),
         "future_xy": np.zeros((NUM_FUTURE, 2), np.float32),
         "has_future": np.bool_(False),
+        "future_vel": np.zeros((NUM_FUTURE, 2), np.float32),
+        "has_future_vel": np.bool_(False),
         "intent": np.int32(0),
         "rater_xy": np.zeros((NUM_RATERS, NUM_FUTURE, 2), np.float32),
         "rater_scores": np.full((NUM_RATERS,), -1.0, np.float32),

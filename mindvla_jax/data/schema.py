@@ -45,6 +45,8 @@ class DrivingFrame:
     intent: int                                 # EgoIntent.Intent
     preference_trajectories: list[tuple[np.ndarray, float]] = field(default_factory=list)  # ([20, 2], score)
     pose: np.ndarray | None = None              # optional [4, 4] vehicle -> world (Frame.pose), if known
+    future_vel: np.ndarray | None = None        # optional [20, 2] vx, vy of the future (the official WOD-E2E
+                                                # release logs positions only; the synthetic world writes them)
 
     @property
     def sequence_id(self) -> str:
@@ -61,6 +63,8 @@ SAMPLE_FIELDS = {
     "past_states": ("float32", (NUM_PAST, 6)),
     "future_xy": ("float32", (NUM_FUTURE, 2)),     # zeros where has_future is False
     "has_future": ("bool", ()),
+    "future_vel": ("float32", (NUM_FUTURE, 2)),    # logged future vx, vy (ego frame); zeros where has_future_vel
+    "has_future_vel": ("bool", ()),                # is False (no logged velocities: finite differences instead)
     "intent": ("int32", ()),                       # EgoIntent (0 unknown, 1 straight, 2 left, 3 right)
     "rater_xy": ("float32", (NUM_RATERS, NUM_FUTURE, 2)),
     "rater_scores": ("float32", (NUM_RATERS,)),    # -1 = no rating (padding)

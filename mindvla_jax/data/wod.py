@@ -3,8 +3,9 @@
 The same code reads the real WOD-E2E shards and the shards this project writes (the synthetic world calls
 :func:`write_shard`). Layout of one record (DESIGN.md section 4): ``frame`` (context.name, calibrations,
 timestamp, one JPEG per camera, optionally ``pose``), ``past_states`` (16 x [x, y, vx, vy, ax, ay] over
-(-4 s, 0] at 4 Hz), ``future_states`` (20 x [x, y] over (0, 5 s], absent on test frames), ``intent`` and up to
-three ``preference_trajectories`` (20 x [x, y] + a score in [0, 10], -1 meaning "no rating").
+(-4 s, 0] at 4 Hz), ``future_states`` (20 x [x, y] over (0, 5 s], absent on test frames; optionally with 20
+[vx, vy], which the official release leaves empty and the synthetic world fills), ``intent`` and up to three
+``preference_trajectories`` (20 x [x, y] + a score in [0, 10], -1 meaning "no rating").
 
 Decoding validates everything the model relies on -- required fields present, state arrays of the right
 length, finite numbers, known camera names, JPEG payloads -- and raises :class:`FrameFormatError` naming the
@@ -102,6 +103,12 @@ def frame_to_proto(frame: DrivingFrame) -> e2e_pb2.E2EDFrame:
         getattr(msg.past_states, name).extend(past[:, k].tolist())
     if frame.future_states is not None:
         _set_xy(msg.future_states, _shaped(src, "future_states", frame.future_states, (NUM_FUTURE, 2)))
+        if frame.future_vel is not None:
+            vel = _shaped(src, "future_vel", frame.future_vel, (NUM_FUTURE, 2))
+            msg.future_states.vel_x.extend(vel[:, 0].tolist())
+            msg.future_states.vel_y.extend(vel[:, 1].tolist())
+    elif frame.future_vel is not None:
+        raise FrameFormatError(src, "future_vel", "set on a frame without future_states")
     if int(frame.intent) not in INTENT_NAMES:
         raise FrameFormatError(src, "intent", f"{frame.intent} is not an EgoIntent.Intent {sorted(INTENT_NAMES)}")
     msg.intent = int(frame.intent)
@@ -203,7 +210,13 @@ def decode_frame(data: bytes, source: str = "<bytes>") -> DrivingFrame:
 
     past_msg = _required(source, msg, "past_states", "past_states")
     past = np.stack([_array(source, f"past_states.{n}", getattr(past_msg, n), NUM_PAST) for n in _STATE_FIELDS], -1)
-    future = _xy(source, "future_states", msg.future_states, NUM_FUTURE) if msg.HasField("future_states") else None
+    future = future_vel = None
+    if msg.HasField("future_states"):
+        fs = msg.future_states
+        future = _xy(source, "future_states", fs, NUM_FUTURE)
+        if len(fs.vel_x) or len(fs.vel_y):  # the official release has none; a partial set is malformed
+            future_vel = np.stack([_array(source, "future_states.vel_x", fs.vel_x, NUM_FUTURE),
+                                   _array(source, "future_states.vel_y", fs.vel_y, NUM_FUTURE)], -1)
     if not msg.HasField("intent"):
         raise FrameFormatError(source, "intent", "missing (or not a valid EgoIntent.Intent value)")
 
@@ -218,7 +231,7 @@ def decode_frame(data: bytes, source: str = "<bytes>") -> DrivingFrame:
 
     return DrivingFrame(name=name, timestamp_micros=int(timestamp), images=images, calibrations=calibrations,
                         past_states=past, future_states=future, intent=int(msg.intent),
-                        preference_trajectories=prefs, pose=pose)
+                        preference_trajectories=prefs, pose=pose, future_vel=future_vel)
 
 
 # ----------------------------------------------------------------------------------------------------- shards
@@ -315,12 +328,16 @@ def frame_to_sample(frame: DrivingFrame, cameras: Sequence[int], image_size: tup
     for r, (xy, s) in enumerate(rated):
         rater_xy[r], rater_scores[r] = xy, s
     has_future = frame.future_states is not None
+    has_vel = has_future and frame.future_vel is not None
     return {
         "images": np.stack(images).astype(np.uint8),
         "past_states": np.asarray(frame.past_states, np.float32),
         "future_xy": (np.asarray(frame.future_states, np.float32) if has_future
                       else np.zeros((NUM_FUTURE, 2), np.float32)),
         "has_future": np.bool_(has_future),
+        "future_vel": (np.asarray(frame.future_vel, np.float32) if has_vel
+                       else np.zeros((NUM_FUTURE, 2), np.float32)),
+        "has_future_vel": np.bool_(has_vel),
         "intent": np.int32(frame.intent),
         "rater_xy": rater_xy,
         "rater_scores": rater_scores,

@@ -2,8 +2,10 @@
 Matching", "Language-to-Action Bridge via Intent-CFG"; DESIGN.md section 1).
 
 Action representation (20 x 6 at 4 Hz): per-step position displacements (the delta channel), then absolute
-velocity and acceleration. The logged WOD-E2E future carries positions only, so velocity and acceleration
-targets are finite differences at 4 Hz anchored on the current state. All six channels are normalised with
+velocity and acceleration (the paper's "auxiliary absolute channels"). Velocities are the logged future
+velocities where a frame has them, otherwise central differences of the positions at 4 Hz; accelerations
+are central differences of the velocities, anchored on the current velocity (:func:`action_targets`,
+docs/training.md "Action targets"). All six channels are normalised with
 dataset statistics (``params["action_stats"]``, saved with every checkpoint and never trained).
 
 Flow matching (t = 1 is noise): x_t = t * eps + (1 - t) * x0, target u = eps - x0, t ~ Beta(1.5, 1).
@@ -61,14 +63,43 @@ def encode_state(p: nn.Params, past_states):
 
 
 # -------------------------------------------------------------------------------------- action representation
-def action_targets(future_xy, past_states):
-    """Raw 20 x 6 action (dx, dy, vx, vy, ax, ay) from logged future positions and the current state."""
+def _central(x, x0):
+    """d/dt of a 4 Hz sequence x [..., N, 2] (x_1 .. x_N) given x_0 [..., 1, 2] at t = 0: central differences
+    (x_{k+1} - x_{k-1}) / 2dt for k < N, the second-order backward difference (3 x_N - 4 x_{N-1} + x_{N-2}) / 2dt
+    at the last point. Exact for quadratics in t."""
+    full = jnp.concatenate([x0, x], axis=-2)                     # x_0 .. x_N
+    inner = (full[..., 2:, :] - full[..., :-2, :]) * (STATE_HZ / 2)
+    last = (3 * full[..., -1:, :] - 4 * full[..., -2:-1, :] + full[..., -3:-2, :]) * (STATE_HZ / 2)
+    return jnp.concatenate([inner, last], axis=-2)
+
+
+def action_targets(future_xy, past_states, future_vel=None, has_future_vel=None):
+    """Raw 20 x 6 action (dx, dy, vx, vy, ax, ay) of the 4 Hz future (dt = 0.25 s, p_k at t = k dt, p_0 = 0
+    the origin, v_0 = the current velocity ``past_states[..., -1, 2:4]``):
+
+    * delta  d_k = p_k - p_{k-1};
+    * velocity: the logged ``future_vel`` [..., 20, 2] on samples with ``has_future_vel`` [...] (all samples
+      if only ``future_vel`` is given), elsewhere v_k = (p_{k+1} - p_{k-1}) / 2dt for k = 1..19 and
+      v_20 = (3 p_20 - 4 p_19 + p_18) / 2dt;
+    * acceleration  a_k = (v_{k+1} - v_{k-1}) / 2dt for k = 1..19, a_20 = (3 v_20 - 4 v_19 + v_18) / 2dt.
+
+    Why not v_k = d_k / dt (the backward difference): after per-channel normalisation that velocity is the
+    delta channel again, so the velocity loss would carry no signal of its own. The central difference is the
+    velocity at t_k itself (exact for constant acceleration), it mixes two displacements, and the acceleration
+    built on it is exact for constant acceleration too.
+    """
     p = future_xy.astype(jnp.float32)
-    prev = jnp.concatenate([jnp.zeros_like(p[:, :1]), p[:, :-1]], axis=1)
-    delta = p - prev
-    vel = delta * STATE_HZ
-    v0 = past_states[:, -1:, 2:4].astype(jnp.float32)
-    acc = (vel - jnp.concatenate([v0, vel[:, :-1]], axis=1)) * STATE_HZ
+    origin = jnp.zeros_like(p[..., :1, :])
+    delta = p - jnp.concatenate([origin, p[..., :-1, :]], axis=-2)
+    vel = _central(p, origin)
+    if future_vel is not None:
+        logged = jnp.asarray(future_vel, jnp.float32)
+        if has_future_vel is None:
+            vel = logged
+        else:
+            vel = jnp.where(jnp.asarray(has_future_vel, bool)[..., None, None], logged, vel)
+    v0 = past_states[..., -1:, 2:4].astype(jnp.float32)
+    acc = _central(vel, v0)
     return jnp.concatenate([delta, vel, acc], axis=-1)
 
 

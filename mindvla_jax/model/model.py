@@ -55,6 +55,8 @@ def expected_shapes(cfg: ModelConfig, batch: int) -> dict[str, tuple[tuple[int, 
         "answer_ids": ((batch, tk.answer_len), "int"),
         "answer_mask": ((batch, tk.answer_len), "bool"),
         "future_xy": ((batch, a.horizon, 2), "float"),
+        "future_vel": ((batch, a.horizon, 2), "float"),
+        "has_future_vel": ((batch,), "bool"),
         "intent": ((batch,), "int"),
     }
 
@@ -200,7 +202,8 @@ def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rn
     weight = (batch["has_future"].astype(bool) & frame_ok) if "has_future" in batch else frame_ok
     weight = weight.astype(jnp.float32)
     if "X" in layout.segment:
-        raw = act.action_targets(batch["future_xy"], batch["past_states"])
+        raw = act.action_targets(batch["future_xy"], batch["past_states"], batch.get("future_vel"),
+                                 batch.get("has_future_vel"))
         x0 = act.normalize(params["action_stats"], raw)
         eps = jax.random.normal(k_noise, x0.shape, jnp.float32)
         t = act.sample_time(k_time, (b,), cfg)

@@ -157,7 +157,9 @@ def create_state(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, shardings=None
 def action_moments(windows) -> np.ndarray:
     """Sufficient statistics ``[count, sum(6), sum of squares(6)]`` (float64) of the raw 20 x 6 action over
     the frames of ``windows`` that have a future (``future_xy`` [B, W, 20, 2], ``past_states``
-    [B, W, 16, 6], ``has_future`` / ``valid`` [B, W]). Moments from several processes simply add up."""
+    [B, W, 16, 6], ``has_future`` / ``valid`` [B, W], and the logged ``future_vel`` [B, W, 20, 2] /
+    ``has_future_vel`` [B, W] where the batch has them, exactly as the loss builds its targets). Moments
+    from several processes simply add up."""
     out = np.zeros(13)
     for wb in windows:
         fut = np.asarray(wb["future_xy"], np.float32)
@@ -167,7 +169,12 @@ def action_moments(windows) -> np.ndarray:
         fut, past = fut[keep], past[keep]
         if not len(fut):
             continue
-        a = np.asarray(act.action_targets(jnp.asarray(fut), jnp.asarray(past)), np.float64).reshape(-1, 6)
+        vel = has_vel = None
+        if wb.get("future_vel") is not None:
+            vel = jnp.asarray(np.asarray(wb["future_vel"], np.float32)[keep])
+            has_vel = np.asarray(wb.get("has_future_vel", np.ones(keep.shape, bool)), bool)[keep]
+        a = np.asarray(act.action_targets(jnp.asarray(fut), jnp.asarray(past), vel, has_vel),
+                       np.float64).reshape(-1, 6)
         out[0] += a.shape[0]
         out[1:7] += a.sum(0)
         out[7:13] += (a * a).sum(0)

@@ -97,8 +97,10 @@ def _rotate_in(vec: np.ndarray, yaw0: float) -> np.ndarray:
     return np.stack([c * vec[..., 0] + s * vec[..., 1], -s * vec[..., 0] + c * vec[..., 1]], -1)
 
 
-def ego_states(log: SimLog, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(past [16, 6], future [20, 2]) of the frame at log step ``k``."""
+def ego_states(log: SimLog, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(past [16, 6], future [20, 2], future velocity [20, 2]) of the frame at log step ``k``, in its ego frame.
+    The world knows the future velocities exactly, so the shards carry them (``future_states.vel_x/vel_y``) and
+    the velocity targets need no finite differences."""
     pose = tuple(log.ego[k, :3])
     past_k = k - STATE_STEPS * np.arange(NUM_PAST - 1, -1, -1)
     fut_k = k + STATE_STEPS * np.arange(1, NUM_FUTURE + 1)
@@ -107,7 +109,7 @@ def ego_states(log: SimLog, k: int) -> tuple[np.ndarray, np.ndarray]:
     acc = np.gradient(vel, log.dt, axis=0)
     past = np.concatenate([_to_frame(e[past_k, :2], pose), _rotate_in(vel[past_k], pose[2]),
                            _rotate_in(acc[past_k], pose[2])], -1)
-    return past, _to_frame(e[fut_k, :2], pose)
+    return past, _to_frame(e[fut_k, :2], pose), _rotate_in(vel[fut_k], pose[2])
 
 
 def pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
@@ -267,7 +269,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
         intent, it, cue = command(world, s_front)
         boxes = frame_boxes(furniture, log, k, pose[:2])
         images, vis = rig.render(texture, boxes, pose, nav=intent if cue else 0)
-        past, future = ego_states(log, k)
+        past, future, future_vel = ego_states(log, k)
         # counterfactual futures under the other options of a pending junction
         cf = {}
         if it is not None and s_front < it.s_entry:
@@ -293,7 +295,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
             name=name, timestamp_micros=BASE_TIME_US + index * 3_600_000_000 + int(round((k - k0) * log.dt * 1e6)),
             images={c.name: jpeg(images[i]) for i, c in enumerate(calib)}, calibrations=calib,
             past_states=past, future_states=future if with_future else None, intent=int(intent),
-            preference_trajectories=prefs, pose=pose_matrix(*pose)))
+            preference_trajectories=prefs, pose=pose_matrix(*pose), future_vel=future_vel if with_future else None))
         label = {"frame": name, "cluster": cluster, "probes": probes,
                  "qa": L.qa_pairs(facts)}
         if with_future:
