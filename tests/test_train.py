@@ -147,17 +147,24 @@ def test_orderings_partition_every_batch(monkeypatch):
 
 
 # -------------------------------------------------------------------------------------------- optimizer
-def test_frozen_vision_is_outside_the_optimizer():
+def test_frozen_vit_is_outside_the_optimizer():
+    """vision.frozen: the ViT (and the dataset statistics) have no optimizer state and get no update; the
+    vision mergers train, as in the paper."""
     tcfg = TC.get_train_config("tiny", model_overrides=(("vision", {"frozen": True}),))
     cfg = tcfg.model_config()
     abstract = S.abstract_state(cfg, tcfg)
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(abstract["opt_state"])]
-    assert paths and not any("'vision'" in p or "'action_stats'" in p for p in paths)
-    assert any("'text'" in p for p in paths)
+    vit = ("'patch_embed'", "'pos_embed'", "'blocks'")
+    assert paths and not any("'action_stats'" in p or ("'vision'" in p and any(v in p for v in vit))
+                             for p in paths)
+    assert any("'text'" in p for p in paths) and any("'vision']['merger'" in p for p in paths)
+    assert any("'vision']['deepstack'" in p for p in paths)
     params = jax.tree.map(lambda a: jnp.ones(a.shape, a.dtype), abstract["params"])
     opt = S.make_optimizer(cfg, tcfg, params)
     updates, _ = jax.jit(opt.update)(params, opt.init(params), params)
-    assert all(float(jnp.abs(u).max()) == 0 for u in jax.tree.leaves(updates["vision"]))
+    for name in ("patch_embed", "pos_embed", "blocks"):
+        assert all(float(jnp.abs(u).max()) == 0 for u in jax.tree.leaves(updates["vision"][name]))
+    assert all(float(jnp.abs(u).max()) > 0 for u in jax.tree.leaves(updates["vision"]["merger"]))
     assert all(float(jnp.abs(u).max()) == 0 for u in jax.tree.leaves(updates["action_stats"]))
     assert float(jnp.abs(updates["text"]["embed"]["embedding"]).max()) > 0
 
