@@ -1,8 +1,10 @@
 """Evaluation: stream a model over whole sequences and score it like the paper (``mindvla eval``).
 
-Each evaluation window covers a whole sequence (frames ``frame_step`` apart), so the streaming memory is carried
-from the first frame to the last exactly as at deployment: read the channel, sample (cached prefix, answer
-decoding where the ordering has one, Euler steps with Intent-CFG), write the context back. The per-frame
+Each evaluation stream covers a whole sequence at the frame spacing the model was trained with (the train
+config's ``frame_step_s``), one stream per offset so that every frame is evaluated once, and the streaming
+memory is carried from the first frame to the last exactly as at deployment, by the same read-forward-write
+step that training scans (:func:`mindvla_jax.streaming.make_deployed_step`): read the channel, sample (cached
+prefix, answer decoding where the ordering has one, Euler steps with Intent-CFG), write the context back. The per-frame
 predictions are scored by :func:`mindvla_jax.metrics.report.compute_metrics` next to two reference rows:
 constant-velocity extrapolation and the logged future scored as a prediction.
 """
@@ -20,71 +22,80 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mindvla_jax import streaming
 from mindvla_jax.config import INTENT_SOURCES, ORDERINGS, DataConfig, ModelConfig
 from mindvla_jax.data import pipeline
-from mindvla_jax.data.schema import META_FIELDS
+from mindvla_jax.memory import empty_channel
 from mindvla_jax.metrics import baselines, report
 from mindvla_jax.model import model as M
-from mindvla_jax.model import sampling, tokens
 
 MODEL_KEYS = ("images", "past_states", "question_ids", "question_mask", "answer_ids", "answer_mask", "future_xy",
-              "has_future", "intent", "pose", "time", "valid")
+              "future_vel", "has_future_vel", "has_future", "intent", "pose", "time", "valid")
 
 
 def make_stream_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_scale: float, steps: int):
-    """One jitted read-sample-write step over a batch of frames (the channel is carried by the caller)."""
-    from mindvla_jax.memory import read_memory, write_memory
+    """The deployed read-sample-write step (:func:`mindvla_jax.streaming.make_deployed_step`)."""
+    return streaming.make_deployed_step(cfg, ordering, intent_source, cfg_scale, steps)
 
-    use_memory = tokens.memory_len(cfg) > 0
-    answer = "decode" if ordering != "action_only" else "given"
 
-    @jax.jit
-    def step(params, channel, frame, rng):
-        mem = read_memory(params["memory"], cfg, channel, frame["pose"], frame["time"]) if use_memory else None
-        out = sampling.sample(params, cfg, frame, mem, rng, ordering=ordering, intent_source=intent_source,
-                              cfg_scale=cfg_scale, steps=steps, answer=answer)
-        if use_memory and cfg.memory.mode == "stream":
-            channel = write_memory(params["memory"], cfg, channel, out["hidden"], out["hidden_valid"],
-                                   frame["pose"], frame["time"], frame["valid"])
-        out = {k: v for k, v in out.items() if k not in ("hidden", "hidden_valid")}
-        return channel, out
+def eval_streams(index, frame_step: int) -> list[tuple[int, np.ndarray]]:
+    """Every (sequence number, positions) stream of ``index`` at ``frame_step``: one per offset in
+    ``[0, frame_step)``, so every frame is evaluated once, each with a memory history at the spacing the
+    model was trained with (frames ``frame_step`` apart), carried from its stream's first frame."""
+    out = []
+    for q, info in enumerate(index.sequences):
+        n = len(info.names)
+        for off in range(min(frame_step, n)):
+            out.append((q, np.arange(off, n, frame_step)))
+    return out
 
-    return step
+
+def _load_streams(source: pipeline.WindowSource, streams, length: int, decode, prompt, seed: int) -> dict:
+    """Decode a batch of streams, padded to ``length`` frames (padding frames are invalid)."""
+    rows = []
+    for j, (q, pos) in enumerate(streams):
+        pos = np.concatenate([pos, np.full(length - len(pos), -1)])
+        raw = source.index.window_at(q, pos)
+        raw["labels"] = [source.labels.get(n) if n else None for n in raw["names"]]
+        rows.append(prompt.random_map(decode.map(raw), np.random.default_rng([seed, q, int(pos[0])])))
+    return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
 
 
 def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, *, ordering="vqa_first",
             intent_source="predicted", cfg_scale=None, steps=None, seed=0, max_sequences=None):
-    """Stream the model over every sequence of ``data_dir``; returns per-frame numpy arrays (valid frames only)."""
-    from mindvla_jax.memory import empty_channel
-
-    src0 = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
-    longest = max(len(s.names) for s in src0.index.sequences) if src0.index.sequences else 1
-    window = max(1, (longest - 1) // data_cfg.frame_step + 1)
-    ecfg = dataclasses.replace(data_cfg, window=window, stride=longest, shuffle=False, num_epochs=1,
-                               drop_remainder=False, batch_size=min(data_cfg.batch_size, 8))
-    source = pipeline.make_source(data_dir, ecfg)
-    loader = pipeline.make_loader(source, cfg.tokens, ecfg, prompt_encoder,
-                                  shard_options=pipeline.grain.sharding.NoSharding())
+    """Stream the model over every sequence of ``data_dir`` (every offset of the frame step, see
+    :func:`eval_streams`); returns per-frame numpy arrays (valid frames only)."""
+    source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
+    index = source.index
+    streams = eval_streams(index, index.frame_step)
+    if max_sequences is not None:
+        streams = [st for st in streams if st[0] < max_sequences]
+    if not streams:
+        raise ValueError(f"no sequences to evaluate in {data_dir}")
+    length = max(len(pos) for _, pos in streams)
+    cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
+    decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
+    prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
     cfg_scale = cfg.action.cfg_scale if cfg_scale is None else cfg_scale
     steps = steps or cfg.action.euler_steps
     step = make_stream_step(cfg, ordering, intent_source, cfg_scale, steps)
     rng = jax.random.PRNGKey(seed)
     rows: dict[str, list] = {}
-    for n_batch, batch in enumerate(loader):
-        if max_sequences is not None:
-            left = max_sequences - n_batch * ecfg.batch_size
-            if left <= 0:
-                break
-            batch = {k: v[:left] for k, v in batch.items()}
+    bs = max(1, min(data_cfg.batch_size, 8))
+    for n_batch, lo in enumerate(range(0, len(streams), bs)):
+        chunk = streams[lo:lo + bs]
+        chunk = chunk + [chunk[-1]] * (bs - len(chunk))  # one batch shape (one compile); extras dropped below
+        real = np.arange(bs) < len(streams[lo:lo + bs])
+        batch = _load_streams(source, chunk, length, decode, prompt, seed)
         b, w = batch["valid"].shape[:2]
-        channel = empty_channel(cfg, b, cfg.hidden, jnp.float32)
+        channel = empty_channel(cfg, b)
         for i in range(w):
             frame = {k: jnp.asarray(batch[k][:, i]) for k in MODEL_KEYS if k in batch}
             if n_batch == 0 and i == 0:
                 M.check_batch(cfg, frame)  # a wrong shape or dtype names the field before tracing
             rng, key = jax.random.split(rng)
             channel, out = step(params, channel, frame, key)
-            keep = np.asarray(batch["valid"][:, i])
+            keep = np.asarray(batch["valid"][:, i]) & real
             if not keep.any():
                 continue
             rec = {k: np.asarray(batch[k][:, i])[keep] for k in batch if k != "images"}
@@ -97,7 +108,10 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
                 rec["intent_pred_token"] = ids[:, 1]
             for k, v in rec.items():
                 rows.setdefault(k, []).append(v)
-    return {k: np.concatenate(v) for k, v in rows.items()}
+    frames = {k: np.concatenate(v) for k, v in rows.items()}
+    # Frames in (sequence, frame index) order, whatever the stream order.
+    order = np.lexsort((frames["frame_index"], frames["sequence_id"]))
+    return {k: v[order] for k, v in frames.items()}
 
 
 def score(frames: dict, cfg: ModelConfig, probe_names=()) -> dict:

@@ -24,7 +24,7 @@ from mindvla_jax import memory as mem
 from mindvla_jax import nn
 from mindvla_jax.config import ModelConfig
 from mindvla_jax.model import model as M
-from mindvla_jax.model import sampling
+from mindvla_jax.model import sampling, vision
 
 LOSS_PARTS = ("loss", "loss_ar", "loss_fm")
 
@@ -43,10 +43,13 @@ REMAT_POLICIES = {"full": None, "dots": jax.checkpoint_policies.dots_with_no_bat
 
 
 def frame_remat(cfg: ModelConfig):
-    """(remat on?, policy) of the per-frame step of the training scan, from ``cfg.remat``."""
+    """(remat on?, policy) of the per-frame step of the training scan, from ``cfg.remat``. With a frozen ViT
+    its outputs (tagged ``vision.FROZEN_VIT``) are always saved: nothing needs the ViT's internals in the
+    backward pass, so saving its outputs keeps the frozen tower from being run a second time."""
     if cfg.remat == "none":
         return False, None
-    return True, REMAT_POLICIES[cfg.remat]
+    base = REMAT_POLICIES[cfg.remat]
+    return True, (vision.vit_saving_policy(base) if cfg.vision.frozen else base)
 
 
 def _frame_inputs(frame):

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from mindvla_jax import config as C
+from mindvla_jax.model import action as act
 from mindvla_jax.model import backbone, masks, sampling, tokens
 from mindvla_jax.model import model as M
 
@@ -38,7 +39,7 @@ def make_batch(cfg=CFG, seed=0, b=B):
 
 @pytest.fixture(scope="module")
 def setup():
-    params, axes = M.init_params(jax.random.PRNGKey(0), CFG, with_memory=False)
+    params, axes = M.init_params(jax.random.PRNGKey(0), CFG)
     mem = jnp.asarray(np.random.default_rng(1).normal(size=(B, CFG.memory.num_tokens, CFG.hidden)), jnp.float32)
     return params, axes, make_batch(), mem
 
@@ -152,7 +153,7 @@ def test_mot_with_identical_groups_reproduces_dense():
     mot_cfg = CFG.replace(mot=C.MoTConfig(groups=("VL", "MSA"), num_heads=(None, None),
                                           intermediate_size=(None, None)))
     dense_cfg = CFG.replace(mot=C.MoTConfig(groups=("VLMSA",), num_heads=(None,), intermediate_size=(None,)))
-    params, _ = M.init_params(jax.random.PRNGKey(2), mot_cfg, with_memory=False)
+    params, _ = M.init_params(jax.random.PRNGKey(2), mot_cfg)
     params = _dense_from_mot(params)
     dense = jax.tree.map(lambda x: x, params)
     for layer in dense["text"]["layers"].values():
@@ -239,24 +240,112 @@ def test_cfg_scale_one_and_batched_cfg(setup):
     assert np.abs(np.asarray(batched["action_norm"]) - np.asarray(s1["action_norm"])).max() > 1e-4
 
 
+FROZEN = CFG.replace(vision=dataclasses.replace(CFG.vision, frozen=True))
+
+
+def _grads(cfg, batch, mem):
+    params, _ = M.init_params(jax.random.PRNGKey(0), cfg)
+    loss = lambda p: M.frame_loss(p, cfg, batch, mem, "vqa_first", jax.random.PRNGKey(1))[0]
+    return params, jax.jit(jax.grad(loss))(params)
+
+
+def _dead_trainable(cfg, params, grads):
+    mask = M.trainable_mask(cfg, params)
+    flat_g = jax.tree_util.tree_leaves_with_path(grads)
+    return [jax.tree_util.keystr(p) for (p, g), m in zip(flat_g, jax.tree.leaves(mask)) if m and not np.any(g)]
+
+
+def _is_vit(path) -> bool:
+    keys = [getattr(k, "key", None) for k in path]
+    return keys[0] == "vision" and keys[1] not in ("merger", "deepstack")
+
+
 @pytest.mark.slow
 def test_every_trainable_parameter_gets_gradient(setup):
     _, _, batch, mem = setup
-    for frozen in (False, True):
-        cfg = CFG.replace(vision=dataclasses.replace(CFG.vision, frozen=frozen))
-        params, _ = M.init_params(jax.random.PRNGKey(0), cfg, with_memory=False)
-        grads = jax.jit(jax.grad(lambda p: M.frame_loss(p, cfg, batch, mem, "vqa_first", jax.random.PRNGKey(1))[0]))(
-            params)
-        mask = M.trainable_mask(cfg, params)
-        flat_g = jax.tree_util.tree_leaves_with_path(grads)
-        flat_m = jax.tree.leaves(mask)
-        dead = [jax.tree_util.keystr(p) for (p, g), m in zip(flat_g, flat_m) if m and not np.any(np.asarray(g))]
-        assert not dead, f"no gradient reaches {dead}"
-        if frozen:
-            vis = jax.tree.leaves(grads["vision"])
-            assert all(not np.any(np.asarray(g)) for g in vis)
-            assert not any(jax.tree.leaves(mask["vision"]))
-        assert not any(jax.tree.leaves(mask["action_stats"]))
+    params, grads = _grads(CFG, batch, mem)
+    assert not _dead_trainable(CFG, params, grads), "no gradient reaches these leaves"
+    mask = M.trainable_mask(CFG, params)
+    assert all(jax.tree.leaves(mask["vision"])) and not any(jax.tree.leaves(mask["action_stats"]))
+
+
+@pytest.mark.slow
+def test_frozen_vit_trains_only_the_merger(setup):
+    """Paper appendix: the vision encoder is frozen, the visual merger trains. Every merger and DeepStack
+    merger leaf gets a gradient, every ViT leaf (patch embedding, position table, blocks) exactly none."""
+    _, _, batch, mem = setup
+    params, grads = _grads(FROZEN, batch, mem)
+    assert not _dead_trainable(FROZEN, params, grads)
+    flat = jax.tree_util.tree_leaves_with_path(grads["vision"])
+    head = [(p, g) for p, g in flat if getattr(p[0], "key") in ("merger", "deepstack")]
+    assert {getattr(p[0], "key") for p, _ in head} == {"merger", "deepstack"}
+    assert all(np.any(g) for _, g in head), [jax.tree_util.keystr(p) for p, g in head if not np.any(g)]
+    vit = [(p, g) for p, g in jax.tree_util.tree_leaves_with_path(grads) if _is_vit(p)]
+    assert {getattr(p[1], "key") for p, _ in vit} == {"patch_embed", "pos_embed", "blocks"}
+    assert not [jax.tree_util.keystr(p) for p, g in vit if np.any(g)], "gradient reaches the frozen ViT"
+    mask = M.trainable_mask(FROZEN, params)
+    assert all(m == (not _is_vit(p)) for p, m in jax.tree_util.tree_leaves_with_path(mask)
+               if getattr(p[0], "key") == "vision")
+
+
+def test_frozen_vit_has_no_optimizer_moments():
+    """The optimizer holds Adam moments for the merger and none for the ViT (``set_to_zero`` keeps no state)."""
+    from mindvla_jax.train.config import TrainConfig
+    from mindvla_jax.train.state import make_optimizer
+
+    params = _abstract_params(FROZEN)
+    opt_state = jax.eval_shape(make_optimizer(FROZEN, TrainConfig(), params).init, params)
+    # Every array leaf of the optimizer state, by its trailing dict keys (mu/nu mirror the parameter tree).
+    state_paths = [tuple(k.key for k in p if isinstance(k, jax.tree_util.DictKey))
+                   for p, _ in jax.tree_util.tree_leaves_with_path(opt_state)]
+    vision_leaves = [tuple(k.key for k in p) for p, _ in jax.tree_util.tree_leaves_with_path(params["vision"])]
+
+    def moments(leaf):
+        return sum(1 for sp in state_paths if sp[-len(leaf) - 1:] == ("vision",) + leaf)
+
+    vit = [leaf for leaf in vision_leaves if leaf[0] not in ("merger", "deepstack")]
+    head = [leaf for leaf in vision_leaves if leaf[0] in ("merger", "deepstack")]
+    assert vit and head
+    assert all(moments(leaf) == 0 for leaf in vit), [leaf for leaf in vit if moments(leaf)]
+    assert all(moments(leaf) == 2 for leaf in head), [(leaf, moments(leaf)) for leaf in head]  # mu and nu
+
+
+def _abstract_params(cfg):
+    return jax.eval_shape(lambda k: M.init_params(k, cfg)[0], jax.random.PRNGKey(0))
+
+
+@pytest.mark.slow
+def test_frozen_vit_forward_is_not_recomputed_in_backward():
+    """Remat with ``vit_saving_policy`` keeps the frozen ViT's outputs: in the compiled value-and-grad program
+    the ViT runs once. Measured as XLA FLOPs: the blocks added by doubling the ViT depth cost as much in the
+    value-and-grad program as in the forward (no ViT backward: frozen; no recompute: saved). Without the
+    policy the backward re-runs them and they cost twice as much. The function is the model's own vision path
+    (``prefix_embeddings``) so that the compile stays small; the full ``frame_loss`` shows the same ratios."""
+    from mindvla_jax.model import vision
+
+    def flops(fn, params):
+        cost = jax.jit(fn).lower(params).compile().cost_analysis()
+        return float((cost[0] if isinstance(cost, list) else cost)["flops"])
+
+    batch = make_batch()
+    mem = jnp.zeros((B, CFG.memory.num_tokens, CFG.hidden))
+    cost = {}
+    for depth in (2, 4):
+        cfg = FROZEN.replace(vision=dataclasses.replace(FROZEN.vision, depth=depth))
+        params = _abstract_params(cfg)
+
+        def loss(p, cfg=cfg):
+            seg, deep = M.prefix_embeddings(p, cfg, batch, mem, jnp.float32)
+            return jnp.sum(jnp.square(seg["V"])) + jnp.sum(jnp.square(deep))
+
+        cost[depth] = {"forward": flops(loss, params),
+                       "saved": flops(jax.value_and_grad(jax.checkpoint(loss, policy=vision.vit_saving_policy(None))),
+                                      params),
+                       "plain": flops(jax.value_and_grad(jax.checkpoint(loss)), params)}
+    extra = {k: cost[4][k] - cost[2][k] for k in cost[2]}
+    assert extra["forward"] > 0
+    assert abs(extra["saved"] / extra["forward"] - 1.0) < 0.1, (extra, cost)
+    assert abs(extra["plain"] / extra["forward"] - 2.0) < 0.2, (extra, cost)
 
 
 def test_losses_are_answer_only_and_weighted():
@@ -306,3 +395,87 @@ def test_intent_fanout_coincides_at_scale_zero(setup):
     np.testing.assert_allclose(traj[0, 0], traj[1, 0], atol=1e-6)
     np.testing.assert_allclose(traj[0, 0], traj[2, 0], atol=1e-6)
     assert np.abs(traj[0, 1] - traj[1, 1]).max() > 1e-4  # guidance separates the intents
+
+
+# ------------------------------------------------------------------------------------------- action targets
+DT = 1.0 / act.STATE_HZ
+T_FUT = np.arange(1, 21) * DT
+
+
+def _past_with_velocity(v0):
+    past = np.zeros((len(v0), 16, 6), np.float32)
+    past[:, -1, 2:4] = v0
+    return past
+
+
+def test_central_differences_exact_for_constant_acceleration():
+    """p(t) = v0 t + a t^2 / 2: velocity v0 + a t_k and acceleration a at every point (central differences inside,
+    second-order one-sided at the end, v_0 from the current state); the delta channel is p_k - p_{k-1}."""
+    rng = np.random.default_rng(0)
+    v0, a = rng.uniform(-10, 10, (4, 1, 2)), rng.uniform(-3, 3, (4, 1, 2))
+    t = T_FUT[None, :, None]
+    xy = v0 * t + 0.5 * a * t ** 2
+    with jax.default_matmul_precision("highest"):
+        raw = np.asarray(act.action_targets(jnp.asarray(xy, jnp.float32), _past_with_velocity(v0[:, 0])))
+    np.testing.assert_allclose(raw[..., :2], np.diff(xy, axis=1, prepend=0.0), atol=1e-4)
+    np.testing.assert_allclose(raw[..., 2:4], v0 + a * t, atol=2e-3)
+    np.testing.assert_allclose(raw[..., 4:6], np.broadcast_to(a, raw[..., 4:6].shape), atol=2e-2)
+
+
+def test_velocity_channel_is_not_the_delta_channel():
+    """The velocity target carries its own signal. Exactly: two straight drives with the same first
+    displacement (2.5 m) but different velocity at t = 0.25 s (10 m/s cruising; 9.5 m/s + 4 m/s^2 reaches
+    10.5 m/s), so no function of the delta channel, normalised or not, gives the velocity. Statistically: over
+    accelerating, curving drives the best affine fit of velocity on delta leaves a residual (the old target,
+    delta x 4 Hz, left none)."""
+    t = T_FUT[:, None]
+    cruise = np.concatenate([10.0 * t, 0 * t], -1)
+    accel = np.concatenate([9.5 * t + 2.0 * t ** 2, 0 * t], -1)
+    raw = np.asarray(act.action_targets(jnp.asarray(np.stack([cruise, accel]), jnp.float32),
+                                        _past_with_velocity(np.array([[10.0, 0], [9.5, 0]]))))
+    np.testing.assert_allclose(raw[:, 0, 0], [2.5, 2.5], atol=1e-5)
+    np.testing.assert_allclose(raw[:, 0, 2], [10.0, 10.5], atol=1e-4)
+
+    rng = np.random.default_rng(1)
+    n = 64
+    fine = np.linspace(0.0, 5.0, 2001)[None]
+    speed = np.maximum(rng.uniform(2, 15, (n, 1)) + rng.uniform(-4, 3, (n, 1)) * fine
+                       + rng.uniform(-0.8, 0.8, (n, 1)) * fine ** 2, 0.0)
+    yaw = rng.uniform(-0.3, 0.3, (n, 1)) * fine + rng.uniform(-0.05, 0.05, (n, 1)) * fine ** 2
+    vel = np.stack([speed * np.cos(yaw), speed * np.sin(yaw)], -1)                    # [n, 2001, 2]
+    step = fine[0, 1]
+    xy = np.concatenate([np.zeros((n, 1, 2)), np.cumsum((vel[:, 1:] + vel[:, :-1]) / 2 * step, 1)], 1)[:, 100::100]
+    raw = np.asarray(act.action_targets(jnp.asarray(xy, jnp.float32), _past_with_velocity(vel[:, 0])))
+    flat = raw.reshape(-1, 6)
+    for c in range(2):
+        d, v = flat[:, c], flat[:, 2 + c]
+        fit = np.polyfit(d, v, 1)
+        resid = np.std(v - np.polyval(fit, d)) / np.std(v)
+        assert resid > 0.01, (c, resid)
+    # and the targets are the better velocity: closer to the true one than delta x 4 Hz
+    true = vel[:, 100::100]
+    assert np.abs(raw[..., 2:4] - true).max() < 0.5 * np.abs(raw[..., :2] * act.STATE_HZ - true).max()
+
+
+def test_logged_velocities_are_used_where_present():
+    """Per sample: logged velocities where has_future_vel, central differences elsewhere; the acceleration is
+    the central difference of whichever velocity is used."""
+    rng = np.random.default_rng(2)
+    xy = jnp.asarray(np.cumsum(rng.normal(size=(2, 20, 2)), 1), jnp.float32)
+    logged = rng.normal(size=(2, 20, 2)).astype(np.float32)
+    past = _past_with_velocity(rng.normal(size=(2, 2)))
+    mixed = np.asarray(act.action_targets(xy, past, logged, np.array([True, False])))
+    estimated = np.asarray(act.action_targets(xy, past))
+    all_logged = np.asarray(act.action_targets(xy, past, logged))
+    np.testing.assert_array_equal(mixed[0, :, 2:4], logged[0])
+    np.testing.assert_array_equal(mixed[1], estimated[1])
+    np.testing.assert_array_equal(mixed[0], all_logged[0])
+    np.testing.assert_array_equal(mixed[:, :, :2], estimated[:, :, :2])
+    v = np.concatenate([past[0, -1:, 2:4], logged[0]])
+    np.testing.assert_allclose(mixed[0, :-1, 4:6], (v[2:] - v[:-2]) * act.STATE_HZ / 2, rtol=1e-5, atol=1e-5)
+    # the dataset statistics see the same targets as the loss
+    from mindvla_jax.train.state import action_moments
+    window = {"future_xy": np.asarray(xy)[:, None], "past_states": past[:, None], "future_vel": logged[:, None],
+              "has_future_vel": np.array([[True], [False]])}
+    m = action_moments([window])
+    np.testing.assert_allclose(m[1:7], mixed.reshape(-1, 6).sum(0), rtol=1e-5)

@@ -72,7 +72,7 @@ def _time(fn, *args, reps: int):
 def run(configs, orderings, steps: int, reps: int, batch: int):
     rows = []
     for name, cfg in configs:
-        params, _ = M.init_params(jax.random.PRNGKey(0), cfg, with_memory=False)
+        params, _ = M.init_params(jax.random.PRNGKey(0), cfg)
         b = _batch(cfg, batch)
         mem = jnp.zeros((batch, tokens.memory_len(cfg), cfg.hidden), jnp.float32)
         rng = jax.random.PRNGKey(0)

@@ -21,8 +21,8 @@ from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, NUM_RATERS, SAMPLE_FIE
 
 # The fields the train step reads (the rest of a pipeline batch -- camera calibrations, string metadata --
 # stays on the host).
-TRAIN_KEYS = ("images", "past_states", "future_xy", "has_future", "intent", "question_ids", "question_mask",
-              "answer_ids", "answer_mask", "pose", "time", "valid", "reset")
+TRAIN_KEYS = ("images", "past_states", "future_xy", "future_vel", "has_future_vel", "has_future", "intent",
+              "question_ids", "question_mask", "answer_ids", "answer_mask", "pose", "time", "valid", "reset")
 # ``reset`` [B] bool is per window, not per frame: the row starts a new sequence, so its carried memory
 # channel is emptied before the window.
 WINDOW_KEYS = ("reset",)
@@ -48,12 +48,14 @@ def _kinematic_window(rng: np.random.Generator, b: int, w: int):
     vel = np.stack([speed * np.cos(past_yaw), speed * np.sin(past_yaw)], -1)
     acc = np.stack([-speed * yaw_rate * np.sin(past_yaw), speed * yaw_rate * np.cos(past_yaw)], -1)
     past = np.concatenate([past_xy, vel, acc], -1).astype(np.float32)          # [b, 16, 6]
-    fut, _ = arc(t_fut)
+    fut, fut_yaw = arc(t_fut)
+    fut_vel = np.stack([speed * np.cos(fut_yaw), speed * np.sin(fut_yaw)], -1)
     past = np.repeat(past[:, None], w, 1)
     fut = np.repeat(fut[:, None].astype(np.float32), w, 1)                    # [b, w, 20, 2]
+    fut_vel = np.repeat(fut_vel[:, None].astype(np.float32), w, 1)            # logged, noise-free
     noise = rng.normal(0.0, 0.05, fut.shape).astype(np.float32)
     intent = np.where(yaw_rate[:, 0] > 0.08, 2, np.where(yaw_rate[:, 0] < -0.08, 3, 1)).astype(np.int32)
-    return past, fut + noise, intent
+    return past, fut + noise, fut_vel, intent
 
 
 def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int, t0=0.0) -> dict[str, np.ndarray]:
@@ -64,7 +66,7 @@ def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int, t
     specials = {tk.pad_id, tk.vision_start_id, tk.vision_end_id, tk.image_pad_id, tk.answer_start_id, tk.eos_id,
                 *tk.intent_token_ids}
     words = np.asarray([i for i in range(cfg.text.vocab_size) if i not in specials], np.int32)
-    past, fut, intent = _kinematic_window(rng, b, w)
+    past, fut, fut_vel, intent = _kinematic_window(rng, b, w)
     q_len = rng.integers(2, tk.question_len + 1, (b, w))
     question_mask = np.arange(tk.question_len) < q_len[..., None]
     question_ids = np.where(question_mask, rng.choice(words, (b, w, tk.question_len)), tk.pad_id)
@@ -83,6 +85,8 @@ def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int, t
         "images": rng.integers(0, 256, (b, w, tk.num_views, h, wd, 3), dtype=np.uint8),
         "past_states": past,
         "future_xy": fut,
+        "future_vel": fut_vel,
+        "has_future_vel": np.ones((b, w), bool),
         "has_future": np.ones((b, w), bool),
         "intent": np.repeat(intent[:, None], w, 1),
         "rater_xy": rater_xy.astype(np.float32),

@@ -10,9 +10,9 @@ of the checkpoint, so a resumed run continues every row's stream where it stoppe
 Optimizer (paper appendix "Implementation details"): gradient clipping at global norm 1.0, AdamW (lr 1e-4,
 weight decay 0.1, betas 0.9 / 0.999) under linear warmup then cosine annealing to ``min_lr_ratio`` x peak.
 Weight decay applies to matrices and embeddings only (norm scales and biases are not decayed), the usual
-choice that the paper does not contradict. Leaves outside :func:`model.trainable_mask` (the frozen vision
-tower, the dataset statistics) go through ``optax.set_to_zero`` inside ``optax.multi_transform``, so they
-carry no optimizer state at all.
+choice that the paper does not contradict. Leaves outside :func:`model.trainable_mask` (the frozen ViT of
+the vision tower -- its merger trains, as in the paper -- and the dataset statistics) go through
+``optax.set_to_zero`` inside ``optax.multi_transform``, so they carry no optimizer state at all.
 
 Shape-first initialisation: :func:`abstract_state` is ``jax.eval_shape`` of :func:`init_state`;
 :func:`state_shardings` derives NamedShardings from the parameters' logical axes (optimizer moments follow
@@ -152,7 +152,9 @@ def create_state(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, shardings=None
 def action_moments(windows) -> np.ndarray:
     """Sufficient statistics ``[count, sum(6), sum of squares(6)]`` (float64) of the raw 20 x 6 action over
     the frames of ``windows`` that have a future (``future_xy`` [B, W, 20, 2], ``past_states``
-    [B, W, 16, 6], ``has_future`` / ``valid`` [B, W]). Moments from several processes simply add up."""
+    [B, W, 16, 6], ``has_future`` / ``valid`` [B, W], and the logged ``future_vel`` [B, W, 20, 2] /
+    ``has_future_vel`` [B, W] where the batch has them, exactly as the loss builds its targets). Moments
+    from several processes simply add up."""
     out = np.zeros(13)
     for wb in windows:
         fut = np.asarray(wb["future_xy"], np.float32)
@@ -162,7 +164,12 @@ def action_moments(windows) -> np.ndarray:
         fut, past = fut[keep], past[keep]
         if not len(fut):
             continue
-        a = np.asarray(act.action_targets(jnp.asarray(fut), jnp.asarray(past)), np.float64).reshape(-1, 6)
+        vel = has_vel = None
+        if wb.get("future_vel") is not None:
+            vel = jnp.asarray(np.asarray(wb["future_vel"], np.float32)[keep])
+            has_vel = np.asarray(wb.get("has_future_vel", np.ones(keep.shape, bool)), bool)[keep]
+        a = np.asarray(act.action_targets(jnp.asarray(fut), jnp.asarray(past), vel, has_vel),
+                       np.float64).reshape(-1, 6)
         out[0] += a.shape[0]
         out[1:7] += a.sum(0)
         out[7:13] += (a * a).sum(0)
