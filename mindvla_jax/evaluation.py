@@ -11,7 +11,6 @@ constant-velocity extrapolation and the logged future scored as a prediction.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -155,28 +154,3 @@ def evaluate(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_en
             frame = {k: frames[k][j] for k in ("past_states", "future_xy", "rater_xy", "rater_scores") if k in frames}
             draw_bev(out / f"bev_{tag}_{str(frames['frame_name'][j])}.png", frame, frames["pred_xy"][j])
     return rows, table
-
-
-def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="mindvla eval", description="Evaluate a trained work directory.")
-    ap.add_argument("--workdir", required=True)
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--ordering", default="vqa_first", choices=ORDERINGS)
-    ap.add_argument("--intent-source", default="predicted", choices=INTENT_SOURCES)
-    ap.add_argument("--cfg-scale", type=float, default=1.5)
-    ap.add_argument("--euler-steps", type=int, default=2)
-    ap.add_argument("--max-sequences", type=int, default=None)
-    a = ap.parse_args(argv)
-    from mindvla_jax.train import checkpoint as ckpt  # restores params, config, data location and tokenizer
-
-    try:
-        loaded = ckpt.load_for_eval(a.workdir, split=a.split)
-    except FileNotFoundError as e:
-        print(f"mindvla eval: {e}", file=sys.stderr)
-        return 2
-    rows, table = evaluate(loaded.params, loaded.model_cfg, loaded.data_dir, loaded.data_cfg,
-                           loaded.prompt_encoder, out_dir=os.path.join(a.workdir, "eval"), ordering=a.ordering,
-                           intent_source=a.intent_source, cfg_scale=a.cfg_scale, steps=a.euler_steps,
-                           max_sequences=a.max_sequences)
-    print(table)
-    return 0

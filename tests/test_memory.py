@@ -153,7 +153,7 @@ def test_read_depends_on_relative_motion(mem_params):
 
 
 def _per_frame_losses(params, cfg, frames, rng=None):
-    _, out = scan_frames(params, cfg, empty_channel(cfg, B), frames, FRAME_FN, rng)
+    _, out = scan_frames(params, cfg, empty_channel(cfg, B), frames, FRAME_FN, rng, remat=cfg.remat != "none")
     return out["loss"]
 
 
@@ -171,17 +171,20 @@ JAC_FRAMES = make_frames(jax.random.key(4))
 
 @pytest.fixture(scope="module")
 def jacobians(mem_params):
-    """d loss_i / d (frame inputs, WRITE queries) for the stream and no_memory modes (one compile each)."""
+    """d loss_i / d (frame inputs, WRITE queries) for the stream, detached and no_memory modes (one compile
+    each)."""
     out = {}
-    for mode in ("stream", "no_memory"):
+    for mode in ("stream", "detached", "no_memory"):
         f = _losses_of(mem_params, with_mode(mode), JAC_FRAMES)
         out[mode] = jax.jit(jax.jacrev(f, argnums=(0, 1)))(JAC_FRAMES["past_states"],
                                                             mem_params["propagation"]["write"]["queries"])
     return out
 
 
-@pytest.mark.parametrize("mode", ["stream", "no_memory"])
+@pytest.mark.parametrize("mode", ["stream", "detached", "no_memory"])
 def test_loss_at_frame_i_reaches_earlier_frames_only(jacobians, mode):
+    """In ``stream`` the loss at frame i reaches frames < i and the WRITE; in ``detached`` (gradient stopped
+    at every write) and ``no_memory`` it reaches neither, only its own frame."""
     jac_x, jac_q = jacobians[mode]
     mag = np.asarray(jnp.sum(jnp.abs(jac_x), axis=(1, 3, 4)))  # [W(loss), W(input frame)]
     assert np.all(np.diag(mag) > 0)
@@ -307,15 +310,14 @@ def make_model_window(cfg, b, w, seed=0):
 def test_tiny_model_trains_memory_through_the_scan():
     """Integration with mindvla_jax.model.model.frame_loss: every memory parameter is trained by the scanned
     sequence loss, and the no_memory / single_frame ablations trace with the same model."""
-    from mindvla_jax.memory import model_frame_fn
-    from mindvla_jax.model import model as M
+    from mindvla_jax import streaming
 
-    params, _ = M.init_params(jax.random.key(0), CFG)
+    params, _ = streaming.init_params(jax.random.key(0), CFG)
     frames = {k: jnp.asarray(v) for k, v in make_model_window(CFG, B, 3).items()}
 
     def loss(p, cfg):
-        _, out = scan_frames(p["memory"], cfg, empty_channel(cfg, B), frames, model_frame_fn(p, cfg),
-                             jax.random.key(1))
+        _, out = scan_frames(p["memory"], cfg, empty_channel(cfg, B), frames,
+                             streaming.training_frame_fn(p, cfg, "vqa_first"), jax.random.key(1))
         return sequence_loss(out), out
 
     (total, out), grads = jax.jit(jax.value_and_grad(lambda p: loss(p, CFG), has_aux=True))(params)

@@ -250,8 +250,8 @@ def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = No
     from mindvla_jax import config as C
     from mindvla_jax.sharding import make_mesh
     from mindvla_jax.train import config as TC
+    from mindvla_jax.train import data as D
     from mindvla_jax.train import state as S
-    from mindvla_jax.train import trainer as T
 
     directory = Path(workdir) / "checkpoints"
     if not directory.is_dir():
@@ -275,9 +275,9 @@ def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = No
         params = ckpt.restore_params(step, target)
     finally:
         ckpt.close()
-    root = None if train_cfg.data == "random" else T.split_dir(T.synthetic_dir(train_cfg) if train_cfg.data ==
+    root = None if train_cfg.data == "random" else D.split_dir(D.synthetic_dir(train_cfg) if train_cfg.data ==
                                                                  "synthetic" else Path(train_cfg.data_dir), split)
     tok = assets.get("tokenizer_dir")
     return EvalBundle(params=params, model_cfg=model_cfg, train_cfg=train_cfg, step=step, data_dir=root,
-                      data_cfg=train_cfg.data_config(split), prompt_encoder=T.prompt_encoder(tok, model_cfg),
+                      data_cfg=train_cfg.data_config(split), prompt_encoder=D.prompt_encoder(tok, model_cfg),
                       assets=assets)

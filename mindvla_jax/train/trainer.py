@@ -1,4 +1,4 @@
-"""``mindvla train``: the training loop, its command line and the ahead-of-time dry run.
+"""The training loop and the ahead-of-time dry run (the command line is :mod:`mindvla_jax.commands.train`).
 
     mindvla train --config synth-tiny --workdir runs/synth-tiny            # the CPU main job
     mindvla train --config wod-qwen3vl-2b --mesh fsdp=8 --dry-run          # compile the 2B step, print memory
@@ -22,20 +22,18 @@ jax is imported lazily so that ``--dry-run`` can ask for simulated host devices 
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import math
 import os
 import signal
-import sys
 import time
 from pathlib import Path
 
-from mindvla_jax.config import ConfigError
 from mindvla_jax.config import to_dict as model_to_dict
-from mindvla_jax.train.config import TRAIN_PRESETS, TrainConfig, get_train_config
+from mindvla_jax.train.config import TrainConfig
 from mindvla_jax.train.config import to_dict as train_to_dict
+from mindvla_jax.train.data import make_source, tokenizer_dir
 
 
 class NonFiniteLossError(RuntimeError):
@@ -99,88 +97,6 @@ def _any_process(flag: bool) -> bool:
 
 
 # -------------------------------------------------------------------------------------------------- data
-def synthetic_dir(tcfg: TrainConfig) -> Path:
-    return Path(tcfg.cache_dir or tcfg.data_dir)
-
-
-def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
-    """Generate the synthetic driving data (train split and the eval split) into the cache directory on first
-    use, with the model's cameras and image size (process 0 writes, the others wait). A split is complete
-    when the generator has written its ``stats.json`` (last), so an interrupted generation is redone."""
-    import jax
-
-    root = synthetic_dir(tcfg)
-    splits = ("train", tcfg.eval_split)
-    if any(not (root / sp / "stats.json").is_file() for sp in splits):
-        if jax.process_index() == 0:
-            from mindvla_jax.data.pipeline import default_cameras
-            from mindvla_jax.data.synthetic.generate import generate
-
-            tk = tcfg.model_config().tokens
-            for sp in splits:
-                if (root / sp / "stats.json").is_file():
-                    continue
-                print(f"generating synthetic {sp} data into {root / sp} (once) ...", flush=True)
-                generate(root, sequences=tcfg.synth_sequences or None, seed=tcfg.seed, split=sp,
-                         cameras=default_cameras(tk.num_views), image_size=tuple(tk.image_size))
-        if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-
-            multihost_utils.sync_global_devices("synthetic data")
-    return root
-
-
-def data_root(tcfg: TrainConfig) -> Path | None:
-    if tcfg.data == "random":
-        return None
-    return ensure_synthetic_data(tcfg) if tcfg.data == "synthetic" else Path(tcfg.data_dir)
-
-
-def split_dir(root: Path, split: str) -> Path:
-    """``<root>/<split>`` when the data is laid out by split, else ``root`` itself."""
-    return root / split if (root / split).is_dir() else root
-
-
-def tokenizer_dir(tcfg: TrainConfig) -> str | None:
-    root = data_root(tcfg)
-    if root is not None and (root / "tokenizer").is_dir():
-        return str(root / "tokenizer")
-    return None
-
-
-def prompt_encoder(tok_dir: str | None, cfg):
-    if tok_dir is None:
-        return None
-    from transformers import AutoTokenizer
-
-    from mindvla_jax.data.prompt import PromptEncoder
-
-    return PromptEncoder(AutoTokenizer.from_pretrained(tok_dir), cfg.tokens)
-
-
-def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int = 0):
-    """The stream source of this process: rows ``[p * B / P, (p + 1) * B / P)`` of every global batch, each
-    row continuing its own sequence from step to step (:class:`~mindvla_jax.train.source.StreamSource`)."""
-    import dataclasses
-
-    import jax
-
-    from mindvla_jax.train.source import RandomSource, StreamSource
-
-    pi, pc = jax.process_index(), jax.process_count()
-    if tcfg.data == "random":
-        return RandomSource(cfg, tcfg.batch_size, tcfg.frames_per_step,
-                            seed=tcfg.seed + seed_offset + (7919 if split != "train" else 0),
-                            process_index=pi, process_count=pc)
-    if tcfg.batch_size % pc:
-        raise ValueError(f"batch_size={tcfg.batch_size} is not divisible by {pc} processes")
-    data_cfg = tcfg.data_config(split, tcfg.batch_size // pc)
-    data_cfg = dataclasses.replace(data_cfg, seed=data_cfg.seed + seed_offset)
-    return StreamSource(split_dir(data_root(tcfg), split), cfg, data_cfg, prompt_encoder(tokenizer_dir(tcfg), cfg),
-                        global_batch=tcfg.batch_size, process_index=pi, process_count=pc,
-                        threads=max(1, tcfg.data_workers))
-
-
 def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
     """Dataset statistics over ``stats_windows`` training windows, from a separate iterator (the training
     iterator's position is untouched); moments are summed over processes so every process agrees."""
@@ -203,35 +119,6 @@ def to_global(batch: dict, sharding):
     import jax
 
     return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
-
-
-# -------------------------------------------------------------------------------------------- evaluation
-def make_evaluator(cfg, tcfg: TrainConfig, workdir: Path):
-    """The evaluation hook ``evaluate(state, step) -> rows``: streams the model over the eval split's
-    sequences (:func:`mindvla_jax.evaluation.evaluate`) and returns the metrics rows of the model and the
-    reference planners (constant velocity, logged future). Single-process only (the streaming evaluator
-    is not sharded); other process counts skip it."""
-    import jax
-
-    def evaluate(state, step):
-        if jax.process_count() > 1:
-            return {}
-        from mindvla_jax import evaluation
-
-        rows, _ = evaluation.evaluate(
-            state["params"], cfg, split_dir(data_root(tcfg), tcfg.eval_split),
-            tcfg.data_config(tcfg.eval_split), prompt_encoder(tokenizer_dir(tcfg), cfg),
-            out_dir=workdir / "eval" / f"step_{step}", ordering=tcfg.eval_ordering,
-            intent_source=tcfg.eval_intent_source, max_sequences=tcfg.eval_sequences)
-        return rows
-
-    return evaluate
-
-
-def print_results(rows: dict) -> None:
-    from mindvla_jax.metrics.report import format_table
-
-    print(format_table(rows, sub_rows=False))
 
 
 # ------------------------------------------------------------------------------------------------- setup
@@ -289,7 +176,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
 
     ``source`` replaces the configured data source (tests inject faults through it); ``stop_after`` ends
     this invocation after that many steps with a checkpoint, as a preemption would; ``evaluate_fn(state,
-    step) -> dict`` overrides the evaluation hook."""
+    step) -> dict`` is the evaluation hook (run every ``eval_every`` steps and after the last; the command
+    line builds it from :mod:`mindvla_jax.evaluation`, the trainer itself knows nothing of evaluation)."""
     import jax
 
     from mindvla_jax.train import state as S
@@ -314,8 +202,6 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         start = 0
     stats = {k: _host(v) for k, v in state["params"]["action_stats"].items()}
     assets = _assets(cfg, tcfg, stats)
-    if evaluate_fn is None and tcfg.eval_sequences and tcfg.data != "random":
-        evaluate_fn = make_evaluator(cfg, tcfg, workdir)
     base_rng = _host(state["rng"])
     logger = RunLogger(workdir, tcfg.steps, start, ST.tokens_per_step(cfg, tcfg), progress=progress)
     if start:
@@ -450,96 +336,3 @@ def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path
     return report
 
 
-def _human(b: int) -> str:
-    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
-        if b >= scale:
-            return f"{b / scale:9.2f} {unit}"
-    return f"{b:9d} B"
-
-
-def _print_dry_run(r: dict) -> None:
-    gib = _human
-    print(f"dry run: {r['config']} ({r['model']}, {r['parameters'] / 1e6:.1f} M parameters) on "
-          f"{r['devices']} x {r['platform']} devices, mesh {r['mesh']}")
-    print(f"  lowered in {r['lower_s']} s, compiled in {r['compile_s']} s (this machine)")
-    print(f"  per device: parameters {gib(r['param_bytes_per_device'])}, optimizer state "
-          f"{gib(r['opt_state_bytes_per_device'])}")
-    for k in ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
-              "generated_code_size_in_bytes", "peak_estimate_bytes"):
-        if k in r:
-            print(f"  {k:<30} {gib(r[k])}")
-
-
-# ---------------------------------------------------------------------------------------------------- cli
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mindvla train", description="Train a preset (resumes from --workdir).")
-    p.add_argument("--config", default="synth-tiny", help=f"training preset: {', '.join(sorted(TRAIN_PRESETS))}")
-    p.add_argument("--workdir", default=None, help="work directory (checkpoints, metrics.jsonl, tb/); "
-                                                   "default runs/<config>")
-    p.add_argument("--steps", type=int, default=None, help="total optimizer steps (sets the lr schedule)")
-    p.add_argument("--mesh", default=None, help="mesh shape, e.g. data=2,fsdp=4,tensor=1 (default: the preset's, "
-                                                "else fsdp over all devices)")
-    p.add_argument("--log-every", type=int, default=None)
-    p.add_argument("--checkpoint-every", type=int, default=None)
-    p.add_argument("--eval-every", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--dry-run", action="store_true",
-                   help="compile the step ahead of time for the mesh (simulated CPU devices if needed) and print "
-                        "per-device memory; nothing is allocated or trained")
-    p.add_argument("--compilation-cache", default=None, help="persistent XLA compilation cache directory "
-                                                             "(also $MINDVLA_COMPILATION_CACHE)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
-
-
-def _mesh_devices(spec: str | None) -> int:
-    if not spec:
-        return 1
-    n = 1
-    for part in spec.split(","):
-        _, _, v = part.partition("=")
-        n *= int(v) if v.strip().isdigit() else 1
-    return n
-
-
-def cli(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        tcfg = get_train_config(args.config)
-        over = {k: v for k, v in (("steps", args.steps), ("log_every", args.log_every),
-                                   ("checkpoint_every", args.checkpoint_every), ("eval_every", args.eval_every),
-                                   ("batch_size", args.batch_size)) if v is not None}
-        tcfg = tcfg.replace(**over) if over else tcfg
-    except ConfigError as e:
-        print(f"mindvla train: {e}", file=sys.stderr)
-        return 2
-    spec = tcfg.mesh if args.mesh is None else args.mesh
-    if args.dry_run:
-        n = _mesh_devices(spec)
-        if n > 1 and "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get(
-                "XLA_FLAGS", ""):
-            # Must happen before jax is imported; only affects the host (CPU) platform.
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                                       f" --xla_force_host_platform_device_count={n}").strip()
-        try:
-            report = dry_run(tcfg, spec, args.workdir, args.compilation_cache)
-        except (ValueError, ConfigError) as e:
-            print(f"mindvla train --dry-run: {e}", file=sys.stderr)
-            return 2
-        _print_dry_run(report)
-        return 0
-    maybe_initialize_distributed()
-    workdir = args.workdir or f"runs/{tcfg.name}"
-    try:
-        summary = train(tcfg, workdir, mesh_spec=args.mesh, progress=not args.no_progress,
-                        compilation_cache=args.compilation_cache)
-    except NonFiniteLossError as e:
-        print(f"mindvla train: {e}", file=sys.stderr)
-        return 3
-    except (ValueError, ConfigError) as e:
-        print(f"mindvla train: {e}", file=sys.stderr)
-        return 2
-    if summary.get("eval"):
-        print_results(summary["eval"])
-    print(json.dumps({k: v for k, v in summary.items() if k != "eval"}))
-    return 0

@@ -1,0 +1,93 @@
+"""Where a training run's data lives: the synthetic cache (generated on first use), the split folders, the
+tokenizer, and the window source of this process. Below both the trainer and the checkpoint reader (which
+finds an evaluation's data from a work directory's saved config)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mindvla_jax.train.config import TrainConfig
+
+
+def synthetic_dir(tcfg: TrainConfig) -> Path:
+    return Path(tcfg.cache_dir or tcfg.data_dir)
+
+
+def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
+    """Generate the synthetic driving data (train split and the eval split) into the cache directory on first
+    use, with the model's cameras and image size (process 0 writes, the others wait). A split is complete
+    when the generator has written its ``stats.json`` (last), so an interrupted generation is redone."""
+    import jax
+
+    root = synthetic_dir(tcfg)
+    splits = ("train", tcfg.eval_split)
+    if any(not (root / sp / "stats.json").is_file() for sp in splits):
+        if jax.process_index() == 0:
+            from mindvla_jax.data.pipeline import default_cameras
+            from mindvla_jax.data.synthetic.generate import generate
+
+            tk = tcfg.model_config().tokens
+            for sp in splits:
+                if (root / sp / "stats.json").is_file():
+                    continue
+                print(f"generating synthetic {sp} data into {root / sp} (once) ...", flush=True)
+                generate(root, sequences=tcfg.synth_sequences or None, seed=tcfg.seed, split=sp,
+                         cameras=default_cameras(tk.num_views), image_size=tuple(tk.image_size))
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("synthetic data")
+    return root
+
+
+def data_root(tcfg: TrainConfig) -> Path | None:
+    if tcfg.data == "random":
+        return None
+    return ensure_synthetic_data(tcfg) if tcfg.data == "synthetic" else Path(tcfg.data_dir)
+
+
+def split_dir(root: Path, split: str) -> Path:
+    """``<root>/<split>`` when the data is laid out by split, else ``root`` itself."""
+    return root / split if (root / split).is_dir() else root
+
+
+def tokenizer_dir(tcfg: TrainConfig) -> str | None:
+    root = data_root(tcfg)
+    if root is not None and (root / "tokenizer").is_dir():
+        return str(root / "tokenizer")
+    return None
+
+
+def prompt_encoder(tok_dir: str | None, cfg):
+    if tok_dir is None:
+        return None
+    from transformers import AutoTokenizer
+
+    from mindvla_jax.data.prompt import PromptEncoder
+
+    return PromptEncoder(AutoTokenizer.from_pretrained(tok_dir), cfg.tokens)
+
+
+def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int = 0):
+    """The stream source of this process: rows ``[p * B / P, (p + 1) * B / P)`` of every global batch, each
+    row continuing its own sequence from step to step (:class:`~mindvla_jax.train.source.StreamSource`)."""
+    import dataclasses
+
+    import jax
+
+    from mindvla_jax.train.source import RandomSource, StreamSource
+
+    pi, pc = jax.process_index(), jax.process_count()
+    if tcfg.data == "random":
+        return RandomSource(cfg, tcfg.batch_size, tcfg.frames_per_step,
+                            seed=tcfg.seed + seed_offset + (7919 if split != "train" else 0),
+                            process_index=pi, process_count=pc)
+    if tcfg.batch_size % pc:
+        raise ValueError(f"batch_size={tcfg.batch_size} is not divisible by {pc} processes")
+    data_cfg = tcfg.data_config(split, tcfg.batch_size // pc)
+    data_cfg = dataclasses.replace(data_cfg, seed=data_cfg.seed + seed_offset)
+    return StreamSource(split_dir(data_root(tcfg), split), cfg, data_cfg, prompt_encoder(tokenizer_dir(tcfg), cfg),
+                        global_batch=tcfg.batch_size, process_index=pi, process_count=pc,
+                        threads=max(1, tcfg.data_workers))
+
+
