@@ -4,7 +4,9 @@ Each architecture variant trains ``synth-tiny`` for ``--steps`` steps in its own
 rerun continues), then is streamed over the validation sequences. The evaluation variants reuse the full
 model's checkpoint:
 
-* streaming (paper table "Streaming memory"): ``stream`` / ``no_memory`` / ``single_frame``;
+* streaming (paper table "Streaming memory"): ``stream`` / ``no_memory`` / ``single_frame``, plus ``detached``
+  (gradient stopped at every memory write), which the paper does not run; the paired comparison with
+  intervals of the streaming rows is ``experiments/memory_ablation.py``;
 * MoT grouping (paper table "MoT expert grouping"): (V,L)+(M,S,A) / (V,L,M,S)+(A) / dense;
 * Intent-CFG conditioning source (paper table "language helps action"): none / trajectory / gt / predicted;
 * fast/slow orderings from one checkpoint: ``vqa_first`` / ``action_only``.
@@ -27,13 +29,14 @@ from mindvla_jax.train.config import get_train_config
 
 ARCH_VARIANTS = {
     "stream": (),
+    "detached": (("memory", {"mode": "detached"}),),
     "no_memory": (("memory", {"mode": "no_memory"}),),
     "single_frame": (("memory", {"mode": "single_frame"}),),
     "mot_vlms_a": (("mot", {"groups": ("VLMS", "A")}),),
     "dense": (("mot", {"groups": ("VLMSA",), "num_heads": (None,), "intermediate_size": (None,)}),),
 }
 STUDIES = {
-    "streaming": ("stream", "no_memory", "single_frame"),
+    "streaming": ("stream", "detached", "no_memory", "single_frame"),
     "mot": ("stream", "mot_vlms_a", "dense"),
 }
 EVAL_VARIANTS = {

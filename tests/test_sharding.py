@@ -80,17 +80,14 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_two_processes_match_one_process(tmp_path):
-    """jax.distributed over two CPU processes (gloo collectives), each reading its half of every batch and
-    saving its own data-iterator state: the losses are the single-process ones."""
-    _, ref, _ = straight_run()
+def _two_processes(tmp_path, extra=()):
     port = _free_port()
     procs = []
     for i in range(2):
         env = subprocess_env()
         env.update(MINDVLA_COORDINATOR=f"localhost:{port}", MINDVLA_NUM_PROCESSES="2", MINDVLA_PROCESS_ID=str(i))
         procs.append(subprocess.Popen([sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path),
-                                       "--stop-after", "3"], env=env, stdout=subprocess.PIPE,
+                                       *extra], env=env, stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT, text=True))
     outs = []
     for p in procs:
@@ -100,6 +97,15 @@ def test_two_processes_match_one_process(tmp_path):
             if p.poll() is None:
                 p.kill()
     assert all(p.returncode == 0 for p in procs), "\n".join(o[-3000:] for o in outs)
+    return outs
+
+
+def test_two_processes_match_one_process(tmp_path):
+    """jax.distributed over two CPU processes (gloo collectives), each reading its half of every batch and
+    saving its own data-iterator state: the losses are the single-process ones, and stopping and resuming
+    the two processes (carried memory channels and stream positions in the checkpoint) continues them."""
+    _, ref, _ = straight_run()
+    outs = _two_processes(tmp_path, ("--stop-after", "3"))
     summary = json.loads(outs[0].strip().splitlines()[-1])
     assert summary["mesh"]["fsdp"] == 2 and summary["param_bytes_device0"] < summary["param_bytes_total"]
     recs = read_jsonl(tmp_path / "metrics.jsonl")
@@ -108,3 +114,8 @@ def test_two_processes_match_one_process(tmp_path):
         assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5
     data = sorted(p.name for p in (tmp_path / "checkpoints" / "3" / "data").glob("process_*.json"))
     assert data == ["process_0-of-2.json", "process_1-of-2.json"]
+    _two_processes(tmp_path)  # resume to the preset's 6 steps
+    recs = read_jsonl(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(recs[3:], ref[3:]):
+        assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from _wod_fixtures import make_sequence, tiny_tokenizer
+from test_memory import make_model_window
 from mindvla_jax import memory as mem
 from mindvla_jax import streaming
 from mindvla_jax.config import DataConfig, get_model_config
@@ -88,24 +89,8 @@ def _same(a, b):
 
 # --------------------------------------------------------------------------------------------- the model
 def model_window(cfg, b, w, seed=0):
-    """A window in the SAMPLE_FIELDS layout with a coherent drive (times 0.5 s apart)."""
-    rng = np.random.default_rng(seed)
-    tk = cfg.tokens
-    h, wd = tk.image_size
-    ans = rng.integers(10, 100, (b, w, tk.answer_len)).astype(np.int32)
-    ans[..., 0] = tk.answer_start_id
-    ans[..., 1] = tk.intent_token_ids[0]
-    t = np.broadcast_to(np.arange(w) * 0.5, (b, w)).astype(np.float32)
-    return {k: jnp.asarray(v) for k, v in dict(
-        images=rng.integers(0, 255, (b, w, tk.num_views, h, wd, 3), dtype=np.uint8),
-        past_states=rng.normal(size=(b, w, 16, 6)).astype(np.float32),
-        question_ids=rng.integers(10, 100, (b, w, tk.question_len)).astype(np.int32),
-        question_mask=np.ones((b, w, tk.question_len), bool),
-        answer_ids=ans, answer_mask=np.ones((b, w, tk.answer_len), bool),
-        future_xy=np.cumsum(rng.normal(size=(b, w, 20, 2)), 2).astype(np.float32),
-        intent=np.ones((b, w), np.int32), has_future=np.ones((b, w), bool),
-        pose=np.stack([4 * t, 0.1 * t, 0.05 * t], -1).astype(np.float32), time=t,
-        valid=np.ones((b, w), bool)).items()}
+    """A window in the SAMPLE_FIELDS layout (test_memory's, as jax arrays)."""
+    return {k: jnp.asarray(v) for k, v in make_model_window(cfg, b, w, seed).items()}
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +158,7 @@ def test_carried_channel_links_windows_of_a_sequence_and_nothing_else(params):
     of a row that started a new sequence (reset): perturbation and gradient across the boundary."""
     b1, b2 = model_window(CFG, 2, 2, seed=1), model_window(CFG, 2, 2, seed=2)
     b2 = {k: v for k, v in b2.items()}
-    b2["time"] = b2["time"] + 1.0
+    b2["time"] = b2["time"] + 5.0  # the second window comes after the first
     ch0 = mem.empty_channel(CFG, 2)
     reset = jnp.asarray([False, True])  # row 0 continues its sequence, row 1 starts a new one
     rng1, rng2 = jax.random.key(5), jax.random.key(6)

@@ -247,6 +247,11 @@ def test_stop_and_resume_is_exact(tmp_path):
     assets = CK.Checkpointer(tmp_path / "checkpoints").mngr.restore(
         6, args=CK.ocp.args.Composite(assets=CK.AssetsRestore()))["assets"]
     assert assets["config.json"]["train"]["name"] == "tiny"
+    # the checkpoint carries the rows' memory channels (valid entries written in earlier windows) and the
+    # rows' stream positions: the exact resume above depends on both
+    ts = CK.Checkpointer(tmp_path / "checkpoints").mngr.restore(
+        3, args=CK.ocp.args.Composite(train_state=CK.ocp.args.StandardRestore()))["train_state"]
+    assert np.asarray(ts["stream"]["valid"]).any() and np.abs(np.asarray(ts["stream"]["tokens"])).max() > 0
     assert len(assets["action_stats.json"]["std"]) == 6 and min(assets["action_stats.json"]["std"]) > 0
 
 

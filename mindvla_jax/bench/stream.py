@@ -1,21 +1,19 @@
 """``mindvla bench stream``: per-frame time and memory of the streaming loop over windows of 4, 16 and 64 frames.
 
 The claim under test (paper "Streaming Paradigm"): with a bounded FIFO channel, the per-frame cost does not
-grow with the length of the stream. Two paths, both over the real model (``frame_loss`` of a preset, default
-``tiny``, through :func:`mindvla_jax.memory.model_frame_fn`):
+grow with the length of the stream. Both paths are the ones the project runs, over the real model of a preset
+(default ``tiny``):
 
-* **inference**: one jitted :func:`~mindvla_jax.memory.stream_step` (READ, one backbone pass of
-  ``frame_loss`` with ``train=False`` -- the sampler's extra Euler passes are not included -- and WRITE)
-  called once per arriving frame, the channel carried by the caller. Memory: the step executable's
-  ``memory_analysis`` (temp + argument + output bytes; the same executable serves every window) and the
-  process peak RSS after the window.
-* **training**: ``jax.value_and_grad`` of the scanned sequence loss (:func:`~mindvla_jax.memory.scan_frames`),
-  one executable per window. Memory: its ``memory_analysis`` per frame. Without rematerialisation the
-  backward pass keeps every frame's activations, so total memory grows linearly and per-frame memory stays
-  flat; with ``--remat full`` only the channel and inputs are kept per frame.
+* **deployed step**: :func:`mindvla_jax.streaming.make_deployed_step` exactly as ``mindvla eval`` runs it --
+  READ, the cached sampler (prefix KV cache, answer decoding where the ordering has one, Euler steps with
+  batched Intent-CFG) and WRITE -- called once per arriving frame, the channel carried by the caller.
+* **training step**: the real ``train_step`` (:func:`mindvla_jax.train.step.make_train_step`: carried
+  channel, the frame scan, value and gradient, AdamW update) on a window of W frames, one executable per W.
 
-Every number is printed with its ratio to the 4-frame window; a ratio near 1.0 is "constant per frame".
-Times are medians over ``--repeats`` calls after one warm-up call, on whatever device JAX picked.
+Per window: time per frame (median over ``--repeats`` calls after a warm-up), the carried state's bytes (the
+channel, independent of W by construction), the executables' memory (``memory_analysis``: temp + arguments +
+outputs) and the resident memory the phase added (current RSS after minus before, not the process peak).
+Every number is printed with its ratio to the first window; a ratio near 1.0 is "constant per frame".
 """
 
 from __future__ import annotations
@@ -23,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
 import sys
 import time
@@ -67,97 +64,96 @@ def _bytes(compiled) -> int:
 
 
 def _rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
+    """Current resident set size of this process (VmRSS), MiB."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
-def _median_time(fn, repeats: int) -> float:
+def _median_time(fn, repeats: int) -> tuple[float, float]:
+    """(median seconds per call, resident MiB the timed calls added after a warm-up call). The baseline is
+    taken after compile and warm-up, so the difference is what running the stream holds on to, not code."""
     jax.block_until_ready(fn())  # warm-up
+    rss0 = _rss_mib()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return statistics.median(times), _rss_mib() - rss0
 
 
 def run(preset: str, windows: list[int], batch: int, repeats: int, remat: str, ordering: str) -> dict:
-    from mindvla_jax.memory import empty_channel, model_frame_fn, scan_frames, sequence_loss, stream_step
-    from mindvla_jax.model import model as M
+    from mindvla_jax import memory as mem
+    from mindvla_jax import streaming
+    from mindvla_jax.train import state as S
+    from mindvla_jax.train import step as ST
+    from mindvla_jax.train.config import TrainConfig
 
     cfg = C.get_model_config(preset)
     cfg = cfg.replace(remat=remat) if remat else cfg
-    params, _ = M.init_params(jax.random.key(0), cfg)
+    params, _ = streaming.init_params(jax.random.key(0), cfg)
     key = jax.random.key(1)
+    deployed = streaming.make_deployed_step(cfg, ordering, "predicted", cfg.action.cfg_scale, cfg.action.euler_steps)
+    ch0 = mem.empty_channel(cfg, batch)
+    state_bytes = mem.channel_bytes(cfg, batch)
 
-    step = jax.jit(lambda p, ch, f, r: stream_step(p["memory"], cfg, ch, f, model_frame_fn(p, cfg, ordering, False),
-                                                   r))
-    window = {k: jnp.asarray(v) for k, v in synthetic_window(cfg, batch, 1).items()}
-    frame0 = {k: v[:, 0] for k, v in window.items()}
-    ch0 = empty_channel(cfg, batch)
-    step_c = step.lower(params, ch0, frame0, key).compile()
-    step_bytes = _bytes(step_c)
-
-    # All inference windows first, so that the peak RSS they report is not raised by the training compiles.
-    windows_data, rows = {}, []
+    rows = []
     for w in windows:
         frames = {k: jnp.asarray(v) for k, v in synthetic_window(cfg, batch, w, seed=w).items()}
         per_frame = [{k: v[:, i] for k, v in frames.items()} for i in range(w)]
         keys = jax.random.split(key, w)
+        step_c = deployed.lower(params, ch0, per_frame[0], keys[0]).compile()
 
         def stream_loop():
             ch = ch0
             for i in range(w):
                 ch, out = step_c(params, ch, per_frame[i], keys[i])
-            return ch, out["loss"]
+            return ch, out["trajectory"]
 
-        rows.append({"frames": w, "infer_s_per_frame": _median_time(stream_loop, repeats) / w,
-                     "infer_step_bytes": step_bytes, "infer_peak_rss_mib": _rss_mib()})
-        windows_data[w] = frames
-
-    def seq_loss(p, f):
-        _, out = scan_frames(p["memory"], cfg, empty_channel(cfg, batch), f, model_frame_fn(p, cfg, ordering), key)
-        return sequence_loss(out)
+        t, drss = _median_time(stream_loop, repeats)
+        rows.append({"frames": w, "infer_s_per_frame": t / w, "infer_step_bytes": _bytes(step_c),
+                     "state_bytes": state_bytes, "infer_rss_delta_mib": drss})
 
     for row in rows:
-        w, frames = row["frames"], windows_data[row["frames"]]
-        train_c = jax.jit(jax.value_and_grad(seq_loss)).lower(params, frames).compile()
-        row.update({"train_s_per_frame": _median_time(lambda: train_c(params, frames), repeats) / w,
-                    "train_bytes_per_frame": _bytes(train_c) / w, "train_total_bytes": _bytes(train_c),
-                    "peak_rss_mib": _rss_mib()})
+        w = row["frames"]
+        tcfg = TrainConfig(name="bench", model=preset, batch_size=batch, window=w, orderings=(ordering,), steps=10,
+                           warmup_steps=1, model_overrides=(("remat", cfg.remat),))
+        state = jax.jit(lambda k: S.init_state(cfg, tcfg, k))(jax.random.key(0))
+        batch_w = {k: jnp.asarray(v) for k, v in synthetic_window(cfg, batch, w, seed=w).items()}
+        batch_w["reset"] = jnp.zeros((batch,), bool)
+        step = jax.jit(ST.make_train_step(cfg, tcfg, state["params"]))
+        train_c = step.lower(state, batch_w, jax.random.key(2)).compile()
+        t, drss = _median_time(lambda: train_c(state, batch_w, jax.random.key(2)), repeats)
+        row.update({"train_s_per_frame": t / w, "train_bytes_per_frame": _bytes(train_c) / w,
+                    "train_total_bytes": _bytes(train_c), "train_rss_delta_mib": drss})
     return {"preset": preset, "batch": batch, "remat": cfg.remat, "ordering": ordering,
-            "device": str(jax.devices()[0].device_kind), "frame_fn": "mindvla_jax.model.model.frame_loss",
-            "rows": rows}
+            "device": str(jax.devices()[0].device_kind), "euler_steps": cfg.action.euler_steps,
+            "cfg_scale": cfg.action.cfg_scale, "rows": rows}
 
 
 def _print(result: dict) -> None:
     rows = result["rows"]
     base = rows[0]
     print(f"bench stream: preset={result['preset']} batch={result['batch']} remat={result['remat']} "
-          f"ordering={result['ordering']} device={result['device']} frame_fn={result['frame_fn']}")
-    print(f"{'frames':>6} | {'infer ms/frame':>14} {'x':>5} | {'step MiB':>8} {'RSS MiB':>8} | "
-          f"{'train ms/frame':>14} {'x':>5} {'marginal':>8} | {'train MiB/frame':>15} {'x':>5} {'marginal':>8} | "
-          f"{'train MiB':>9}")
-    prev = None
+          f"ordering={result['ordering']} device={result['device']} (deployed step: cached sampler, "
+          f"{result['euler_steps']} Euler steps, CFG s={result['cfg_scale']}, memory read/write; training: "
+          f"train_step with the carried channel)")
+    print(f"{'frames':>6} | {'deployed ms/frame':>17} {'x':>5} | {'step MiB':>8} {'state KiB':>9} {'+RSS MiB':>8} | "
+          f"{'train ms/frame':>14} {'x':>5} | {'train MiB/frame':>15} {'x':>5} | {'train MiB':>9} {'+RSS MiB':>8}")
     for r in rows:
-        # marginal = cost of each frame added since the previous window: (total_W - total_prev) / (W - prev)
-        if prev is None or r["frames"] == prev["frames"]:
-            m_t = m_b = "-"
-        else:
-            dw = r["frames"] - prev["frames"]
-            m_t = f"{1e3 * (r['train_s_per_frame'] * r['frames'] - prev['train_s_per_frame'] * prev['frames']) / dw:.2f}"
-            m_b = f"{(r['train_total_bytes'] - prev['train_total_bytes']) / dw / 2**20:.2f}"
-        print(f"{r['frames']:>6} | {1e3 * r['infer_s_per_frame']:>14.2f} "
+        print(f"{r['frames']:>6} | {1e3 * r['infer_s_per_frame']:>17.2f} "
               f"{r['infer_s_per_frame'] / base['infer_s_per_frame']:>5.2f} | "
-              f"{r['infer_step_bytes'] / 2**20:>8.1f} {r['infer_peak_rss_mib']:>8.0f} | "
-              f"{1e3 * r['train_s_per_frame']:>14.2f} {r['train_s_per_frame'] / base['train_s_per_frame']:>5.2f} "
-              f"{m_t:>8} | {r['train_bytes_per_frame'] / 2**20:>15.2f} "
-              f"{r['train_bytes_per_frame'] / base['train_bytes_per_frame']:>5.2f} {m_b:>8} | "
-              f"{r['train_total_bytes'] / 2**20:>9.1f}")
-        prev = r
-    print("x = ratio to the first window (below 1 where a fixed per-call cost -- the parameter gradient, dispatch "
-          "-- is amortised over more frames); marginal = ms or MiB per frame added since the previous window. "
-          "The inference step is one executable, so its memory is constant by construction; RSS is the process "
-          "peak after the inference loops (before any training compile).")
+              f"{r['infer_step_bytes'] / 2**20:>8.1f} {r['state_bytes'] / 1024:>9.1f} {r['infer_rss_delta_mib']:>8.1f} | "
+              f"{1e3 * r['train_s_per_frame']:>14.2f} {r['train_s_per_frame'] / base['train_s_per_frame']:>5.2f} | "
+              f"{r['train_bytes_per_frame'] / 2**20:>15.2f} "
+              f"{r['train_bytes_per_frame'] / base['train_bytes_per_frame']:>5.2f} | "
+              f"{r['train_total_bytes'] / 2**20:>9.1f} {r['train_rss_delta_mib']:>8.1f}")
+    print("x = ratio to the first window (below 1 where a fixed per-call cost -- the optimizer update, "
+          "dispatch -- is amortised over more frames). state = the carried channel of the batch (what a stream "
+          "keeps between frames). +RSS = resident memory the phase added (after minus before, not the peak).")
 
 
 def cli(argv: list[str]) -> int:
