@@ -96,7 +96,10 @@ def run(preset: str, windows: list[int], batch: int, repeats: int, remat: str, o
     cfg = cfg.replace(remat=remat) if remat else cfg
     params, _ = streaming.init_params(jax.random.key(0), cfg)
     key = jax.random.key(1)
-    deployed = streaming.make_deployed_step(cfg, ordering, "predicted", cfg.action.cfg_scale, cfg.action.euler_steps)
+    # The deployed intent source: NTP-predicted where the ordering decodes the answer first, else GT-supplied.
+    intent_source = "predicted" if ordering == "vqa_first" else "gt"
+    deployed = streaming.make_deployed_step(cfg, ordering, intent_source, cfg.action.cfg_scale,
+                                            cfg.action.euler_steps)
     ch0 = mem.empty_channel(cfg, batch)
     state_bytes = mem.channel_bytes(cfg, batch)
 
@@ -129,7 +132,7 @@ def run(preset: str, windows: list[int], batch: int, repeats: int, remat: str, o
         t, drss = _median_time(lambda: train_c(state, batch_w, jax.random.key(2)), repeats)
         row.update({"train_s_per_frame": t / w, "train_bytes_per_frame": _bytes(train_c) / w,
                     "train_total_bytes": _bytes(train_c), "train_rss_delta_mib": drss})
-    return {"preset": preset, "batch": batch, "remat": cfg.remat, "ordering": ordering,
+    return {"preset": preset, "batch": batch, "remat": cfg.remat, "ordering": ordering, "intent_source": intent_source,
             "device": str(jax.devices()[0].device_kind), "euler_steps": cfg.action.euler_steps,
             "cfg_scale": cfg.action.cfg_scale, "rows": rows}
 
@@ -138,7 +141,8 @@ def _print(result: dict) -> None:
     rows = result["rows"]
     base = rows[0]
     print(f"bench stream: preset={result['preset']} batch={result['batch']} remat={result['remat']} "
-          f"ordering={result['ordering']} device={result['device']} (deployed step: cached sampler, "
+          f"ordering={result['ordering']} intent={result['intent_source']} device={result['device']} "
+          f"(deployed step: cached sampler, "
           f"{result['euler_steps']} Euler steps, CFG s={result['cfg_scale']}, memory read/write; training: "
           f"train_step with the carried channel)")
     print(f"{'frames':>6} | {'deployed ms/frame':>17} {'x':>5} | {'step MiB':>8} {'state KiB':>9} {'+RSS MiB':>8} | "
