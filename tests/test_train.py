@@ -105,7 +105,8 @@ def test_action_statistics_moments_add_up():
     assert whole[0] == (3 * 3 * 2 - 1) * 20
     stats = S.action_statistics(whole)
     from mindvla_jax.model.action import action_targets
-    a = np.concatenate([np.asarray(action_targets(w["future_xy"][w["valid"]], w["past_states"][w["valid"]]))
+    a = np.concatenate([np.asarray(action_targets(w["future_xy"][w["valid"]], w["past_states"][w["valid"]],
+                                                  w["future_vel"][w["valid"]], w["has_future_vel"][w["valid"]]))
                         for w in wins]).reshape(-1, 6)
     np.testing.assert_allclose(stats["mean"], a.mean(0), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(stats["std"], a.std(0), rtol=1e-3)

@@ -104,11 +104,13 @@ def run(preset: str, windows: list[int], batch: int, repeats: int, remat: str, o
     state_bytes = mem.channel_bytes(cfg, batch)
 
     rows = []
+    # One executable serves every stream length: the deployed step sees one frame at a time.
+    one = {k: jnp.asarray(v[:, 0]) for k, v in synthetic_window(cfg, batch, 1).items()}
+    step_c = deployed.lower(params, ch0, one, key).compile()
     for w in windows:
         frames = {k: jnp.asarray(v) for k, v in synthetic_window(cfg, batch, w, seed=w).items()}
         per_frame = [{k: v[:, i] for k, v in frames.items()} for i in range(w)]
         keys = jax.random.split(key, w)
-        step_c = deployed.lower(params, ch0, per_frame[0], keys[0]).compile()
 
         def stream_loop():
             ch = ch0
