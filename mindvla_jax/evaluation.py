@@ -52,11 +52,10 @@ def eval_streams(index, frame_step: int) -> list[tuple[int, np.ndarray]]:
 def _load_streams(source: pipeline.WindowSource, streams, length: int, decode, prompt, seed: int) -> dict:
     """Decode a batch of streams, padded to ``length`` frames (padding frames are invalid)."""
     rows = []
-    for j, (q, pos) in enumerate(streams):
+    for q, pos in streams:
         pos = np.concatenate([pos, np.full(length - len(pos), -1)])
-        raw = source.index.window_at(q, pos)
-        raw["labels"] = [source.labels.get(n) if n else None for n in raw["names"]]
-        rows.append(prompt.random_map(decode.map(raw), np.random.default_rng([seed, q, int(pos[0])])))
+        rows.append(prompt.random_map(decode.map(source.window_at(q, pos)),
+                                      np.random.default_rng([seed, q, int(pos[0])])))
     return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
 
 

@@ -56,7 +56,13 @@ class WindowSource:
         return len(self.index)
 
     def __getitem__(self, i: int) -> dict:
-        w = self.index.get_window(int(i))
+        seq, positions = self.index.windows[int(i)]
+        return self.window_at(seq, positions)
+
+    def window_at(self, seq: int, positions) -> dict:
+        """The raw window of sequence number ``seq`` at ``positions`` [W] (-1 = padding), with its frames'
+        label sidecar entries: what the stream schedule and the evaluation streams read."""
+        w = self.index.window_at(seq, positions)
         w["labels"] = [self.labels.get(n) if n else None for n in w["names"]]
         return w
 

@@ -177,14 +177,13 @@ class StreamSource(Iterator[dict]):
 
     def _load(self, step: int) -> dict:
         rows = []
-        for entry in self.schedule.plan(int(step)):
-            raw = self.windows.index.window_at(entry["sequence"], entry["positions"])
-            raw["labels"] = [self.windows.labels.get(n) if n else None for n in raw["names"]]
-            sample = self.decode.map(raw)
+        plan = self.schedule.plan(int(step))
+        for entry in plan:
+            sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
             sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, int(step), entry["row"]]))
             rows.append(sample)
         batch = {k: np.stack([r[k] for r in rows]) for k in TRAIN_KEYS if k != "reset"}
-        batch["reset"] = np.asarray([e["start"] for e in self.schedule.plan(int(step))], bool)
+        batch["reset"] = np.asarray([e["start"] for e in plan], bool)
         return batch
 
     def __next__(self) -> dict[str, np.ndarray]:
