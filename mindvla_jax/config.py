@@ -286,7 +286,13 @@ class ModelConfig:
     # Compute dtype for activations and matmuls; parameters stay in `param_dtype` (fp32 master weights).
     dtype: str = "float32"
     param_dtype: str = "float32"
-    remat: str = "none"  # "none" | "full" | "dots" (see mindvla_jax.model.backbone.REMAT_POLICIES)
+    # The one remat policy, applied to each layer body of the decoder and vision scans and nowhere else:
+    # "none" | "full" | "dots" (see mindvla_jax.model.backbone.REMAT_POLICIES).
+    remat: str = "none"
+    # Run the stacked decoder / ViT layers with jax.lax.scan (one compiled layer). False unrolls them (and the
+    # frame scan of training) into straight-line code: same numbers, long compiles, and XLA cost analysis that
+    # counts every layer (it counts a while-loop body once).
+    scan_layers: bool = True
 
     def __post_init__(self):
         self.validate()

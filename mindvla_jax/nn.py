@@ -61,6 +61,18 @@ def unbox(boxed: Params) -> tuple[Params, Params]:
     return values, axes
 
 
+def stacked(init_fn, keys, axis: str = "layers") -> Params:
+    """Boxed parameters of ``len(keys)`` identical layers stacked along a new leading axis named ``axis``.
+
+    ``init_fn(key)`` returns one layer's boxed tree. The layers are initialised under ``jax.vmap`` (one trace,
+    whatever the depth) and every leaf gets ``axis`` prepended to its logical names, so the stack shards
+    like its layers and ``jax.lax.scan`` can run one layer body over it."""
+    names = unbox(jax.eval_shape(init_fn, keys[0]))[1]
+    values = jax.vmap(lambda k: unbox(init_fn(k))[0])(keys)
+    return jax.tree.map(lambda v, n: Partitioned(v, names=(axis,) + tuple(n)), values, names,
+                        is_leaf=lambda x: isinstance(x, tuple))
+
+
 def keys(key, n: int):
     return list(jax.random.split(key, n))
 
@@ -72,6 +84,29 @@ def cast(tree, dtype):
 
 def count(tree) -> int:
     return int(sum(x.size for x in jax.tree.leaves(tree)))
+
+
+# ------------------------------------------------------------------------------------------------- remat
+# The one remat table (``ModelConfig.remat``): what a layer body saves for the backward pass.
+#   none -- everything (no recomputation; most memory)
+#   full -- nothing but the layer's input: the layer forward is recomputed once in the backward pass
+#   dots -- the outputs of the weight matmuls (no batch dims): only the cheap element-wise work is redone
+REMAT_POLICIES = {
+    "none": None,
+    "full": jax.checkpoint_policies.nothing_saveable,
+    "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
+
+
+def remat(fn, name: str):
+    """``fn`` under the remat policy ``name`` of :data:`REMAT_POLICIES` (``fn`` itself for ``none``).
+
+    Applied to the body of a layer scan and nowhere else, so no computation sits under two checkpoints
+    (nested remat would recompute the inner layers once per enclosing level). ``prevent_cse=False`` is safe
+    inside a scan, which already keeps XLA from merging the recomputation with the forward."""
+    if name == "none":
+        return fn
+    return jax.checkpoint(fn, policy=REMAT_POLICIES[name], prevent_cse=False)
 
 
 # ------------------------------------------------------------------------------------------------ primitives

@@ -22,6 +22,7 @@ Logical names used in this code base:
 ``vision_embed``   vision tower width; ``vision_mlp`` its FFN width
 ``norm``           scale vectors of norms (replicated)
 ``memory_tokens``  learnable memory queries; ``frames`` the scanned frame axis
+``layers``         the stacked-layer axis of scanned decoder / ViT parameters (never sharded)
 =================  ============================================================
 """
 
@@ -39,6 +40,7 @@ MESH_AXES = ("data", "fsdp", "tensor")
 
 RULES: tuple[tuple[str, str | tuple[str, ...] | None], ...] = (
     ("batch", ("data", "fsdp")),
+    ("layers", None),
     ("seq", None),
     ("frames", None),
     ("embed", "fsdp"),

@@ -24,7 +24,7 @@ from mindvla_jax import memory as mem
 from mindvla_jax import nn
 from mindvla_jax.config import ModelConfig
 from mindvla_jax.model import model as M
-from mindvla_jax.model import sampling, vision
+from mindvla_jax.model import sampling
 
 LOSS_PARTS = ("loss", "loss_ar", "loss_fm")
 
@@ -37,19 +37,6 @@ def init_params(key, cfg: ModelConfig):
     if cfg.memory.enabled:
         boxed["memory"] = mem.init_memory(k_mem, cfg)
     return nn.unbox(boxed)
-
-
-REMAT_POLICIES = {"full": None, "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}
-
-
-def frame_remat(cfg: ModelConfig):
-    """(remat on?, policy) of the per-frame step of the training scan, from ``cfg.remat``. With a frozen ViT
-    its outputs (tagged ``vision.FROZEN_VIT``) are always saved: nothing needs the ViT's internals in the
-    backward pass, so saving its outputs keeps the frozen tower from being run a second time."""
-    if cfg.remat == "none":
-        return False, None
-    base = REMAT_POLICIES[cfg.remat]
-    return True, (vision.vit_saving_policy(base) if cfg.vision.frozen else base)
 
 
 def _frame_inputs(frame):
@@ -81,10 +68,10 @@ def window_loss(params, cfg: ModelConfig, window: dict, channel0: mem.MemoryChan
     ``loss_fm`` each summed over frames weighted by the frame's number of valid batch elements, and
     ``weight`` (that number summed); the per-sample mean is ``sums[k] / sums["weight"]``.
     """
-    remat, policy = frame_remat(cfg)
     frame_fn = training_frame_fn(params, cfg, ordering)
-    channel, outs = mem.scan_frames(params.get("memory"), cfg, channel0, window, frame_fn, keys=keys,
-                                    remat=remat, remat_policy=policy)
+    # No checkpoint around the frame: the layer scans inside it are already under cfg.remat (nn.remat), and
+    # a second, per-frame checkpoint would re-run those layers once more in the backward pass.
+    channel, outs = mem.scan_frames(params.get("memory"), cfg, channel0, window, frame_fn, keys=keys)
     w = outs["weight"]
     sums = {k: jnp.sum(outs[k] * w) for k in LOSS_PARTS}
     sums["weight"] = jnp.sum(w)

@@ -291,10 +291,11 @@ def test_mot_from_dense_keeps_group0(tmp_path):
     mot = MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 24))
     mcfg, mparams = hf.mot_from_dense(cfg, params, jax.random.key(0), mot)
     t, d = cfg.text, cfg.text.head_dim
-    g0, g1 = mparams["text"]["layers"]["layer_0"]["group_0"], mparams["text"]["layers"]["layer_0"]["group_1"]
-    assert g0 is params["text"]["layers"]["layer_0"]["group_0"]
-    assert g1["q_proj"]["kernel"].shape == (t.hidden_size, 2 * d) and g1["mlp"]["up"]["kernel"].shape[1] == 24
-    assert g1["k_proj"]["kernel"].shape == (t.hidden_size, t.num_kv_heads * d)
+    g0, g1 = mparams["text"]["layers"]["group_0"], mparams["text"]["layers"]["group_1"]
+    assert g0 is params["text"]["layers"]["group_0"]
+    L = t.num_layers
+    assert g1["q_proj"]["kernel"].shape == (L, t.hidden_size, 2 * d) and g1["mlp"]["up"]["kernel"].shape[2] == 24
+    assert g1["k_proj"]["kernel"].shape == (L, t.hidden_size, t.num_kv_heads * d)
 
     ids = np.random.default_rng(4).integers(0, 140, (1, 6))
     x = backbone.embed_tokens(params["text"], jnp.asarray(ids))

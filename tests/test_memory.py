@@ -153,7 +153,7 @@ def test_read_depends_on_relative_motion(mem_params):
 
 
 def _per_frame_losses(params, cfg, frames, rng=None):
-    _, out = scan_frames(params, cfg, empty_channel(cfg, B), frames, FRAME_FN, rng, remat=cfg.remat != "none")
+    _, out = scan_frames(params, cfg, empty_channel(cfg, B), frames, FRAME_FN, rng)
     return out["loss"]
 
 
@@ -200,9 +200,9 @@ def test_loss_at_frame_i_reaches_earlier_frames_only(jacobians, mode):
         assert np.all(write == 0.0), write
 
 
-def test_remat_scan_matches_plain_scan(mem_params, jacobians):
-    """Per-frame rematerialisation (cfg.remat) changes memory, not gradients."""
-    f = _losses_of(mem_params, CFG.replace(remat="full"), JAC_FRAMES)
+def test_unrolled_frame_scan_matches_scan(mem_params, jacobians):
+    """``scan_layers=False`` unrolls the frame scan (for FLOP counting): same gradients."""
+    f = _losses_of(mem_params, CFG.replace(scan_layers=False), JAC_FRAMES)
     gx, gq = jax.jit(jax.grad(lambda x, q: jnp.sum(f(x, q)), argnums=(0, 1)))(
         JAC_FRAMES["past_states"], mem_params["propagation"]["write"]["queries"])
     jac_x, jac_q = jacobians["stream"]

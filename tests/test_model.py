@@ -143,8 +143,7 @@ def test_mask_printer():
 def _dense_from_mot(params):
     """Identical-weight MoT: copy group 0 into group 1 everywhere."""
     p = jax.tree.map(lambda x: x, params)
-    for name, layer in p["text"]["layers"].items():
-        layer["group_1"] = jax.tree.map(lambda x: x, layer["group_0"])
+    p["text"]["layers"]["group_1"] = jax.tree.map(lambda x: x, p["text"]["layers"]["group_0"])
     p["text"]["final_norm"]["group_1"] = p["text"]["final_norm"]["group_0"]
     return p
 
@@ -156,8 +155,7 @@ def test_mot_with_identical_groups_reproduces_dense():
     params, _ = M.init_params(jax.random.PRNGKey(2), mot_cfg)
     params = _dense_from_mot(params)
     dense = jax.tree.map(lambda x: x, params)
-    for layer in dense["text"]["layers"].values():
-        del layer["group_1"]
+    del dense["text"]["layers"]["group_1"]
     del dense["text"]["final_norm"]["group_1"]
     batch = make_batch()
     mem = jnp.ones((B, CFG.memory.num_tokens, CFG.hidden)) * 0.1
@@ -316,13 +314,11 @@ def _abstract_params(cfg):
 
 @pytest.mark.slow
 def test_frozen_vit_forward_is_not_recomputed_in_backward():
-    """Remat with ``vit_saving_policy`` keeps the frozen ViT's outputs: in the compiled value-and-grad program
-    the ViT runs once. Measured as XLA FLOPs: the blocks added by doubling the ViT depth cost as much in the
-    value-and-grad program as in the forward (no ViT backward: frozen; no recompute: saved). Without the
-    policy the backward re-runs them and they cost twice as much. The function is the model's own vision path
-    (``prefix_embeddings``) so that the compile stays small; the full ``frame_loss`` shows the same ratios."""
-    from mindvla_jax.model import vision
-
+    """The frozen ViT runs once in the value-and-grad program, even under ``remat="full"`` (which
+    checkpoints every ViT block body): it has no tangents, so there is neither a ViT backward nor a
+    recomputation. Measured as XLA FLOPs on unrolled blocks (``scan_layers=False``; cost analysis counts a
+    while body once): the blocks added by doubling the ViT depth cost as much in value-and-grad as in the
+    forward. A trainable ViT under the same policy costs ~4x (forward, recompute, backward)."""
     def flops(fn, params):
         cost = jax.jit(fn).lower(params).compile().cost_analysis()
         return float((cost[0] if isinstance(cost, list) else cost)["flops"])
@@ -330,22 +326,21 @@ def test_frozen_vit_forward_is_not_recomputed_in_backward():
     batch = make_batch()
     mem = jnp.zeros((B, CFG.memory.num_tokens, CFG.hidden))
     cost = {}
-    for depth in (2, 4):
-        cfg = FROZEN.replace(vision=dataclasses.replace(FROZEN.vision, depth=depth))
-        params = _abstract_params(cfg)
+    for frozen in (True, False):
+        for depth in (2, 4):
+            cfg = FROZEN.replace(vision=dataclasses.replace(FROZEN.vision, depth=depth, frozen=frozen),
+                                 remat="full", scan_layers=False)
+            params = _abstract_params(cfg)
 
-        def loss(p, cfg=cfg):
-            seg, deep = M.prefix_embeddings(p, cfg, batch, mem, jnp.float32)
-            return jnp.sum(jnp.square(seg["V"])) + jnp.sum(jnp.square(deep))
+            def loss(p, cfg=cfg):
+                seg, deep = M.prefix_embeddings(p, cfg, batch, mem, jnp.float32)
+                return jnp.sum(jnp.square(seg["V"])) + jnp.sum(jnp.square(deep))
 
-        cost[depth] = {"forward": flops(loss, params),
-                       "saved": flops(jax.value_and_grad(jax.checkpoint(loss, policy=vision.vit_saving_policy(None))),
-                                      params),
-                       "plain": flops(jax.value_and_grad(jax.checkpoint(loss)), params)}
-    extra = {k: cost[4][k] - cost[2][k] for k in cost[2]}
-    assert extra["forward"] > 0
-    assert abs(extra["saved"] / extra["forward"] - 1.0) < 0.1, (extra, cost)
-    assert abs(extra["plain"] / extra["forward"] - 2.0) < 0.2, (extra, cost)
+            cost[frozen, depth] = {"forward": flops(loss, params), "grad": flops(jax.value_and_grad(loss), params)}
+    for frozen, want in ((True, 1.0), (False, 4.0)):
+        extra = {k: cost[frozen, 4][k] - cost[frozen, 2][k] for k in ("forward", "grad")}
+        assert extra["forward"] > 0
+        assert abs(extra["grad"] / extra["forward"] - want) < 0.15 * want, (frozen, extra, cost)
 
 
 def test_losses_are_answer_only_and_weighted():

@@ -33,8 +33,9 @@ def test_optimizer_moments_follow_their_parameters():
     assert "fsdp" in jax.tree.leaves(tuple(emb))
     adam = sh["opt_state"].inner_states["train"].inner_state[1][0]
     assert adam.mu["text"]["embed"]["embedding"].spec == emb
-    assert adam.nu["text"]["layers"]["layer_0"]["group_0"]["q_proj"]["kernel"].spec == \
-        sh["params"]["text"]["layers"]["layer_0"]["group_0"]["q_proj"]["kernel"].spec
+    q = sh["params"]["text"]["layers"]["group_0"]["q_proj"]["kernel"].spec
+    assert adam.nu["text"]["layers"]["group_0"]["q_proj"]["kernel"].spec == q
+    assert q[0] is None  # the stacked-layer axis is never sharded
     assert adam.count.spec == P() and sh["step"].spec == P() and sh["rng"].spec == P()
 
 

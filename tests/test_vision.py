@@ -9,7 +9,7 @@ from hypothesis import given, settings, strategies as st
 from mindvla_jax import nn
 from mindvla_jax.config import VisionConfig
 from mindvla_jax.hf import load
-from mindvla_jax.hf.weights import weight_table
+from mindvla_jax.hf.weights import leaf_shapes
 from mindvla_jax.model import vision as V
 from mindvla_jax.sharding import RULES
 from tests import hf_tiny
@@ -102,7 +102,7 @@ def test_init_matches_checkpoint_layout():
     boxed = jax.eval_shape(lambda k: V.init_vision(k, cfg.vision), jax.random.key(0))
     values, axes = nn.unbox(boxed)
     ours = {k: v.shape for k, v in _flatten(values).items()}
-    table = {e.path[1:]: e.shape for e in weight_table(cfg) if e.path[0] == "vision"}
+    table = {p[1:]: shape for p, shape in leaf_shapes(cfg).items() if p[0] == "vision"}
     assert ours == table
     known = {name for name, _ in RULES}
     for path, names in _flatten(axes, is_leaf=lambda x: isinstance(x, tuple)).items():

@@ -105,17 +105,14 @@ def mot_from_dense(config: ModelConfig, params: dict, key, mot: MoTConfig = MoTC
     new_cfg = config.replace(mot=mot)
     text = params["text"]
     dtype = text["embed"]["embedding"].dtype
-    # One compiled initialiser per group, reused by every layer.
-    inits = {g: jax.jit(lambda k, g=g: nn.cast(_unboxed(backbone.init_group(k, new_cfg, g)), dtype))
-             for g in range(1, len(mot.groups))}
-    layers = {}
-    keys = jax.random.split(key, config.text.num_layers)
-    for i in range(config.text.num_layers):
-        layer = {"group_0": text["layers"][f"layer_{i}"]["group_0"]}
-        gkeys = jax.random.split(keys[i], len(mot.groups))
-        for g in inits:
-            layer[f"group_{g}"] = inits[g](gkeys[g])
-        layers[f"layer_{i}"] = layer
+    # Each new group is initialised for all layers at once, stacked like group 0 (one compiled initialiser).
+    layers = {"group_0": text["layers"]["group_0"]}
+    gkeys = jax.random.split(key, len(mot.groups))
+    for g in range(1, len(mot.groups)):
+        init = jax.jit(lambda k, g=g: nn.cast(_unboxed(nn.stacked(lambda kk: backbone.init_group(kk, new_cfg, g),
+                                                                  jax.random.split(k, config.text.num_layers))),
+                                              dtype))
+        layers[f"group_{g}"] = init(gkeys[g])
     final_norm = {"group_0": text["final_norm"]["group_0"]}
     for g in range(1, len(mot.groups)):
         final_norm[f"group_{g}"] = nn.cast(_unboxed(nn.init_rms_norm(config.text.hidden_size)), dtype)

@@ -12,6 +12,10 @@ written once. Conversions:
 
 Text layers map to MoT group 0 (the context group: the pretrained dense layer). ``lm_head.weight`` is absent
 when ``tie_word_embeddings`` (logits are then ``h @ embed.T``).
+
+Stacked layers. Our decoder layers and ViT blocks are stacked along a leading ``layers`` axis (they run under
+``jax.lax.scan``), while Hugging Face names each layer: an entry of layer ``i`` carries ``layer=i`` and its
+per-layer ``shape``, reading stacks the ``L`` slices of a path and writing takes slice ``i`` back out.
 """
 
 from __future__ import annotations
@@ -34,7 +38,8 @@ class Entry:
     hf_name: str
     path: tuple[str, ...]
     kind: str  # "linear" | "conv3d" | "copy"
-    shape: tuple[int, ...]  # shape in this project's tree
+    shape: tuple[int, ...]  # shape in this project's tree (of one layer's slice for stacked entries)
+    layer: int | None = None  # index along the leading ``layers`` axis of a stacked leaf
 
     def to_ours(self, x: np.ndarray) -> np.ndarray:
         if self.kind == "linear":
@@ -65,36 +70,37 @@ def weight_table(cfg: ModelConfig) -> list[Entry]:
     t, v = cfg.text, cfg.vision
     out: list[Entry] = []
 
-    def lin(hf, path, d_in, d_out, bias):
-        out.append(Entry(hf + ".weight", path + ("kernel",), "linear", (d_in, d_out)))
+    def lin(hf, path, d_in, d_out, bias, layer=None):
+        out.append(Entry(hf + ".weight", path + ("kernel",), "linear", (d_in, d_out), layer))
         if bias:
-            out.append(Entry(hf + ".bias", path + ("bias",), "copy", (d_out,)))
+            out.append(Entry(hf + ".bias", path + ("bias",), "copy", (d_out,), layer))
 
-    def vec(hf, path, n, leaf="scale"):
-        out.append(Entry(hf, path + (leaf,), "copy", (n,)))
+    def vec(hf, path, n, leaf="scale", layer=None):
+        out.append(Entry(hf, path + (leaf,), "copy", (n,), layer))
 
-    def ln(hf, path, n):
-        vec(hf + ".weight", path, n, "scale")
-        vec(hf + ".bias", path, n, "bias")
+    def ln(hf, path, n, layer=None):
+        vec(hf + ".weight", path, n, "scale", layer)
+        vec(hf + ".bias", path, n, "bias", layer)
 
     # ---- text decoder
     H, d, F = t.hidden_size, t.head_dim, t.intermediate_size
     nq, nkv, b = t.num_heads * d, t.num_kv_heads * d, t.attention_bias
     lm = "model.language_model"
     out.append(Entry(f"{lm}.embed_tokens.weight", ("text", "embed", "embedding"), "copy", (t.vocab_size, H)))
+    g = ("text", "layers", "group_0")
     for i in range(t.num_layers):
-        hf, g = f"{lm}.layers.{i}", ("text", "layers", f"layer_{i}", "group_0")
-        vec(f"{hf}.input_layernorm.weight", g + ("input_norm",), H)
-        lin(f"{hf}.self_attn.q_proj", g + ("q_proj",), H, nq, b)
-        lin(f"{hf}.self_attn.k_proj", g + ("k_proj",), H, nkv, b)
-        lin(f"{hf}.self_attn.v_proj", g + ("v_proj",), H, nkv, b)
-        lin(f"{hf}.self_attn.o_proj", g + ("o_proj",), nq, H, b)
-        vec(f"{hf}.self_attn.q_norm.weight", g + ("q_norm",), d)
-        vec(f"{hf}.self_attn.k_norm.weight", g + ("k_norm",), d)
-        vec(f"{hf}.post_attention_layernorm.weight", g + ("post_attn_norm",), H)
-        lin(f"{hf}.mlp.gate_proj", g + ("mlp", "gate"), H, F, False)
-        lin(f"{hf}.mlp.up_proj", g + ("mlp", "up"), H, F, False)
-        lin(f"{hf}.mlp.down_proj", g + ("mlp", "down"), F, H, False)
+        hf = f"{lm}.layers.{i}"
+        vec(f"{hf}.input_layernorm.weight", g + ("input_norm",), H, layer=i)
+        lin(f"{hf}.self_attn.q_proj", g + ("q_proj",), H, nq, b, i)
+        lin(f"{hf}.self_attn.k_proj", g + ("k_proj",), H, nkv, b, i)
+        lin(f"{hf}.self_attn.v_proj", g + ("v_proj",), H, nkv, b, i)
+        lin(f"{hf}.self_attn.o_proj", g + ("o_proj",), nq, H, b, i)
+        vec(f"{hf}.self_attn.q_norm.weight", g + ("q_norm",), d, layer=i)
+        vec(f"{hf}.self_attn.k_norm.weight", g + ("k_norm",), d, layer=i)
+        vec(f"{hf}.post_attention_layernorm.weight", g + ("post_attn_norm",), H, layer=i)
+        lin(f"{hf}.mlp.gate_proj", g + ("mlp", "gate"), H, F, False, i)
+        lin(f"{hf}.mlp.up_proj", g + ("mlp", "up"), H, F, False, i)
+        lin(f"{hf}.mlp.down_proj", g + ("mlp", "down"), F, H, False, i)
     vec(f"{lm}.norm.weight", ("text", "final_norm", "group_0"), H)
     if not t.tie_word_embeddings:
         lin("lm_head", ("text", "lm_head"), H, t.vocab_size, False)
@@ -107,14 +113,15 @@ def weight_table(cfg: ModelConfig) -> list[Entry]:
     vec(f"{vis}.patch_embed.proj.bias", ("vision", "patch_embed"), D, "bias")
     out.append(Entry(f"{vis}.pos_embed.weight", ("vision", "pos_embed", "embedding"), "copy",
                      (v.num_position_embeddings, D)))
+    g = ("vision", "blocks")
     for i in range(v.depth):
-        hf, g = f"{vis}.blocks.{i}", ("vision", "blocks", f"block_{i}")
-        ln(f"{hf}.norm1", g + ("norm1",), D)
-        lin(f"{hf}.attn.qkv", g + ("attn", "qkv"), D, 3 * D, True)  # output layout [3, heads, head_dim]
-        lin(f"{hf}.attn.proj", g + ("attn", "proj"), D, D, True)
-        ln(f"{hf}.norm2", g + ("norm2",), D)
-        lin(f"{hf}.mlp.linear_fc1", g + ("mlp", "fc1"), D, Fv, True)
-        lin(f"{hf}.mlp.linear_fc2", g + ("mlp", "fc2"), Fv, D, True)
+        hf = f"{vis}.blocks.{i}"
+        ln(f"{hf}.norm1", g + ("norm1",), D, i)
+        lin(f"{hf}.attn.qkv", g + ("attn", "qkv"), D, 3 * D, True, i)  # output layout [3, heads, head_dim]
+        lin(f"{hf}.attn.proj", g + ("attn", "proj"), D, D, True, i)
+        ln(f"{hf}.norm2", g + ("norm2",), D, i)
+        lin(f"{hf}.mlp.linear_fc1", g + ("mlp", "fc1"), D, Fv, True, i)
+        lin(f"{hf}.mlp.linear_fc2", g + ("mlp", "fc2"), Fv, D, True, i)
     mergers = [(f"{vis}.merger", ("vision", "merger"), D)]
     mergers += [(f"{vis}.deepstack_merger_list.{j}", ("vision", "deepstack", f"merger_{j}"), wide)
                 for j in range(len(v.deepstack_visual_indexes))]
@@ -123,6 +130,17 @@ def weight_table(cfg: ModelConfig) -> list[Entry]:
         lin(f"{hf}.linear_fc1", g + ("fc1",), wide, wide, True)
         lin(f"{hf}.linear_fc2", g + ("fc2",), wide, v.out_hidden_size, True)
     return out
+
+
+def leaf_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
+    """Shape of every leaf of our tree that the table fills (stacked leaves with their ``layers`` axis)."""
+    depth: dict[tuple[str, ...], int] = {}
+    shapes: dict[tuple[str, ...], tuple[int, ...]] = {}
+    for e in weight_table(cfg):
+        shapes[e.path] = e.shape
+        if e.layer is not None:
+            depth[e.path] = max(depth.get(e.path, 0), e.layer + 1)
+    return {p: ((depth[p],) if p in depth else ()) + s for p, s in shapes.items()}
 
 
 # ------------------------------------------------------------------------------------------------- reading
@@ -185,9 +203,11 @@ def read_weights(path: str, cfg: ModelConfig, dtype) -> dict:
         raise CheckpointError(f"checkpoint {path} does not match its config.json "
                               f"({len(problems)} problem(s)):\n  " + "\n  ".join(problems))
 
-    tree: dict = {}
+    import jax.numpy as jnp
+
     by_name = {e.hf_name: e for e in table}
     head = None
+    leaves: dict[tuple[str, ...], dict] = {}  # path -> {layer (None if unstacked): value}
     for file, names in by_file.items():
         with safe_open(file, "flax") as f:  # "flax" reads bfloat16, which numpy cannot
             for name in names:
@@ -195,11 +215,14 @@ def read_weights(path: str, cfg: ModelConfig, dtype) -> dict:
                     head = f.get_tensor(name).astype(dtype)
                     continue
                 e = by_name[name]
-                value = e.to_ours(f.get_tensor(name)).astype(dtype)
-                node = tree
-                for k in e.path[:-1]:
-                    node = node.setdefault(k, {})
-                node[e.path[-1]] = value
+                leaves.setdefault(e.path, {})[e.layer] = e.to_ours(f.get_tensor(name)).astype(dtype)
+    tree: dict = {}
+    for path, parts in leaves.items():
+        value = parts[None] if None in parts else jnp.stack([parts[i] for i in range(len(parts))])
+        node = tree
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+        node[path[-1]] = value
     if head is not None and bool((head != tree["text"]["embed"]["embedding"]).any()):
         raise CheckpointError(f"checkpoint {path}: tie_word_embeddings is true but lm_head.weight in "
                               f"{os.path.basename(files['lm_head.weight'])} differs from the token embedding")
@@ -217,9 +240,14 @@ def write_weights(path: str, cfg: ModelConfig, params: dict, dtype=None) -> None
         for k in e.path:
             node = node[k]
         x = np.asarray(node.astype("float32") if hasattr(node, "astype") else node, np.float32)
+        where = f"params{''.join(f'[{k!r}]' for k in e.path)}"
+        if e.layer is not None:
+            if x.ndim != len(e.shape) + 1 or x.shape[0] <= e.layer:
+                raise CheckpointError(f"{where} has shape {x.shape}, the config needs stacked layers "
+                                      f"[{'L'}, {', '.join(map(str, e.shape))}] with layer {e.layer}")
+            x, where = x[e.layer], f"{where}[{e.layer}]"
         if x.shape != e.shape:
-            raise CheckpointError(f"params{''.join(f'[{k!r}]' for k in e.path)} has shape {x.shape}, "
-                                  f"the config needs {e.shape}")
+            raise CheckpointError(f"{where} has shape {x.shape}, the config needs {e.shape}")
         x = np.ascontiguousarray(e.to_hf(x, _hf_shape(e, cfg)))
         if dtype == "bfloat16":
             x = x.astype(ml_dtypes.bfloat16)

@@ -162,16 +162,15 @@ def frames_to_time_major(frames: dict) -> tuple[dict, int]:
 
 
 def scan_frames(mem_params: nn.Params, cfg: ModelConfig, channel0: MemoryChannel, frames: dict, frame_fn: FrameFn,
-                rng=None, *, keys=None, remat_policy=None, remat: bool = False) -> tuple[MemoryChannel, dict]:
+                rng=None, *, keys=None) -> tuple[MemoryChannel, dict]:
     """Training: :func:`stream_step` scanned over the W frames of ``frames`` (a dict of [B, W, ...] arrays),
     starting from ``channel0`` (the empty channel at a sequence start, or the channel carried from the
     previous window of the same sequence).
 
     ``rng`` is split into W keys, frame w getting ``jax.random.split(rng, W)[w]`` (so a Python loop of
     ``stream_step`` with those keys gives the same result); ``keys`` [W] gives the frames' keys directly
-    (chained windows of one sequence draw from one split). With ``remat`` each frame step is
-    rematerialised under ``remat_policy`` (a ``jax.checkpoint`` policy; None saves nothing): the backward
-    pass stores only the channel and the inputs per frame. The policy is chosen once, by the caller.
+    (chained windows of one sequence draw from one split). The frame step itself is not rematerialised
+    here: recomputation belongs to the layer bodies inside ``frame_fn`` (``ModelConfig.remat``), applied once.
 
     Returns (final channel, per-frame outputs): every entry of frame_fn's output except ``hidden`` and
     ``hidden_valid``, stacked with the frame axis first ([W, ...]), with ``loss`` [W] zeroed on frames where
@@ -191,9 +190,9 @@ def scan_frames(mem_params: nn.Params, cfg: ModelConfig, channel0: MemoryChannel
         channel, out = stream_step(mem_params, cfg, channel, frame, frame_fn, key, need_loss=True)
         return channel, _per_frame(out, frame)
 
-    if remat:
-        body = jax.checkpoint(body, policy=remat_policy, prevent_cse=False)
-    return jax.lax.scan(body, channel0, (xs, keys))
+    # cfg.scan_layers=False turns every scan of the frame step into straight-line code (XLA's cost analysis
+    # counts a while-loop body once, so FLOP counts need it unrolled).
+    return jax.lax.scan(body, channel0, (xs, keys), unroll=1 if cfg.scan_layers else w)
 
 
 def sequence_loss(per_frame: dict):

@@ -14,6 +14,13 @@ attention (``h // (nq / num_kv_heads)``, as Hugging Face's ``repeat_kv``); for a
 
 Token-to-group routing is static (the token layout of an ordering is fixed), so groups gather their tokens with
 constant indices: a narrow action group really costs less compute.
+
+Scanned layers (MaxText's ``scan_layers``). Every parameter of a group is stacked over the decoder layers
+along a leading axis with the logical name ``layers`` (``params["layers"]["group_g"]["q_proj"]["kernel"]`` is
+``[L, H, nq*d]``), and :func:`forward` runs ONE layer body under ``jax.lax.scan``: XLA compiles one layer,
+not ``L`` unrolled copies, whatever the depth. The remat policy (``cfg.remat``) wraps that body and nothing
+else, so each layer's forward is recomputed at most once in the backward pass. ``cfg.scan_layers=False`` runs
+the same stacked parameters in a Python loop (same numbers; for debugging and the scan-equivalence test).
 """
 
 from __future__ import annotations
@@ -30,13 +37,6 @@ from mindvla_jax.model import rope
 from mindvla_jax.sharding import constrain
 
 Groups = tuple[tuple[int, ...], ...] | None
-REMAT_POLICIES = {
-    "none": None,
-    "full": jax.checkpoint_policies.nothing_saveable,
-    "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
-}
-
-
 # ------------------------------------------------------------------------------------------------------- init
 def init_group(key, cfg: ModelConfig, g: int) -> nn.Params:
     t = cfg.text
@@ -66,13 +66,12 @@ def init_backbone(key, cfg: ModelConfig) -> nn.Params:
     t = cfg.text
     n_groups = len(cfg.mot.groups)
     k_embed, k_head, k_layers = jax.random.split(key, 3)
-    layer_keys = nn.keys(k_layers, t.num_layers * n_groups)
+    group_keys = jax.random.split(k_layers, n_groups)
     p = {
         "embed": {"embedding": nn.param(k_embed, (t.vocab_size, t.hidden_size), ("vocab", "embed"))},
-        "layers": {
-            f"layer_{i}": {f"group_{g}": init_group(layer_keys[i * n_groups + g], cfg, g) for g in range(n_groups)}
-            for i in range(t.num_layers)
-        },
+        "layers": {f"group_{g}": nn.stacked(lambda k, g=g: init_group(k, cfg, g),
+                                            jax.random.split(group_keys[g], t.num_layers))
+                   for g in range(n_groups)},
         "final_norm": {f"group_{g}": nn.init_rms_norm(t.hidden_size) for g in range(n_groups)},
     }
     if not t.tie_word_embeddings:
@@ -187,25 +186,37 @@ def forward(params: nn.Params, cfg: ModelConfig, x, positions, mask, groups: Gro
     t = cfg.text
     x = constrain(x, ("batch", "seq", "act_embed"))
     cos, sin = rope.mrope_cos_sin(t, positions, x.dtype)
-    layer_fn = _layer
-    policy = REMAT_POLICIES[cfg.remat]
-    if cfg.remat != "none":
-        layer_fn = jax.checkpoint(_layer, static_argnums=(1, 6), policy=policy)
-    ks, vs = [], []
-    for i in range(t.num_layers):
-        lp = params["layers"][f"layer_{i}"]
-        pk = None if prefix_kv is None else (prefix_kv["k"][i], prefix_kv["v"][i])
-        x, (k, v) = layer_fn(lp, cfg, x, cos, sin, mask, groups, pk)
-        ks.append(k), vs.append(v)
-        if deepstack is not None and i < deepstack[2].shape[0]:
+    rows = jnp.arange(x.shape[0])[:, None]
+
+    def body(x, xs):
+        lp, i, pk = xs
+        x, kv = _layer(lp, cfg, x, cos, sin, mask, groups, pk)
+        if deepstack is not None and deepstack[2].shape[0]:
+            # Layer i < n_ds adds DeepStack feature i at the visual positions (a select, so one body serves
+            # every layer of the scan).
             vidx, vvalid, feats = deepstack
-            add = feats[i].astype(x.dtype) * vvalid[..., None].astype(x.dtype)
-            x = x.at[jnp.arange(x.shape[0])[:, None], vidx].add(add)
+            n_ds = feats.shape[0]
+            f = jax.lax.dynamic_index_in_dim(feats, jnp.minimum(i, n_ds - 1), keepdims=False)
+            keep = vvalid & (i < n_ds)
+            x = x.at[rows, vidx].add(f.astype(x.dtype) * keep[..., None].astype(x.dtype))
+        return x, kv
+
+    body = nn.remat(body, cfg.remat)
+    pk = None if prefix_kv is None else (prefix_kv["k"], prefix_kv["v"])
+    xs = (params["layers"], jnp.arange(t.num_layers), pk)
+    if cfg.scan_layers:
+        x, (ks, vs) = jax.lax.scan(body, x, xs)
+    else:
+        kvs = []
+        for i in range(t.num_layers):
+            x, kv = body(x, jax.tree.map(lambda a: a[i], xs))
+            kvs.append(kv)
+        ks, vs = jnp.stack([k for k, _ in kvs]), jnp.stack([v for _, v in kvs])
     parts = _split(x, groups)
     normed = [None if p is None else nn.rms_norm(params["final_norm"][f"group_{g}"], p, t.rms_norm_eps)
               for g, p in enumerate(parts)]
     h = _merge(normed, groups, x.shape[1])
-    return h, {"k": jnp.stack(ks), "v": jnp.stack(vs)}
+    return h, {"k": ks, "v": vs}
 
 
 def groups_for_modalities(cfg: ModelConfig, modalities: Sequence[str]) -> Groups:

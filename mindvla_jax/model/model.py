@@ -97,8 +97,9 @@ def prefix_embeddings(params, cfg: ModelConfig, batch, memory_tokens, dtype):
     images = batch["images"]
     v = tk.num_views
     flat = images.reshape((b * v,) + images.shape[2:])
-    # Frozen: the ViT gets no gradient and its outputs are remat-tagged; the mergers train either way.
-    emb, ds = vision.encode_images(params["vision"], cfg.vision, flat, dtype, freeze_vit=cfg.vision.frozen)
+    # Frozen: the ViT gets no gradient; the mergers train either way.
+    emb, ds = vision.encode_images(params["vision"], cfg.vision, flat, dtype, freeze_vit=cfg.vision.frozen,
+                                   remat=cfg.remat, scan=cfg.scan_layers)
     n_tok = emb.shape[1]
     emb = emb.reshape(b, v, n_tok, -1)
     vs = backbone.embed_tokens(text, jnp.full((b, v, 1), tk.vision_start_id), dtype)

@@ -19,19 +19,23 @@ frozen, the visual merger trains). The tower is two functions: :func:`_vit` (pat
 embedding, blocks) returns the last hidden states and the DeepStack taps (the hidden states after the blocks in
 ``deepstack_visual_indexes``); :func:`merge_features` (``merger``, ``deepstack/merger_j``) maps them to the
 language-model embeddings and the DeepStack features. With ``freeze_vit`` the ViT parameters go through
-``stop_gradient`` and its outputs are tagged :data:`FROZEN_VIT`, so that a remat policy built by
-:func:`vit_saving_policy` keeps them as residuals and the backward pass never re-runs the ViT.
+``stop_gradient``: the ViT has no tangents, so autodiff keeps only its outputs (the mergers' inputs) and the
+backward pass never re-runs it.
 
 Numerics follow Hugging Face ``Qwen3VLVisionModel``: LayerNorms (eps 1e-6) in fp32, tanh-GELU in the blocks
 (``hidden_act``) but *exact* GELU in the mergers, rotary embedding applied in fp32, attention logits and softmax in
 fp32. Everything else computes in the dtype of the input; matmuls accumulate in fp32 (:func:`nn.dot`).
+
+The ViT blocks are stacked along a leading ``layers`` axis and run as one ``jax.lax.scan`` body (as the
+decoder's layers, :mod:`mindvla_jax.model.backbone`), under the model's one remat policy. The DeepStack taps
+are written into a carried ``[n_ds, ...]`` buffer at the tapped blocks, so one body serves every block.
 
 Parameter tree (kernels are ``[in, out]``); the first three subtrees are the ViT, the last two
 (``TRAINED_KEYS``) the merger::
 
     patch_embed   {kernel [C*tp*p*p, Dv], bias [Dv]}      # Conv3d with stride = kernel, as a matmul
     pos_embed     {embedding [num_position_embeddings, Dv]}
-    blocks        {block_i: {norm1, attn: {qkv [Dv, 3Dv] (+bias), proj}, norm2, mlp: {fc1, fc2}}}
+    blocks        {norm1, attn: {qkv [depth, Dv, 3Dv] (+bias), proj}, norm2, mlp: {fc1, fc2}}  # stacked
     merger        {norm [Dv], fc1 [4Dv, 4Dv], fc2 [4Dv, out]}
     deepstack     {merger_j: {norm [4Dv], fc1, fc2}}      # post-shuffle norm, one per deepstack index
 """
@@ -43,7 +47,6 @@ from functools import lru_cache
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.ad_checkpoint import checkpoint_name
 
 from mindvla_jax import nn
 from mindvla_jax.config import VisionConfig
@@ -51,8 +54,6 @@ from mindvla_jax.sharding import constrain
 
 Grid = tuple[tuple[int, int, int], ...]
 
-# Remat name of the frozen ViT's outputs (final hidden states and DeepStack taps); see vit_saving_policy.
-FROZEN_VIT = "frozen_vit"
 # Top-level parameter subtrees that train when the ViT is frozen (the paper's "visual merger").
 TRAINED_KEYS = ("merger", "deepstack")
 
@@ -76,10 +77,10 @@ def init_vision(key, cfg: VisionConfig):
     """Boxed parameters of the tower (see the module docstring for the tree)."""
     d, f = cfg.hidden_size, cfg.intermediate_size
     k_patch, k_pos, k_blocks, k_merger, k_ds = jax.random.split(key, 5)
-    blocks = {}
-    for i, kb in enumerate(jax.random.split(k_blocks, cfg.depth)):
+
+    def init_block(kb):
         kq, kp, k1, k2 = jax.random.split(kb, 4)
-        blocks[f"block_{i}"] = {
+        return {
             "norm1": _init_ln(d),
             "attn": {"qkv": nn.init_dense(kq, d, 3 * d, ("vision_embed", "vision_mlp"), bias=True),
                      "proj": nn.init_dense(kp, d, d, ("vision_mlp", "vision_embed"), bias=True)},
@@ -87,6 +88,8 @@ def init_vision(key, cfg: VisionConfig):
             "mlp": {"fc1": nn.init_dense(k1, d, f, ("vision_embed", "vision_mlp"), bias=True),
                     "fc2": nn.init_dense(k2, f, d, ("vision_mlp", "vision_embed"), bias=True)},
         }
+
+    blocks = nn.stacked(init_block, jax.random.split(k_blocks, cfg.depth))
     n_ds = len(cfg.deepstack_visual_indexes)
     return {
         "patch_embed": nn.init_dense(k_patch, patch_dim(cfg), d, ("vision_patch", "vision_embed"), bias=True),
@@ -196,17 +199,35 @@ def _merge(p, cfg: VisionConfig, x, postshuffle: bool):
     return nn.dense(p["fc2"], nn.gelu_exact(nn.dense(p["fc1"], x)))
 
 
-def _vit(params, cfg: VisionConfig, patches, pos, cos, sin, mask):
+def _vit(params, cfg: VisionConfig, patches, pos, cos, sin, mask, remat: str = "none", scan: bool = True):
     """The frozen part: patches [B, L, patch_dim] in merge order, pos [L, D] -> (hidden [B, L, D] after the last
-    block, taps [n_ds, B, L, D] after each block in ``deepstack_visual_indexes``, in block order)."""
+    block, taps [n_ds, B, L, D] after each block in ``deepstack_visual_indexes``, in block order).
+    ``remat`` names the block body's policy (:data:`mindvla_jax.nn.REMAT_POLICIES`); ``scan=False`` loops."""
     x = nn.dense(params["patch_embed"], patches) + pos[None]
     cos, sin = jnp.asarray(cos), jnp.asarray(sin)
-    taps = []
-    for i in range(cfg.depth):
-        x = _block(params["blocks"][f"block_{i}"], cfg, x, cos, sin, mask)
-        if i in cfg.deepstack_visual_indexes:
-            taps.append(x)
-    return x, (jnp.stack(taps) if taps else jnp.zeros((0,) + x.shape, x.dtype))
+    tapped = sorted(set(cfg.deepstack_visual_indexes))
+    slot = np.full(cfg.depth, -1, np.int32)  # block i -> its tap slot, -1 if untapped
+    slot[tapped] = np.arange(len(tapped))
+    slot = jnp.asarray(slot)
+
+    def body(carry, xs):
+        x, taps = carry
+        bp, i = xs
+        x = _block(bp, cfg, x, cos, sin, mask)
+        if tapped:
+            s = slot[i]
+            taps = jnp.where(s >= 0, jax.lax.dynamic_update_index_in_dim(taps, x, jnp.maximum(s, 0), 0), taps)
+        return (x, taps), None
+
+    body = nn.remat(body, remat)
+    taps = jnp.zeros((len(tapped),) + x.shape, x.dtype)
+    xs = (params["blocks"], jnp.arange(cfg.depth))
+    if scan:
+        (x, taps), _ = jax.lax.scan(body, (x, taps), xs)
+    else:
+        for i in range(cfg.depth):
+            (x, taps), _ = body((x, taps), jax.tree.map(lambda a: a[i], xs))
+    return x, taps
 
 
 def merge_features(params, cfg: VisionConfig, hidden, taps):
@@ -227,37 +248,26 @@ def split_params(params) -> tuple[dict, dict]:
     return vit, {k: v for k, v in params.items() if k in TRAINED_KEYS}
 
 
-def _tower(params, cfg: VisionConfig, patches, pos_fn, cos, sin, mask, freeze_vit: bool):
+def _tower(params, cfg: VisionConfig, patches, pos_fn, cos, sin, mask, freeze_vit: bool, remat: str = "none",
+           scan: bool = True):
     """ViT then mergers. ``pos_fn(vit_params)`` builds the position embedding from the (possibly stopped) ViT
     parameters, so that with ``freeze_vit`` no gradient reaches any ViT leaf, the learned position table
     included, while the mergers still train."""
     vit, head = split_params(params)
     if freeze_vit:
         vit = jax.lax.stop_gradient(vit)
-    hidden, taps = _vit(vit, cfg, patches, pos_fn(vit), cos, sin, mask)
-    if freeze_vit:
-        hidden, taps = checkpoint_name(hidden, FROZEN_VIT), checkpoint_name(taps, FROZEN_VIT)
+    hidden, taps = _vit(vit, cfg, patches, pos_fn(vit), cos, sin, mask, remat, scan)
     return merge_features(head, cfg, hidden, taps)
 
 
-def vit_saving_policy(base=None):
-    """A remat policy that saves the frozen ViT's outputs (``FROZEN_VIT``) on top of what ``base`` saves
-    (``None``: nothing else). The backward pass then starts the vision tower at the mergers instead of
-    re-running every ViT block, which would cost a second ViT forward and buy nothing: the frozen ViT has no
-    gradient to compute, and its outputs are a few [B, L, D] arrays."""
-    save_vit = jax.checkpoint_policies.save_only_these_names(FROZEN_VIT)
-    if base is None:
-        return save_vit
-    return jax.checkpoint_policies.save_from_both_policies(save_vit, base)
-
-
-def encode_packed(params, cfg: VisionConfig, pixel_values, grid_thw: Grid, freeze_vit: bool = False):
+def encode_packed(params, cfg: VisionConfig, pixel_values, grid_thw: Grid, freeze_vit: bool = False,
+                  remat: str = "none", scan: bool = True):
     """Encode images packed in the Hugging Face processor layout.
 
     pixel_values [N_patches, C*tp*p*p] (each image's patches in merge order, images concatenated);
     grid_thw: static ((t, h, w), ...) in patches per image. Attention is block-diagonal per image and frame.
     Returns (embeds [N_merged, out_hidden], deepstack [n_deepstack, N_merged, out_hidden]),
-    N_merged = N_patches / spatial_merge_size^2. ``freeze_vit``: as in :func:`encode_images`.
+    N_merged = N_patches / spatial_merge_size^2. ``freeze_vit``, ``remat``, ``scan``: as in :func:`encode_images`.
     """
     grid_thw = tuple(tuple(int(v) for v in g) for g in grid_thw)
     total = sum(t * h * w for t, h, w in grid_thw)
@@ -274,7 +284,7 @@ def encode_packed(params, cfg: VisionConfig, pixel_values, grid_thw: Grid, freez
     mask = None if len(grid_thw) == 1 and grid_thw[0][0] == 1 else jnp.asarray(seg[:, None] == seg[None, :])[None]
     dtype = pixel_values.dtype
     embeds, ds = _tower(params, cfg, pixel_values[None], lambda p: _pos_embed(p, idx, wgt, dtype), cos, sin, mask,
-                        freeze_vit)
+                        freeze_vit, remat, scan)
     return embeds[0], ds[:, 0]
 
 
@@ -303,19 +313,20 @@ def preprocess(cfg: VisionConfig, images, dtype=None):
     return x.reshape(n, gh * gw, c * tp * p * p).astype(dtype)
 
 
-def encode_images(params, cfg: VisionConfig, images, dtype=None, freeze_vit: bool = False):
+def encode_images(params, cfg: VisionConfig, images, dtype=None, freeze_vit: bool = False, remat: str = "none",
+                  scan: bool = True):
     """Encode same-size camera views: images [N, H, W, 3] (uint8 or float in [0, 255], already resized to a
     multiple of patch_size * spatial_merge_size). Each view attends only to itself (the batch axis).
     Returns (embeds [N, n_tok, out_hidden], deepstack [n_deepstack, N, n_tok, out_hidden]),
     n_tok = (H / (p m)) * (W / (p m)). Equals :func:`encode_packed` on the same images.
 
     ``freeze_vit`` (the paper's training setup): no gradient flows into the ViT parameters (patch embedding,
-    position table, blocks) while the mergers train, and the ViT outputs are tagged ``FROZEN_VIT`` for
-    :func:`vit_saving_policy`. The values are the same either way.
+    position table, blocks) while the mergers train. The values are the same either way. ``remat``: the
+    block body's remat policy (the model's ``cfg.remat``); ``scan=False`` unrolls the blocks in Python.
     """
     patches = preprocess(cfg, images, dtype)
     gh, gw = images.shape[1] // cfg.patch_size, images.shape[2] // cfg.patch_size
     idx, wgt, pos = _grid_tables(cfg, 1, gh, gw)
     cos, sin = _rotary(cfg, pos)
     return _tower(params, cfg, patches, lambda p: _pos_embed(p, idx, wgt, patches.dtype), cos, sin, None,
-                  freeze_vit)
+                  freeze_vit, remat, scan)
