@@ -331,11 +331,13 @@ def _tiny() -> ModelConfig:
     tokens = TokenConfig(num_views=2, image_size=(32, 32), question_len=6, answer_len=5,
                          vision_start_id=120, vision_end_id=121, image_pad_id=122, answer_start_id=123,
                          eos_id=124, pad_id=0, intent_token_ids=(125, 126, 127))
+    # 2 layers: unrolled compiles ~25% faster than scanned on CPU (measured; the scan pays off with depth).
     return ModelConfig(
         text=text, vision=vision, tokens=tokens,
         mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 64)),
         action=ActionConfig(),
         memory=MemoryConfig(num_entries=2, num_tokens=4, num_layers=2, num_heads=4),
+        scan_layers=False,
     )
 
 
@@ -355,6 +357,7 @@ def _synth_tiny() -> ModelConfig:
         mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 128)),
         action=ActionConfig(),
         memory=MemoryConfig(num_entries=2, num_tokens=8, num_layers=2, num_heads=4),
+        scan_layers=False,
     )
 
 

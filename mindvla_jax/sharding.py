@@ -5,7 +5,8 @@ tagged with :func:`constrain`. Changing the parallelism is a change of mesh shap
 model code. The mesh has three axes:
 
 * ``data``   -- pure data parallelism (parameters replicated),
-* ``fsdp``   -- data parallelism with parameters and optimizer state sharded (ZeRO-3 style),
+* ``fsdp``   -- data parallelism with optimizer state and gradients sharded, and the parameters too in the
+  default ``fsdp`` mode (ZeRO-3 style) or replicated in ``zero2`` mode (``TrainConfig.sharding``),
 * ``tensor`` -- tensor parallelism over heads and FFN width.
 
 Logical names used in this code base:
@@ -89,11 +90,11 @@ def parse_mesh(spec: str) -> dict[str, int]:
 
 
 def logical_to_spec(axes: tuple[str | None, ...], shape: tuple[int, ...] | None = None,
-                    mesh: Mesh | None = None) -> P:
+                    mesh: Mesh | None = None, replicate: tuple[str, ...] = ()) -> P:
     """Map logical names to a PartitionSpec. A mesh axis is used at most once per array, and an axis whose
     size does not divide the dimension is dropped (replicated) rather than failing, so tiny configs run on
-    any mesh."""
-    used: set[str] = set()
+    any mesh. Mesh axes in ``replicate`` are never used (ZeRO-2 parameters: replicated over ``fsdp``)."""
+    used: set[str] = set(replicate)
     out = []
     for i, name in enumerate(axes):
         target = _RULE_MAP.get(name) if name is not None else None
@@ -113,10 +114,11 @@ def logical_to_spec(axes: tuple[str | None, ...], shape: tuple[int, ...] | None 
     return P(*out)
 
 
-def tree_shardings(mesh: Mesh, axes_tree, shapes_tree):
-    """NamedShardings for a parameter tree from its logical axes and shapes (``jax.ShapeDtypeStruct``s)."""
+def tree_shardings(mesh: Mesh, axes_tree, shapes_tree, replicate: tuple[str, ...] = ()):
+    """NamedShardings for a parameter tree from its logical axes and shapes (``jax.ShapeDtypeStruct``s);
+    ``replicate``: mesh axes to leave out (see :func:`logical_to_spec`)."""
     return jax.tree.map(
-        lambda ax, s: NamedSharding(mesh, logical_to_spec(ax, tuple(s.shape), mesh)),
+        lambda ax, s: NamedSharding(mesh, logical_to_spec(ax, tuple(s.shape), mesh, replicate)),
         axes_tree, shapes_tree, is_leaf=lambda x: isinstance(x, tuple))
 
 

@@ -1,6 +1,7 @@
 """Subprocess entry points for the training tests (multi-device, multi-process, signals).
 
-    python tests/_train_helpers.py WORKDIR [--mesh SPEC] [--stop-after N] [--delay-after K --delay S]
+    python tests/_train_helpers.py WORKDIR [--mesh SPEC] [--sharding MODE] [--stop-after N]
+                                   [--delay-after K --delay S]
 
 trains the ``tiny`` preset in WORKDIR (resuming if it holds checkpoints) and prints the summary as JSON on
 the last line. ``--delay-after K`` makes every batch after the K-th take S extra seconds, so a test can signal
@@ -39,6 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("workdir")
     ap.add_argument("--mesh", default=None)
     ap.add_argument("--stop-after", type=int, default=None)
+    ap.add_argument("--sharding", default="fsdp")
     ap.add_argument("--delay-after", type=int, default=None)
     ap.add_argument("--delay", type=float, default=1.0)
     a = ap.parse_args(argv)
@@ -46,7 +48,7 @@ def main(argv=None) -> int:
     from mindvla_jax.train.config import get_train_config
 
     trainer.maybe_initialize_distributed()
-    tcfg = get_train_config("tiny")
+    tcfg = get_train_config("tiny", sharding=a.sharding)
     source = None
     if a.delay_after is not None:
         source = SlowSource(trainer.make_source(tcfg, tcfg.model_config()), a.delay_after, a.delay)

@@ -201,8 +201,9 @@ def test_loss_at_frame_i_reaches_earlier_frames_only(jacobians, mode):
 
 
 def test_unrolled_frame_scan_matches_scan(mem_params, jacobians):
-    """``scan_layers=False`` unrolls the frame scan (for FLOP counting): same gradients."""
-    f = _losses_of(mem_params, CFG.replace(scan_layers=False), JAC_FRAMES)
+    """``scan_layers`` decides whether the frame scan is a loop or unrolled (for FLOP counting): same
+    gradients either way (the jacobians fixture runs the tiny preset's setting)."""
+    f = _losses_of(mem_params, CFG.replace(scan_layers=not CFG.scan_layers), JAC_FRAMES)
     gx, gq = jax.jit(jax.grad(lambda x, q: jnp.sum(f(x, q)), argnums=(0, 1)))(
         JAC_FRAMES["past_states"], mem_params["propagation"]["write"]["queries"])
     jac_x, jac_q = jacobians["stream"]

@@ -47,31 +47,37 @@ def _run(cmd, env, timeout=600):
 
 @pytest.mark.slow
 def test_eight_devices_match_one_and_dry_run(tmp_path):
-    """data=2 x fsdp=4 on 8 simulated CPU devices: the first steps' losses and gradient norms equal one
-    device's within 1e-5, parameters are really sharded (a device holds about a quarter), and the dry run
-    compiles the same step ahead of time and reports its memory."""
+    """data=2 x fsdp=4 on 8 simulated CPU devices, in both sharding modes: the first steps' losses and gradient
+    norms equal one device's within 1e-5; fsdp shards the parameters (a device holds about a quarter), zero2
+    replicates them while the Adam moments stay sharded; the dry run compiles both steps ahead of time and
+    reports their memory side by side."""
     _, ref, _ = straight_run()
     # The dry run goes first, with no XLA_FLAGS: the CLI must ask for 8 host devices before importing jax. It
-    # compiles the 8-device step into the shared cache that the training run then loads.
+    # compiles the 8-device steps into the shared cache that the training runs then load.
     dry = _run([sys.executable, "-m", "mindvla_jax", "train", "--config", "tiny", "--mesh", "data=2,fsdp=4",
                 "--dry-run", "--workdir", str(tmp_path / "dry")], subprocess_env())
     env = subprocess_env(devices=8)
     report = json.loads((tmp_path / "dry" / "dry_run.json").read_text())
-    assert "per device" in dry.stdout and report["devices"] == 8 and report["mesh"]["fsdp"] == 4
-    assert report["temp_size_in_bytes"] > 0 and report["argument_size_in_bytes"] > 0
+    assert "per device" in dry.stdout and "zero2" in dry.stdout
+    assert report["devices"] == 8 and report["mesh"]["fsdp"] == 4
     total = report["parameters"] * 4
-    assert 0.2 < report["param_bytes_per_device"] / total < 0.35
+    fsdp, zero2 = report["modes"]["fsdp"], report["modes"]["zero2"]
+    assert fsdp["temp_size_in_bytes"] > 0 and fsdp["argument_size_in_bytes"] > 0
+    assert 0.2 < fsdp["param_bytes_per_device"] / total < 0.35
+    assert zero2["param_bytes_per_device"] > 0.9 * total  # replicated parameters ...
+    assert zero2["opt_state_bytes_per_device"] == fsdp["opt_state_bytes_per_device"]  # ... sharded moments
 
-    out = _run([sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path / "w"), "--mesh",
-                "data=2,fsdp=4", "--stop-after", "3"], env)
-    summary = json.loads(out.stdout.strip().splitlines()[-1])
-    assert summary["mesh"] == {"data": 2, "fsdp": 4, "tensor": 1}
-    assert 0.2 < summary["param_bytes_device0"] / summary["param_bytes_total"] < 0.35
-    assert summary["param_bytes_total"] == total
-    recs = read_jsonl(tmp_path / "w" / "metrics.jsonl")
-    assert [r["step"] for r in recs] == [1, 2, 3]
-    for a, b in zip(recs, ref[:3]):
-        assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5
+    for mode, share in (("fsdp", (0.2, 0.35)), ("zero2", (0.9, 1.01))):
+        out = _run([sys.executable, str(ROOT / "tests" / "_train_helpers.py"), str(tmp_path / mode), "--mesh",
+                    "data=2,fsdp=4", "--stop-after", "3", "--sharding", mode], env)
+        summary = json.loads(out.stdout.strip().splitlines()[-1])
+        assert summary["mesh"] == {"data": 2, "fsdp": 4, "tensor": 1} and summary["sharding"] == mode
+        assert share[0] < summary["param_bytes_device0"] / summary["param_bytes_total"] < share[1]
+        assert summary["param_bytes_total"] == total
+        recs = read_jsonl(tmp_path / mode / "metrics.jsonl")
+        assert [r["step"] for r in recs] == [1, 2, 3]
+        for a, b in zip(recs, ref[:3]):
+            assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5, mode
 
 
 def _free_port() -> int:

@@ -256,22 +256,54 @@ def test_stop_and_resume_is_exact(tmp_path):
     assert len(assets["action_stats.json"]["std"]) == 6 and min(assets["action_stats.json"]["std"]) > 0
 
 
+@jax.custom_vjp
+def _nan_gradient_if(x, poison):
+    """Identity whose gradient is NaN when ``poison``: a finite loss with a NaN gradient."""
+    return x
+
+
+_nan_gradient_if.defvjp(lambda x, poison: (x, poison),
+                        lambda poison, g: (jnp.where(poison, jnp.nan, g), None))
+POISON_ID = 77  # a question token that marks a poisoned batch
+
+
+@pytest.fixture
+def nan_gradient_loss(monkeypatch):
+    """The real batch loss, with a NaN gradient (and an unchanged, finite loss) on batches whose first
+    question token is POISON_ID in every row."""
+    real = ST.batch_loss
+
+    def poisoned(params, cfg, tcfg, batch, channel, rng):
+        total, aux = real(params, cfg, tcfg, batch, channel, rng)
+        return _nan_gradient_if(total, jnp.all(batch["question_ids"][:, 0, 0] == POISON_ID)), aux
+
+    monkeypatch.setattr(ST, "batch_loss", poisoned)
+
+
+class PoisonAt5(Recorder):
+    def __next__(self):
+        b = next(self.inner)
+        if self.inner.index == 5:
+            q = np.array(b["question_ids"])
+            q[:, 0, 0] = POISON_ID
+            b = dict(b, question_ids=q)
+        return b
+
+
 @pytest.mark.slow
-def test_nan_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
-    tcfg = TC.get_train_config("tiny")
-    straight_run()  # compiled once, shared
-
-    class PoisonAt5(Recorder):
-        def __next__(self):
-            b = next(self.inner)
-            if self.inner.index == 5:
-                b = dict(b, future_xy=np.full_like(b["future_xy"], np.nan))
-            return b
-
+def test_nan_gradient_stops_and_names_the_last_good_checkpoint(tmp_path, nan_gradient_loss):
+    """on_nonfinite="stop": a finite loss with a NaN gradient at step 5 is never applied nor saved; the run
+    stops naming step 5 and the checkpoint of step 3, which holds finite parameters."""
+    tcfg = TC.get_train_config("tiny", seed=11)  # its own compile: the poisoned loss must not be cached
     src = PoisonAt5(trainer.make_source(tcfg, tcfg.model_config()))
-    with pytest.raises(trainer.NonFiniteLossError, match=r"step 5: the loss is nan") as e:
+    with pytest.raises(trainer.NonFiniteLossError, match=r"step 5: the loss, gradient norm or update is not "
+                                                         r"finite") as e:
         trainer.train(tcfg, tmp_path, mesh_spec="fsdp=1", devices=jax.devices()[:1], source=src, progress=False)
-    assert "last good checkpoint is step 3" in str(e.value)
+    msg = str(e.value)
+    assert "last good checkpoint is step 3" in msg and "loss=nan" not in msg and "grad_norm=nan" in msg
+    recs = read_jsonl(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3, 4, 5]
+    assert np.isfinite(recs[-1]["loss"]) and recs[-1]["update_applied"] == 0 and recs[-1]["nonfinite_steps"] == 1
     ck = CK.Checkpointer(tmp_path / "checkpoints")
     assert ck.all_steps() == [3]
     _, abstract, shardings, _, _ = trainer._setup(tcfg, trainer.resolve_mesh("fsdp=1", jax.devices()[:1]))
@@ -279,6 +311,32 @@ def test_nan_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
     assert int(state["step"]) == 3
     assert all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(state["params"]))
     ck.close()
+
+
+@pytest.mark.slow
+def test_nan_gradient_skip_drops_the_step_and_counts_it(nan_gradient_loss):
+    """on_nonfinite="skip": the poisoned step leaves parameters and optimizer state bit-identical and is
+    counted; the next clean step updates again."""
+    tcfg = TC.get_train_config("tiny", on_nonfinite="skip", seed=12)
+    cfg = tcfg.model_config()
+    mesh = trainer.resolve_mesh("fsdp=1", jax.devices()[:1])
+    _, abstract, shardings, step_fn, init_fn = trainer._setup(tcfg, mesh)
+    state = init_fn(jax.random.PRNGKey(0))
+    src = PoisonAt5(trainer.make_source(tcfg, cfg))
+    batches = [next(src) for _ in range(5)]
+    copy = lambda t: jax.tree.map(jnp.copy, t)
+    before = copy(state)
+    state, m = step_fn(state, batches[4], ST.step_rng(state["rng"], 0))  # the poisoned batch
+    assert np.isfinite(float(m["loss"])) and not np.isfinite(float(m["grad_norm"]))
+    assert float(m["update_applied"]) == 0 and int(state["nonfinite"]["count"]) == 1
+    assert int(state["nonfinite"]["first"]) == 1 and int(state["step"]) == 1
+    for a, b in zip(jax.tree.leaves((state["params"], state["opt_state"])),
+                    jax.tree.leaves((before["params"], before["opt_state"]))):
+        np.testing.assert_array_equal(a, b)
+    kept = copy(state["params"])
+    state, m = step_fn(state, batches[0], ST.step_rng(state["rng"], 1))
+    assert float(m["update_applied"]) == 1 and int(state["nonfinite"]["count"]) == 1
+    assert any(bool((a != b).any()) for a, b in zip(jax.tree.leaves(state["params"]), jax.tree.leaves(kept)))
 
 
 def _wait_for(pred, proc, timeout=300.0):

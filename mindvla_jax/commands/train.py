@@ -53,21 +53,26 @@ def print_results(rows: dict) -> None:
 def _human(b: int) -> str:
     for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
         if b >= scale:
-            return f"{b / scale:9.2f} {unit}"
-    return f"{b:9d} B"
+            return f"{b / scale:.2f} {unit}"
+    return f"{b} B"
 
 
 def _print_dry_run(r: dict) -> None:
-    gib = _human
+    modes = list(r["modes"])
     print(f"dry run: {r['config']} ({r['model']}, {r['parameters'] / 1e6:.1f} M parameters) on "
           f"{r['devices']} x {r['platform']} devices, mesh {r['mesh']}")
-    print(f"  lowered in {r['lower_s']} s, compiled in {r['compile_s']} s (this machine)")
-    print(f"  per device: parameters {gib(r['param_bytes_per_device'])}, optimizer state "
-          f"{gib(r['opt_state_bytes_per_device'])}")
-    for k in ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
-              "generated_code_size_in_bytes", "peak_estimate_bytes"):
-        if k in r:
-            print(f"  {k:<30} {gib(r[k])}")
+    print(f"  {'per device':<30}" + "".join(f"{m:>14}" for m in modes))
+    rows = [("lower (s, this machine)", "lower_s"), ("compile (s, this machine)", "compile_s"),
+            ("parameters", "param_bytes_per_device"), ("optimizer state", "opt_state_bytes_per_device"),
+            ("arguments", "argument_size_in_bytes"), ("outputs", "output_size_in_bytes"),
+            ("aliased (donated)", "alias_size_in_bytes"), ("temporaries", "temp_size_in_bytes"),
+            ("generated code", "generated_code_size_in_bytes"), ("peak estimate", "peak_estimate_bytes")]
+    for label, key in rows:
+        if key not in r["modes"][modes[0]]:
+            continue
+        vals = [r["modes"][m][key] for m in modes]
+        cells = [f"{v:>14.1f}" if key.endswith("_s") else f"{_human(v):>14}" for v in vals]
+        print(f"  {label:<30}" + "".join(cells))
 
 
 # ---------------------------------------------------------------------------------------------------- cli
@@ -86,6 +91,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true",
                    help="compile the step ahead of time for the mesh (simulated CPU devices if needed) and print "
                         "per-device memory; nothing is allocated or trained")
+    p.add_argument("--sharding", default=None,
+                   help="sharding mode: fsdp (ZeRO-3 style) or zero2; with --dry-run a comma list, default both")
     p.add_argument("--compilation-cache", default=None, help="persistent XLA compilation cache directory "
                                                              "(also $MINDVLA_COMPILATION_CACHE)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -109,6 +116,8 @@ def cli(argv: list[str]) -> int:
         over = {k: v for k, v in (("steps", args.steps), ("log_every", args.log_every),
                                    ("checkpoint_every", args.checkpoint_every), ("eval_every", args.eval_every),
                                    ("batch_size", args.batch_size)) if v is not None}
+        if args.sharding and not args.dry_run:
+            over["sharding"] = args.sharding
         tcfg = tcfg.replace(**over) if over else tcfg
     except ConfigError as e:
         print(f"mindvla train: {e}", file=sys.stderr)
@@ -122,7 +131,10 @@ def cli(argv: list[str]) -> int:
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                        f" --xla_force_host_platform_device_count={n}").strip()
         try:
-            report = dry_run(tcfg, spec, args.workdir, args.compilation_cache)
+            modes = tuple(args.sharding.split(",")) if args.sharding else None
+            for m in modes or ():
+                tcfg.replace(sharding=m)  # validates the name
+            report = dry_run(tcfg, spec, args.workdir, args.compilation_cache, modes)
         except (ValueError, ConfigError) as e:
             print(f"mindvla train --dry-run: {e}", file=sys.stderr)
             return 2

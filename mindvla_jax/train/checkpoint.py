@@ -21,6 +21,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -137,10 +138,24 @@ def _flat(tree) -> dict[str, Any]:
     return {".".join(_key_name(k) for k in p): v for p, v in leaves if v is not None}
 
 
+_UNSCANNED = re.compile(r"(^|\.)(layers\.layer_\d+|blocks\.block_\d+)\.")
+
+
 def tree_diff(saved, target) -> list[str]:
-    """Human-readable differences between two trees of arrays/metadata: missing, unexpected, shape/dtype."""
+    """Human-readable differences between two trees of arrays/metadata: missing, unexpected, shape/dtype.
+    A checkpoint from before the layers were stacked (``layers.layer_<i>`` / ``blocks.block_<i>`` keys) gets
+    one explanatory line first."""
     s, t = _flat(saved), _flat(target)
-    problems = [f"missing in checkpoint: {k} {tuple(t[k].shape)}" for k in sorted(set(t) - set(s))]
+    problems = []
+    old = sorted({m.group(2).split(".")[0] for k in s for m in [_UNSCANNED.search(k)] if m})
+    if old and not any(_UNSCANNED.search(k) for k in t):
+        problems.append(
+            "the checkpoint has UNSCANNED layers (one subtree per layer: "
+            + ", ".join(f"{o}.{'layer_<i>' if o == 'layers' else 'block_<i>'}" for o in old)
+            + "); this version stacks decoder layers and ViT blocks along a leading `layers` axis and scans them. "
+            "Retrain, or export the old run's weights to Hugging Face with the version that wrote it and load "
+            "them with mindvla_jax.hf.load")
+    problems += [f"missing in checkpoint: {k} {tuple(t[k].shape)}" for k in sorted(set(t) - set(s))]
     problems += [f"unexpected in checkpoint: {k} {tuple(getattr(s[k], 'shape', ()))}"
                  for k in sorted(set(s) - set(t))]
     for k in sorted(set(s) & set(t)):

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 from mindvla_jax.config import ORDERINGS, ConfigError, DataConfig, ModelConfig, get_model_config, get_preset
 
 DATA_KINDS = ("random", "synthetic", "wod")
+SHARDING_MODES = ("fsdp", "zero2")
 
 
 def _check(cond: bool, name: str, msg: str) -> None:
@@ -62,8 +63,14 @@ class TrainConfig:
     b1: float = 0.9
     b2: float = 0.999
     eps: float = 1e-8
-    clip_norm: float = 1.0
+    clip_norm: float = 1.0            # ours: the paper states no clipping for SFT (0.3 is its RL clip)
     seed: int = 0
+    # Non-finite loss / gradient / update: never applied. "stop": freeze the state at the first bad step and stop
+    # at the next log or checkpoint step, naming the last good checkpoint; "skip": drop the step, count it, go on.
+    on_nonfinite: str = "stop"
+    # "fsdp": parameters, gradients, Adam moments all sharded over the fsdp axis (ZeRO-3 style); "zero2":
+    # parameters replicated over fsdp, gradients and Adam moments sharded (the paper's DeepSpeed ZeRO-2).
+    sharding: str = "fsdp"
     # Action normalisation statistics: computed over this many training windows at the start.
     stats_windows: int = 64
     # Bookkeeping.
@@ -105,6 +112,9 @@ class TrainConfig:
         _check(0.0 <= self.min_lr_ratio <= 1.0, "min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
         _check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
         _check(self.data != "wod" or bool(self.data_dir), "data_dir", "the wod data source needs data_dir")
+        _check(self.on_nonfinite in ("stop", "skip"), "on_nonfinite",
+               f"'stop' or 'skip', got {self.on_nonfinite!r}")
+        _check(self.sharding in SHARDING_MODES, "sharding", f"one of {SHARDING_MODES}, got {self.sharding!r}")
         _check(self.frame_step_s > 0, "frame_step_s", f"must be positive seconds, got {self.frame_step_s}")
 
     @property
@@ -174,7 +184,8 @@ def _synth_tiny() -> TrainConfig:
 
 
 def _wod_qwen3vl_2b() -> TrainConfig:
-    # 8 x H200 in the paper (ZeRO-2 there; fully sharded parameters and optimizer state here). A microbatch of
+    # 8 x H200 in the paper (ZeRO-2 there; `sharding="zero2"` is that, the default fsdp mode also shards the
+    # parameters: docs/training.md "Sharding modes" says when each wins). A microbatch of
     # 32 windows puts one window of every ordering on each of the 8 devices.
     # Streaming: windows of 4 frames 0.5 s apart (gradient through 1.5 s of the channel), state carried over
     # the whole ~20 s segment.

@@ -1,14 +1,17 @@
 """The train state, its optimizer and its shardings.
 
-The state is a plain dict pytree ``{"step", "params", "opt_state", "rng", "stream"}``: ``params`` are the fp32
+The state is a plain dict pytree ``{"step", "params", "opt_state", "rng", "stream", "nonfinite"}``: ``params`` are the fp32
 master weights (``cfg.param_dtype``; the step casts them to ``cfg.dtype`` for compute), ``rng`` a raw uint32
 key from which every step's randomness is folded in (so a resumed run draws exactly the same numbers), and
 ``stream`` the memory channel every batch row carries from one window of its sequence to the next
 (:func:`mindvla_jax.memory.to_state` form, ``[B, ...]`` sharded like the batch rows). The channel is part
-of the checkpoint, so a resumed run continues every row's stream where it stopped.
+of the checkpoint, so a resumed run continues every row's stream where it stopped. ``nonfinite`` counts the
+steps whose update the non-finite guard refused (``count``) and names the first (``first``, -1 if none).
 
-Optimizer (paper appendix "Implementation details"): gradient clipping at global norm 1.0, AdamW (lr 1e-4,
-weight decay 0.1, betas 0.9 / 0.999) under linear warmup then cosine annealing to ``min_lr_ratio`` x peak.
+Optimizer (paper appendix "Implementation details"): AdamW (lr 1e-4, weight decay 0.1, betas 0.9 / 0.999) under
+linear warmup then cosine annealing to ``min_lr_ratio`` x peak. Gradient clipping at global norm
+``clip_norm`` (1.0) is ours: the paper states no clipping for supervised training (its only clip, 0.3, is in
+RL); 1.0 is the Hugging Face Trainer's default, which a DeepSpeed run through it would have used.
 Weight decay applies to matrices and embeddings only (norm scales and biases are not decayed), the usual
 choice that the paper does not contradict. Leaves outside :func:`model.trainable_mask` (the frozen ViT of
 the vision tower -- its merger trains, as in the paper -- and the dataset statistics) go through
@@ -94,24 +97,35 @@ def init_state(cfg: ModelConfig, tcfg: TrainConfig, key):
     opt = make_optimizer(cfg, tcfg, params)
     return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": opt.init(params),
             "rng": jax.random.fold_in(key, 1),
-            "stream": mem.to_state(mem.empty_channel(cfg, tcfg.batch_size))}
+            "stream": mem.to_state(mem.empty_channel(cfg, tcfg.batch_size)),
+            "nonfinite": {"count": jnp.zeros((), jnp.int32), "first": jnp.full((), -1, jnp.int32)}}
 
 
 def abstract_state(cfg: ModelConfig, tcfg: TrainConfig):
     return jax.eval_shape(lambda k: init_state(cfg, tcfg, k), jax.random.PRNGKey(tcfg.seed))
 
 
+def grad_shardings(cfg: ModelConfig, mesh: Mesh, abstract_params):
+    """Shardings of the gradients and of the Adam moments: the logical axes with ``embed`` over ``fsdp`` (and
+    heads / FFN over ``tensor``), in both sharding modes."""
+    return tree_shardings(mesh, param_axes(cfg), abstract_params)
+
+
 def state_shardings(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, abstract=None):
-    """NamedShardings of the whole state: parameters and their optimizer moments from the logical axes
-    (``embed`` over ``fsdp``...), every other leaf (step, counts, rng) replicated."""
+    """NamedShardings of the whole state: the optimizer moments from the logical axes (``embed`` over
+    ``fsdp``...); the parameters the same in ``fsdp`` mode, replicated over ``fsdp`` (tensor sharding kept) in
+    ``zero2`` mode; every other leaf (step, counts, rng) replicated."""
     abstract = abstract_state(cfg, tcfg) if abstract is None else abstract
     axes = param_axes(cfg)
-    p_sh = tree_shardings(mesh, axes, abstract["params"])
+    sharded = tree_shardings(mesh, axes, abstract["params"])
+    p_sh = sharded if tcfg.sharding == "fsdp" else tree_shardings(mesh, axes, abstract["params"],
+                                                                   replicate=("fsdp",))
     rep = NamedSharding(mesh, P())
-    o_sh = _follow_params(abstract["opt_state"], abstract["params"], p_sh, rep)
+    o_sh = _follow_params(abstract["opt_state"], abstract["params"], sharded, rep)
     rows = NamedSharding(mesh, P(("data", "fsdp")))  # the carried channels follow their batch rows
     stream = jax.tree.map(lambda _: rows, abstract["stream"])
-    return {"step": rep, "params": p_sh, "opt_state": o_sh, "rng": rep, "stream": stream}
+    return {"step": rep, "params": p_sh, "opt_state": o_sh, "rng": rep, "stream": stream,
+            "nonfinite": jax.tree.map(lambda _: rep, abstract["nonfinite"])}
 
 
 def _dict_keys(path) -> tuple[str, ...]:

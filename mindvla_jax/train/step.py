@@ -23,8 +23,19 @@ step:
 5. Gradient accumulation. ``tcfg.microbatches`` > 1 reshapes the batch (and the channels) into microbatches
    (sample ``i`` goes to microbatch ``i % m``, so every device keeps its own rows) and sums the gradients of
    the loss sums in fp32 over a ``lax.scan``.
-6. Update. Clip + AdamW on the trainable leaves (:mod:`mindvla_jax.train.state`); the new channels are
+6. Non-finite guard. The update is applied only if the loss, the gradient norm and the update norm are all
+   finite; otherwise parameters and optimizer state stay as they were and ``state["nonfinite"]`` counts the
+   step (``count``; ``first``: the first such step). With ``tcfg.on_nonfinite="stop"`` a bad step also
+   freezes every later update, so the host (which looks only at log and checkpoint steps, never per step)
+   finds the state exactly as it was before the first bad step and never saves a bad update; with
+   ``"skip"`` training goes on and the count is logged.
+7. Update. Clip + AdamW on the trainable leaves (:mod:`mindvla_jax.train.state`); the new channels are
    stored in ``state["stream"]``.
+
+Sharding (``tcfg.sharding``). ``fsdp`` (ZeRO-3 style): parameters, gradients and Adam moments are all sharded
+over ``fsdp``; every layer's weights are all-gathered for its forward and backward. ``zero2`` (the paper's
+DeepSpeed ZeRO-2): parameters are replicated over ``fsdp`` while gradients (reduce-scattered) and Adam moments
+stay sharded; each device updates its shard and the new parameters are all-gathered once per step.
 
 :func:`jit_train_step` wraps it with in/out NamedShardings on a mesh: the state's from the logical axes (the
 channels over the batch axes), the batch over ``("data", "fsdp")``, rng and metrics replicated; the state is
@@ -147,16 +158,17 @@ def step_metrics(sums: dict, tcfg: TrainConfig) -> dict:
 
 # ------------------------------------------------------------------------------------------------ the step
 def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: Mesh | None = None,
-                    param_shardings=None):
-    """Build the pure ``train_step(state, batch, rng) -> (state, metrics)``. ``param_shardings`` pins the
-    gradients (and the fp32 accumulator of gradient accumulation) to the parameters' shardings, so they are
-    reduce-scattered rather than held whole on every device."""
+                    grad_shardings=None):
+    """Build the pure ``train_step(state, batch, rng) -> (state, metrics)``. ``grad_shardings`` pins the
+    gradients (and the fp32 accumulator of gradient accumulation) to the optimizer's shardings
+    (:func:`mindvla_jax.train.state.grad_shardings`), so they are reduce-scattered rather than held whole on
+    every device."""
     opt = S.make_optimizer(cfg, tcfg, abstract_params)
 
     def pin(tree):
-        if param_shardings is None:
+        if grad_shardings is None:
             return tree
-        return jax.tree.map(jax.lax.with_sharding_constraint, tree, param_shardings)
+        return jax.tree.map(jax.lax.with_sharding_constraint, tree, grad_shardings)
 
     schedule = S.lr_schedule(tcfg)
     trainable = M.trainable_mask(cfg, abstract_params)
@@ -197,9 +209,23 @@ def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: 
             metrics["grad_norm"] = optax.tree.norm(train_grads)
             metrics["lr"] = schedule(state["step"])
             updates, opt_state = opt.update(grads, state["opt_state"], params)
-            new_params = optax.apply_updates(params, updates)
+            metrics["update_norm"] = optax.tree.norm(updates)
+            finite = (jnp.isfinite(metrics["loss"]) & jnp.isfinite(metrics["grad_norm"])
+                      & jnp.isfinite(metrics["update_norm"]))
+            nonfinite = state["nonfinite"]
+            apply = finite & (nonfinite["count"] == 0) if tcfg.on_nonfinite == "stop" else finite
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, old)
+            new_params = keep(optax.apply_updates(params, updates), params)
+            opt_state = keep(opt_state, state["opt_state"])
+            bad = (~finite).astype(jnp.int32)
+            nonfinite = {"count": nonfinite["count"] + bad,
+                         "first": jnp.where((nonfinite["first"] < 0) & ~finite, state["step"] + 1,
+                                            nonfinite["first"])}
+            metrics["nonfinite_steps"] = nonfinite["count"]
+            metrics["update_applied"] = apply.astype(jnp.float32)
             new_state = {"step": state["step"] + 1, "params": new_params, "opt_state": opt_state,
-                         "rng": state["rng"], "stream": mem.to_state(jax.lax.stop_gradient(channel))}
+                         "rng": state["rng"], "stream": mem.to_state(jax.lax.stop_gradient(channel)),
+                         "nonfinite": nonfinite}
         return new_state, metrics
 
     return train_step
@@ -224,7 +250,7 @@ def jit_train_step(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, shardings, a
     """``train_step`` jitted over ``mesh`` with explicit in/out shardings; the state is donated."""
     check_batch_divisible(tcfg, mesh)
     rep = NamedSharding(mesh, P())
-    step = make_train_step(cfg, tcfg, abstract_params, mesh, shardings["params"])
+    step = make_train_step(cfg, tcfg, abstract_params, mesh, S.grad_shardings(cfg, mesh, abstract_params))
     return jax.jit(step, in_shardings=(shardings, batch_sharding(mesh), rep), out_shardings=(shardings, rep),
                    donate_argnums=(0,))
 

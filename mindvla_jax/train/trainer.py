@@ -7,10 +7,18 @@ Running the same command again on the same work directory resumes from the lates
 continues exactly as if it had never stopped (parameters, optimizer, step, rng and the data iterator's
 position are all restored; the step's randomness is a pure function of the state's key and the step).
 
-Failure handling: a non-finite loss stops the run with a message naming the step (the faulty update is never
-saved, so the last checkpoint stays the last good one); SIGTERM saves a checkpoint at the current step and
-exits; after a SIGKILL the next run resumes from the last complete checkpoint (orbax never lists a
-half-written step).
+Failure handling: a non-finite loss, gradient norm or update is never applied (the step's guard,
+:mod:`mindvla_jax.train.step`). With ``on_nonfinite="stop"`` the run stops at the next log or checkpoint step
+with a message naming the first bad step and the last good checkpoint (nothing after the bad step is ever
+saved); with ``"skip"`` the step is dropped, counted (``nonfinite_steps`` in the log) and training goes on.
+SIGTERM saves a checkpoint at the current step and exits; after a SIGKILL the next run resumes from the last
+complete checkpoint (orbax never lists a half-written step).
+
+No per-step host sync. The step is compiled ahead of time (so the compile is timed apart from the first
+step), steps are dispatched back to back, and the host reads metrics only at log steps (``log_every``) and
+checkpoint steps; the time between two such reads over the steps in between is the step time, exact from
+the first logged step on. The SIGTERM flag is a host flag; with several processes it is agreed on (an
+all-gather) only at those same steps.
 
 Many hosts: :func:`maybe_initialize_distributed` calls ``jax.distributed.initialize`` when the environment
 configures it (``MINDVLA_COORDINATOR`` / ``MINDVLA_NUM_PROCESSES`` / ``MINDVLA_PROCESS_ID``, or a cluster JAX
@@ -37,7 +45,7 @@ from mindvla_jax.train.data import make_source, tokenizer_dir
 
 
 class NonFiniteLossError(RuntimeError):
-    """The loss became NaN or Inf; the run stopped before saving the faulty update."""
+    """A step's loss, gradient or update was NaN or Inf (``on_nonfinite="stop"``); nothing after it was saved."""
 
 
 # --------------------------------------------------------------------------------------------- processes
@@ -152,6 +160,32 @@ def _setup(tcfg: TrainConfig, mesh):
     return cfg, abstract, shardings, step_fn, init_fn
 
 
+def _abstract_args(cfg, tcfg: TrainConfig, mesh, abstract, shardings):
+    """(state, batch, rng) of the train step as sharded ShapeDtypeStructs: what it is lowered for."""
+    import jax
+    import numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    from mindvla_jax.train import state as S
+    from mindvla_jax.train import step as ST
+    from mindvla_jax.train.source import window_spec
+
+    bsh = ST.batch_sharding(mesh)
+    batch = {k: jax.ShapeDtypeStruct(shape, dtype, sharding=bsh)
+             for k, (shape, dtype) in window_spec(cfg, tcfg.batch_size, tcfg.frames_per_step).items()}
+    rng = jax.ShapeDtypeStruct((2,), np.uint32, sharding=NamedSharding(mesh, P()))
+    return S.with_shardings(abstract, shardings), batch, rng
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_step(tcfg: TrainConfig, mesh):
+    """The train step compiled ahead of time for its abstract arguments: (executable, seconds)."""
+    cfg, abstract, shardings, step_fn, _ = _setup(tcfg, mesh)
+    t0 = time.perf_counter()
+    compiled = step_fn.lower(*_abstract_args(cfg, tcfg, mesh, abstract, shardings)).compile()
+    return compiled, time.perf_counter() - t0
+
+
 def param_bytes(params) -> dict:
     """Total parameter bytes and the bytes held by this process's first device (sharding at a glance)."""
     import jax
@@ -216,52 +250,65 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         pass
 
     step, saved, reason = start, start if latest is not None else -1, "done"
+    compiled, compile_s = _compiled_step(tcfg, mesh)
+    logger.message(f"compiled the train step in {compile_s:.1f} s")
     last_log_t, last_log_step = time.perf_counter(), start
-    first_call = True
     summary: dict = {}
+
+    def check_finite(metrics):
+        """At a sync point: with on_nonfinite="stop", raise if any step so far was refused."""
+        count = int(_host(metrics["nonfinite_steps"]))
+        if count and tcfg.on_nonfinite == "stop":
+            ckpt.wait()
+            good = ckpt.latest_step()
+            first = int(_host(state["nonfinite"]["first"]))
+            raise NonFiniteLossError(
+                f"step {first}: the loss, gradient norm or update is not finite, so the update was not applied"
+                f" and the state was frozen (stopped at step {step}; last step's loss={float(_host(metrics['loss']))},"
+                f" grad_norm={float(_host(metrics['grad_norm']))}). The last good checkpoint is "
+                + (f"step {good} in {ckpt.directory}" if good is not None else "none (no checkpoint yet)")
+                + " (no update after the bad step was applied or saved)")
+
     try:
         while step < tcfg.steps:
             batch = to_global(next(source), bsh)
-            t0 = time.perf_counter()
-            state, metrics = step_fn(state, batch, ST.step_rng(base_rng, step))
-            loss = float(_host(metrics["loss"]))
-            if first_call:
-                first_call = False
-                logger.message(f"compiled and ran the first train step in {time.perf_counter() - t0:.1f} s")
-                last_log_t = time.perf_counter()
+            state, metrics = compiled(state, batch, ST.step_rng(base_rng, step))
             step += 1
-            if not math.isfinite(loss):
-                ckpt.wait()
-                good = ckpt.latest_step()
-                parts = {k: float(_host(v)) for k, v in metrics.items()}
-                raise NonFiniteLossError(
-                    f"step {step}: the loss is {loss} (loss_ar={parts['loss_ar']}, loss_fm={parts['loss_fm']}, "
-                    f"grad_norm={parts['grad_norm']}); stopping. The last good checkpoint is "
-                    + (f"step {good} in {ckpt.directory}" if good is not None else "none (no checkpoint yet)"))
             logger.advance()
-            if step % tcfg.log_every == 0 or step == tcfg.steps:
+            log_now = step % tcfg.log_every == 0 or step == tcfg.steps
+            ckpt_now = bool(tcfg.checkpoint_every) and step % tcfg.checkpoint_every == 0
+            if log_now:  # a sync point: the host reads the metrics
+                host = {k: _host(v) for k, v in metrics.items()}
                 now = time.perf_counter()
                 dt = (now - last_log_t) / max(step - last_log_step, 1)
                 last_log_t, last_log_step = now, step
-                logger.step(step, {k: _host(v) for k, v in metrics.items()}, dt)
-            if tcfg.checkpoint_every and step % tcfg.checkpoint_every == 0:
+                logger.step(step, host, dt)
+            if log_now or ckpt_now:
+                check_finite(metrics)
+            if ckpt_now:
                 ckpt.save(step, state, source, assets, tok_dir)
                 saved = step
             if evaluate_fn is not None and tcfg.eval_every and step % tcfg.eval_every == 0 and step < tcfg.steps:
                 logger.eval(step, evaluate_fn(state, step))
-            if _any_process(stop["sigterm"]):
+                last_log_t = time.perf_counter()  # evaluation time is not step time
+            # One process: a host flag, no device sync. Several: agreed on at the sync points only.
+            if (stop["sigterm"] if jax.process_count() == 1 else (log_now or ckpt_now) and _any_process(
+                    stop["sigterm"])):
                 reason = "sigterm"
                 break
             if stop_after is not None and step - start >= stop_after:
                 reason = "stop_after"
                 break
+        if step > start:
+            check_finite(metrics)  # before the final save
         if saved != step:
             ckpt.save(step, state, source, assets, tok_dir)
         ckpt.wait()
         if reason == "sigterm":
             logger.message(f"SIGTERM: saved checkpoint at step {step} in {ckpt.directory}; exiting")
         summary = {"step": step, "stopped": reason, "checkpoint": str(ckpt.directory / str(step)),
-                   "workdir": str(workdir), "mesh": dict(mesh.shape), **param_bytes(state["params"])}
+                   "workdir": str(workdir), "mesh": dict(mesh.shape), "sharding": tcfg.sharding,
+                   "nonfinite_steps": int(_host(state["nonfinite"]["count"])), **param_bytes(state["params"])}
         if reason == "done" and evaluate_fn is not None:
             results = evaluate_fn(state, step)
             logger.eval(step, results)
@@ -278,17 +325,20 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
 
 # ------------------------------------------------------------------------------------------------ dry run
 def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path | None = None,
-            compilation_cache: str | None = None) -> dict:
+            compilation_cache: str | None = None, shardings: tuple[str, ...] | None = None) -> dict:
     """Compile the train step ahead of time for the mesh (abstract state, nothing allocated) and report
-    per-device memory from the compiled executable's ``memory_analysis()``. With a compilation cache the
-    executable is stored, so a training run on the same mesh loads it instead of compiling again."""
+    per-device memory from the compiled executable's ``memory_analysis()``, once per sharding mode in
+    ``shardings`` (default: ``fsdp`` and ``zero2``, side by side). With a compilation cache the executable
+    is stored, so a training run on the same mesh loads it instead of compiling again.
+
+    Returns ``{"config", "model", "mesh", "devices", "platform", "parameters", "modes": {mode: report}}``."""
     import jax
     import numpy as np
 
     from mindvla_jax.sharding import parse_mesh
     from mindvla_jax.train import state as S
     from mindvla_jax.train import step as ST
-    from mindvla_jax.train.source import window_spec
+    from mindvla_jax.train.config import SHARDING_MODES
 
     _enable_compilation_cache(compilation_cache)
     spec = tcfg.mesh if mesh_spec is None else mesh_spec
@@ -298,41 +348,48 @@ def dry_run(tcfg: TrainConfig, mesh_spec: str | None = None, workdir: str | Path
         devices = jax.devices("cpu")
     mesh = resolve_mesh(spec, devices[:n] if spec else devices)
     cfg = tcfg.model_config()
-    t0 = time.perf_counter()
-    abstract = S.abstract_state(cfg, tcfg)
-    shardings = S.state_shardings(cfg, tcfg, mesh, abstract)
-    step_fn = ST.jit_train_step(cfg, tcfg, mesh, shardings, abstract["params"])
-    bsh = ST.batch_sharding(mesh)
-    batch = {k: jax.ShapeDtypeStruct(shape, dtype, sharding=bsh)
-             for k, (shape, dtype) in window_spec(cfg, tcfg.batch_size, tcfg.frames_per_step).items()}
-    rng = jax.ShapeDtypeStruct((2,), np.uint32)
-    print(f"dry run: lowering the {tcfg.name} train step for mesh {dict(mesh.shape)} ...", flush=True)
-    lowered = step_fn.lower(S.with_shardings(abstract, shardings), batch, rng)
-    t_lower = time.perf_counter() - t0
-    print(f"dry run: lowered in {t_lower:.1f} s; compiling ...", flush=True)
-    compiled = lowered.compile()
-    t_compile = time.perf_counter() - t0 - t_lower
-
-    def per_device(tree, sh):
-        return int(sum(np.prod(s.shard_shape(a.shape)) * np.dtype(a.dtype).itemsize
-                       for a, s in zip(jax.tree.leaves(tree), jax.tree.leaves(sh))))
-
-    total_params = int(sum(np.prod(a.shape) for a in jax.tree.leaves(abstract["params"])))
-    mem = compiled.memory_analysis()
-    fields = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
-              "generated_code_size_in_bytes")
+    modes = tuple(shardings or SHARDING_MODES)
     report = {"config": tcfg.name, "model": tcfg.model, "mesh": dict(mesh.shape), "devices": int(mesh.size),
-              "platform": mesh.devices.flat[0].platform, "parameters": total_params,
-              "param_bytes_per_device": per_device(abstract["params"], shardings["params"]),
-              "opt_state_bytes_per_device": per_device(abstract["opt_state"], shardings["opt_state"]),
-              "lower_s": round(t_lower, 2), "compile_s": round(t_compile, 2)}
-    if mem is not None:
-        report.update({f: int(getattr(mem, f, 0) or 0) for f in fields})
-        report["peak_estimate_bytes"] = (report["argument_size_in_bytes"] + report["output_size_in_bytes"]
-                                         - report["alias_size_in_bytes"] + report["temp_size_in_bytes"])
+              "platform": mesh.devices.flat[0].platform, "modes": {}}
+    for mode in modes:
+        t = tcfg.replace(sharding=mode)
+        t0 = time.perf_counter()
+        abstract = S.abstract_state(cfg, t)
+        sh = S.state_shardings(cfg, t, mesh, abstract)
+        step_fn = ST.jit_train_step(cfg, t, mesh, sh, abstract["params"])
+        print(f"dry run: lowering the {t.name} train step for mesh {dict(mesh.shape)}, sharding {mode} ...",
+              flush=True)
+        lowered = step_fn.lower(*_abstract_args(cfg, t, mesh, abstract, sh))
+        t_lower = time.perf_counter() - t0
+        print(f"dry run: lowered in {t_lower:.1f} s; compiling ...", flush=True)
+        compiled = lowered.compile()
+        t_compile = time.perf_counter() - t0 - t_lower
+        report["parameters"] = int(sum(np.prod(a.shape) for a in jax.tree.leaves(abstract["params"])))
+        report["modes"][mode] = {"lower_s": round(t_lower, 2), "compile_s": round(t_compile, 2),
+                                 **memory_report(compiled, abstract, sh)}
     if workdir is not None:
         Path(workdir).mkdir(parents=True, exist_ok=True)
         (Path(workdir) / "dry_run.json").write_text(json.dumps(report, indent=2))
     return report
 
 
+def memory_report(compiled, abstract, shardings) -> dict:
+    """Per-device bytes of a compiled train step: parameters and optimizer state (from their shardings) and
+    XLA's ``memory_analysis()`` (arguments, outputs, aliased, temporaries, and a peak estimate)."""
+    import jax
+    import numpy as np
+
+    def per_device(tree, sh):
+        return int(sum(np.prod(s.shard_shape(a.shape)) * np.dtype(a.dtype).itemsize
+                       for a, s in zip(jax.tree.leaves(tree), jax.tree.leaves(sh))))
+
+    out = {"param_bytes_per_device": per_device(abstract["params"], shardings["params"]),
+           "opt_state_bytes_per_device": per_device(abstract["opt_state"], shardings["opt_state"])}
+    mem = compiled.memory_analysis()
+    if mem is not None:
+        fields = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
+                  "generated_code_size_in_bytes")
+        out.update({f: int(getattr(mem, f, 0) or 0) for f in fields})
+        out["peak_estimate_bytes"] = (out["argument_size_in_bytes"] + out["output_size_in_bytes"]
+                                      - out["alias_size_in_bytes"] + out["temp_size_in_bytes"])
+    return out
