@@ -11,6 +11,7 @@ import json
 import socket
 import subprocess
 import sys
+import warnings
 
 import jax
 import pytest
@@ -18,6 +19,7 @@ from jax.sharding import PartitionSpec as P
 
 from _train_helpers import ROOT, rel, straight_run, subprocess_env
 from mindvla_jax.sharding import make_mesh
+from mindvla_jax.train import checkpoint as CK
 from mindvla_jax.train import config as TC
 from mindvla_jax.train import state as S
 from mindvla_jax.train.logging import read_jsonl
@@ -71,6 +73,13 @@ def test_eight_devices_match_one_and_dry_run(tmp_path):
     assert [r["step"] for r in recs] == [1, 2, 3]
     for a, b in zip(recs, ref[:3]):
         assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5
+    # the checksums were taken per shard; evaluation restores on one device and checks every region there
+    sums = CK.read_checksums(tmp_path / "w" / "checkpoints" / "3")
+    assert any(len(m["shards"]) >= 4 for p, m in sums.items() if p.startswith("params/"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert CK.load_for_eval(tmp_path / "w").step == 3
+    assert not [w for w in caught if "verif" in str(w.message)]
 
 
 def _free_port() -> int:
@@ -112,9 +121,11 @@ def test_two_processes_match_one_process(tmp_path):
     assert [r["step"] for r in recs] == [1, 2, 3]
     for a, b in zip(recs, ref[:3]):
         assert rel(a["loss"], b["loss"]) < 1e-5 and rel(a["grad_norm"], b["grad_norm"]) < 1e-5
-    data = sorted(p.name for p in (tmp_path / "checkpoints" / "3" / "data").glob("process_*.json"))
-    assert data == ["process_0-of-2.json", "process_1-of-2.json"]
-    _two_processes(tmp_path)  # resume to the preset's 6 steps
+    for item in ("data", "checksums"):
+        files = sorted(p.name for p in (tmp_path / "checkpoints" / "3" / item).glob("process_*.json"))
+        assert files == ["process_0-of-2.json", "process_1-of-2.json"]
+    outs = _two_processes(tmp_path)  # resume to the preset's 6 steps (each process verifies what it restored)
+    assert not any("damaged" in o or "not verified" in o for o in outs)
     recs = read_jsonl(tmp_path / "metrics.jsonl")
     assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
     for a, b in zip(recs[3:], ref[3:]):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -225,6 +226,120 @@ def test_restore_mismatch_is_one_clear_error(tmp_path):
     ck.close()
 
 
+def _chunky_state(x: float):
+    """A toy state whose ``params/w`` is big and varied enough to be stored as a compressed chunk of its own
+    (OCDBT inlines values under 1 KiB in its B+tree nodes)."""
+    return dict(_toy_state(x), params={"w": jnp.arange(64 * 64, dtype=jnp.float32).reshape(64, 64) / 7 + x,
+                                       "b": jnp.zeros(2)})
+
+
+def _abstract(state):
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state)
+
+
+def _flip_byte(item_dir: Path, where: str = "middle") -> Path:
+    """Flip one byte of the largest file under ``item_dir`` (the chunk file of its biggest array)."""
+    f = max((p for p in item_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2 if where == "middle" else 0] ^= 0xFF
+    f.write_bytes(bytes(data))
+    return f
+
+
+@pytest.mark.parametrize("where", ["middle", "start"])
+def test_a_flipped_byte_in_a_param_chunk_is_one_clear_error(tmp_path, where):
+    """In the middle of the zstd frame the bytes decode to other numbers (only the checksum notices); at its
+    start the frame no longer decodes (the storage layer notices). Either way: CheckpointCorruptError naming
+    the array, the step directory and the chunk file, and the data source is left where it was."""
+    src = RandomSource(TC.get_train_config("tiny").model_config(), 2, 1)
+    ck = CK.Checkpointer(tmp_path)
+    ck.save(1, _chunky_state(1.0), src, {})
+    ck.wait()
+    next(src)
+    position = src.get_state()
+    flipped = _flip_byte(tmp_path / "1" / "params", where)
+    target = _abstract(_chunky_state(0.0))
+    for restore in (lambda: ck.restore(1, target, src), lambda: ck.restore_params(1, target["params"])):
+        with pytest.raises(CK.CheckpointCorruptError) as e:
+            restore()
+        assert (e.value.step_dir, e.value.item, e.value.array) == (tmp_path / "1", "params", "params/w")
+        assert tmp_path / "1" / e.value.file == flipped
+        assert f"checkpoint {tmp_path / '1'} is damaged" in str(e.value) and "params/w" in str(e.value)
+    assert src.get_state() == position
+    ck.close()
+
+
+def _rewrite_checksums(step_dir: Path, edit) -> None:
+    f = step_dir / "checksums" / "process_0-of-1.json"
+    doc = json.loads(f.read_text())
+    edit(doc["arrays"])
+    f.write_text(json.dumps(doc))
+
+
+def test_checksums_verify_on_another_layout_and_name_the_region(tmp_path):
+    """A manifest written by four shards (rows of ``w``) verifies against the one-device restore, each region
+    sliced out of the restored array; a region whose checksum differs is named with its index range."""
+    src = RandomSource(TC.get_train_config("tiny").model_config(), 2, 1)
+    ck = CK.Checkpointer(tmp_path)
+    state = _chunky_state(1.0)
+    ck.save(1, state, src, {})
+    ck.wait()
+    w = np.asarray(state["params"]["w"])
+
+    def four_shards(arrays, bad=None):
+        arrays["params/w"]["shards"] = [{"index": [[r, r + 16], [0, 64]],
+                                         "crc32c": CK._crc(w[r:r + 16]) ^ (r == bad)} for r in (0, 16, 32, 48)]
+
+    _rewrite_checksums(tmp_path / "1", four_shards)
+    restored = ck.restore_params(1, _abstract(state)["params"])
+    np.testing.assert_array_equal(np.asarray(restored["w"]), w)
+    _rewrite_checksums(tmp_path / "1", lambda a: four_shards(a, bad=32))
+    with pytest.raises(CK.CheckpointCorruptError, match=r"array params/w \[32:48, 0:64\] does not match its checksum"):
+        ck.restore_params(1, _abstract(state)["params"])
+    _rewrite_checksums(tmp_path / "1", lambda a: a["params/w"]["shards"].pop())
+    with pytest.raises(CK.CheckpointCorruptError, match=r"cover 3072 of the 4096 elements of params/w"):
+        ck.restore_params(1, _abstract(state)["params"])
+    ck.close()
+
+
+def test_a_step_without_checksums_restores_with_a_warning(tmp_path):
+    src = RandomSource(TC.get_train_config("tiny").model_config(), 2, 1)
+    ck = CK.Checkpointer(tmp_path)
+    ck.save(1, _toy_state(1.0), src, {})
+    ck.wait()
+    shutil.rmtree(tmp_path / "1" / "checksums")  # as written before checksums existed
+    with pytest.warns(UserWarning, match=r"checkpoint .*1 has no checksums"):
+        state, _ = ck.restore(1, _abstract(_toy_state(0.0)), src)
+    assert float(state["params"]["w"][0, 0]) == 1.0
+    ck.close()
+
+
+def test_restore_latest_falls_back_past_a_damaged_step(tmp_path):
+    src = RandomSource(TC.get_train_config("tiny").model_config(), 2, 1)
+    ck = CK.Checkpointer(tmp_path)
+    for step in (1, 2):
+        ck.save(step, _chunky_state(float(step)), src, {})
+    ck.wait()
+    _flip_byte(tmp_path / "2" / "params")
+    notes = []
+    step, state, _ = ck.restore_latest(_abstract(_chunky_state(0.0)), src, report=notes.append)
+    assert step == 1 and float(state["params"]["w"][0, 0]) == 1.0
+    assert notes[0].startswith(f"checkpoint step 2 in {tmp_path} is damaged: params/w (file params/")
+    assert notes[0].endswith("; falling back to step 1")
+    assert notes[1] == f"moved the damaged step to {tmp_path / '2.damaged'}"
+    assert ck.all_steps() == [1] and (tmp_path / "2.damaged" / "params").is_dir()
+    ck.save(2, _chunky_state(2.0), src, {})  # the resumed run reaches step 2 again
+    ck.wait()
+    for step in (1, 2):
+        _flip_byte(tmp_path / str(step) / "params")
+    notes.clear()
+    with pytest.raises(CK.CheckpointCorruptError, match=r"(?s)no checkpoint in .* verifies:.*/2 is damaged.*/1 is "
+                                                        r"damaged"):
+        ck.restore_latest(_abstract(_chunky_state(0.0)), src, report=notes.append)
+    assert notes[-1].endswith("no earlier step is left") and ck.all_steps() == [1, 2]  # nothing moved
+    ck.close()
+
+
 # ----------------------------------------------------------------------------------- compiled training
 @pytest.mark.slow
 def test_stop_and_resume_is_exact(tmp_path):
@@ -343,3 +458,34 @@ def test_sigkill_resumes_from_the_last_complete_checkpoint(tmp_path):
     for a, b in zip(recs, ref):
         assert rel(a["loss"], b["loss"]) < 1e-6 and rel(a["grad_norm"], b["grad_norm"]) < 1e-6
     assert json.loads((tmp_path / "train_summary.json").read_text())["stopped"] == "done"
+
+
+@pytest.mark.slow
+def test_damaged_checkpoint_eval_names_it_and_resume_falls_back(tmp_path, capsys):
+    """One flipped byte in a parameter chunk of the newest step: ``mindvla eval`` stops with the error naming
+    the array and the step, and the resumed run says so, falls back to the previous step and ends where the
+    uninterrupted run ends (saving the damaged step's number again)."""
+    from mindvla_jax.commands import eval as eval_cmd
+
+    ref_dir, ref, _ = straight_run()
+    shutil.copytree(ref_dir, tmp_path, dirs_exist_ok=True)
+    ckdir = tmp_path / "checkpoints"
+    assert CK.Checkpointer(ckdir).all_steps() == [3, 6]
+    _flip_byte(ckdir / "6" / "params")
+    tcfg = TC.get_train_config("tiny")
+    names = {"params/" + p for p in CK._flat(S.abstract_state(tcfg.model_config(), tcfg)["params"], "/")}
+    with pytest.raises(CK.CheckpointCorruptError) as e:
+        CK.load_for_eval(tmp_path)
+    assert e.value.step_dir == ckdir / "6" and e.value.array in names and e.value.array in str(e.value)
+    assert eval_cmd.cli(["--workdir", str(tmp_path)]) == 2
+    assert f"mindvla eval: checkpoint {ckdir / '6'} is damaged" in capsys.readouterr().err
+
+    summary = trainer.train(tcfg, tmp_path, mesh_spec="fsdp=1", devices=jax.devices()[:1], progress=False)
+    out = capsys.readouterr().out
+    assert f"checkpoint step 6 in {ckdir} is damaged: {e.value.array}" in out
+    assert "; falling back to step 3" in out and f"resumed from {ckdir / '3'} (step 3)" in out
+    assert summary["step"] == 6 and CK.Checkpointer(ckdir).all_steps() == [3, 6] and (ckdir / "6.damaged").is_dir()
+    recs = read_jsonl(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(recs, ref):
+        assert rel(a["loss"], b["loss"]) < 1e-6 and rel(a["grad_norm"], b["grad_norm"]) < 1e-6

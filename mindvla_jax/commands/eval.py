@@ -27,7 +27,7 @@ def cli(argv: list[str]) -> int:
     a = ap.parse_args(argv)
     try:
         loaded = ckpt.load_for_eval(a.workdir, split=a.split)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ckpt.CheckpointCorruptError, ckpt.CheckpointMismatchError) as e:
         print(f"mindvla eval: {e}", file=sys.stderr)
         return 2
     rows, table = evaluation.evaluate(loaded.params, loaded.model_cfg, loaded.data_dir, loaded.data_cfg,

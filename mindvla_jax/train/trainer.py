@@ -10,7 +10,9 @@ position are all restored; the step's randomness is a pure function of the state
 Failure handling: a non-finite loss stops the run with a message naming the step (the faulty update is never
 saved, so the last checkpoint stays the last good one); SIGTERM saves a checkpoint at the current step and
 exits; after a SIGKILL the next run resumes from the last complete checkpoint (orbax never lists a
-half-written step).
+half-written step); a newest checkpoint that fails its checksums is reported (``checkpoint step N in DIR is
+damaged: <array>; falling back to step M``), renamed ``N.damaged`` and the run resumes from the newest step
+that verifies.
 
 Many hosts: :func:`maybe_initialize_distributed` calls ``jax.distributed.initialize`` when the environment
 configures it (``MINDVLA_COORDINATOR`` / ``MINDVLA_NUM_PROCESSES`` / ``MINDVLA_PROCESS_ID``, or a cluster JAX
@@ -192,10 +194,10 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     ckpt = Checkpointer(workdir / "checkpoints", keep=tcfg.keep_checkpoints, async_save=tcfg.async_checkpointing)
     source = make_source(tcfg, cfg, "train") if source is None else source
     tok_dir = tokenizer_dir(tcfg)
-    latest = ckpt.latest_step()
-    if latest is not None:
-        state, _ = ckpt.restore(latest, S.with_shardings(abstract, shardings), source)
-        start = latest
+    notes: list[str] = []  # a damaged newest step, and the fallback (printed once the logger exists)
+    restored = ckpt.restore_latest(S.with_shardings(abstract, shardings), source, report=notes.append)
+    if restored is not None:
+        start, state, _ = restored
     else:
         state = init_fn(jax.random.PRNGKey(tcfg.seed))
         state = S.set_action_stats(state, compute_action_stats(tcfg, cfg), shardings)
@@ -204,6 +206,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     assets = _assets(cfg, tcfg, stats)
     base_rng = _host(state["rng"])
     logger = RunLogger(workdir, tcfg.steps, start, ST.tokens_per_step(cfg, tcfg), progress=progress)
+    for note in notes:
+        logger.message(note)
     if start:
         logger.message(f"resumed from {ckpt.directory / str(start)} (step {start})")
     bsh = ST.batch_sharding(mesh)
@@ -215,7 +219,7 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     except ValueError:  # not the main thread
         pass
 
-    step, saved, reason = start, start if latest is not None else -1, "done"
+    step, saved, reason = start, start if restored is not None else -1, "done"
     last_log_t, last_log_step = time.perf_counter(), start
     first_call = True
     summary: dict = {}
