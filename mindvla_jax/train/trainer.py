@@ -12,7 +12,9 @@ Failure handling: a non-finite loss, gradient norm or update is never applied (t
 with a message naming the first bad step and the last good checkpoint (nothing after the bad step is ever
 saved); with ``"skip"`` the step is dropped, counted (``nonfinite_steps`` in the log) and training goes on.
 SIGTERM saves a checkpoint at the current step and exits; after a SIGKILL the next run resumes from the last
-complete checkpoint (orbax never lists a half-written step).
+complete checkpoint (orbax never lists a half-written step); a newest checkpoint that fails its checksums is
+reported (``checkpoint step N in DIR is damaged: <array>; falling back to step M``), renamed ``N.damaged`` and
+the run resumes from the newest step that verifies.
 
 No per-step host sync. The step is compiled ahead of time (so the compile is timed apart from the first
 step), steps are dispatched back to back, and the host reads metrics only at log steps (``log_every``) and
@@ -226,10 +228,10 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     ckpt = Checkpointer(workdir / "checkpoints", keep=tcfg.keep_checkpoints, async_save=tcfg.async_checkpointing)
     source = make_source(tcfg, cfg, "train") if source is None else source
     tok_dir = tokenizer_dir(tcfg)
-    latest = ckpt.latest_step()
-    if latest is not None:
-        state, _ = ckpt.restore(latest, S.with_shardings(abstract, shardings), source)
-        start = latest
+    notes: list[str] = []  # a damaged newest step, and the fallback (printed once the logger exists)
+    restored = ckpt.restore_latest(S.with_shardings(abstract, shardings), source, report=notes.append)
+    if restored is not None:
+        start, state, _ = restored
     else:
         state = init_fn(jax.random.PRNGKey(tcfg.seed))
         state = S.set_action_stats(state, compute_action_stats(tcfg, cfg), shardings)
@@ -238,6 +240,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     assets = _assets(cfg, tcfg, stats)
     base_rng = _host(state["rng"])
     logger = RunLogger(workdir, tcfg.steps, start, ST.tokens_per_step(cfg, tcfg), progress=progress)
+    for note in notes:
+        logger.message(note)
     if start:
         logger.message(f"resumed from {ckpt.directory / str(start)} (step {start})")
     bsh = ST.batch_sharding(mesh)
@@ -249,7 +253,7 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     except ValueError:  # not the main thread
         pass
 
-    step, saved, reason = start, start if latest is not None else -1, "done"
+    step, saved, reason = start, start if restored is not None else -1, "done"
     compiled, compile_s = _compiled_step(tcfg, mesh)
     logger.message(f"compiled the train step in {compile_s:.1f} s")
     last_log_t, last_log_step = time.perf_counter(), start
