@@ -7,8 +7,8 @@ training, evaluation and the benchmarks use what it builds:
 * :func:`init_params` -- the whole parameter tree (model + ``memory``).
 * :func:`window_loss` -- training: the model's frame loss as the ``frame_fn`` of
   :func:`mindvla_jax.memory.scan_frames`, over a window that starts from a carried channel; returns loss
-  *sums* (so windows, orderings and microbatches combine into exactly the mean over all valid frames) and the
-  channel the window ends with.
+  *sums and counts* (so windows, orderings and microbatches combine into exactly the mean over every answer
+  token and every action sample of the step, padding frames included) and the channel the window ends with.
 * :func:`make_deployed_step` -- deployment and evaluation: the model's cached sampler (prefix cache, answer
   decoding, Intent-CFG Euler steps) as the ``frame_fn`` of :func:`mindvla_jax.memory.stream_step`.
 
@@ -26,7 +26,9 @@ from mindvla_jax.config import ModelConfig
 from mindvla_jax.model import model as M
 from mindvla_jax.model import sampling
 
-LOSS_PARTS = ("loss", "loss_ar", "loss_fm")
+# What a window reports: the answer cross-entropy summed over target tokens and their number, and the
+# flow-matching loss summed over samples with a future and their number.
+SUM_KEYS = ("ar_sum", "ar_count", "fm_sum", "fm_count")
 
 
 def init_params(key, cfg: ModelConfig):
@@ -49,33 +51,32 @@ def _frame_inputs(frame):
 
 
 def training_frame_fn(params, cfg: ModelConfig, ordering: str):
-    """The model's frame loss as a ``frame_fn``: ``loss`` and its parts (means over the frame's valid batch
-    elements), ``weight`` (their number), and the backbone outputs the memory writes."""
+    """The model's frame loss as a ``frame_fn``: ``loss`` (the frame's mean, for monitoring), the sums and
+    counts of :data:`SUM_KEYS`, and the backbone outputs the memory writes. A frame's noise comes from its
+    per-row keys ``frame["rng"]`` [B] when it has them (training: a sample's randomness is then the same in any
+    microbatch, device or ordering slice), else from the scan's key."""
 
     def frame_fn(memory_tokens, frame, key):
-        loss, aux = M.frame_loss(params, cfg, _frame_inputs(frame), memory_tokens, ordering, key, train=True)
-        return {"loss": loss, "loss_ar": aux["loss_ar"], "loss_fm": aux["loss_fm"], "hidden": aux["hidden"],
-                "hidden_valid": aux["hidden_valid"] & frame["valid"][:, None],
-                "weight": jnp.sum(frame["valid"].astype(jnp.float32))}
+        rng = frame.get("rng", key)
+        inputs = _frame_inputs({k: v for k, v in frame.items() if k != "rng"})
+        loss, aux = M.frame_loss(params, cfg, inputs, memory_tokens, ordering, rng, train=True)
+        return {"loss": loss, **{k: aux[k] for k in SUM_KEYS}, "hidden": aux["hidden"],
+                "hidden_valid": aux["hidden_valid"] & frame["valid"][:, None]}
 
     return frame_fn
 
 
-def window_loss(params, cfg: ModelConfig, window: dict, channel0: mem.MemoryChannel, ordering: str, keys):
+def window_loss(params, cfg: ModelConfig, window: dict, channel0: mem.MemoryChannel, ordering: str, keys=None):
     """Loss sums of ``window`` ([B, W, ...] frames) under one ordering, starting from ``channel0``.
 
-    ``keys`` [W] are the frames' rng keys. Returns (sums, channel): ``sums`` holds ``loss``, ``loss_ar``,
-    ``loss_fm`` each summed over frames weighted by the frame's number of valid batch elements, and
-    ``weight`` (that number summed); the per-sample mean is ``sums[k] / sums["weight"]``.
+    ``keys`` [W]: the frames' rng keys, unless the window carries per-row keys ``rng`` [B, W]. Returns (sums,
+    channel): the :data:`SUM_KEYS` summed over the window's frames.
     """
     frame_fn = training_frame_fn(params, cfg, ordering)
     # No checkpoint around the frame: the layer scans inside it are already under cfg.remat (nn.remat), and
     # a second, per-frame checkpoint would re-run those layers once more in the backward pass.
     channel, outs = mem.scan_frames(params.get("memory"), cfg, channel0, window, frame_fn, keys=keys)
-    w = outs["weight"]
-    sums = {k: jnp.sum(outs[k] * w) for k in LOSS_PARTS}
-    sums["weight"] = jnp.sum(w)
-    return sums, channel
+    return {k: jnp.sum(outs[k]) for k in SUM_KEYS}, channel
 
 
 def make_deployed_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_scale: float, steps: int,

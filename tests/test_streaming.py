@@ -20,6 +20,7 @@ from mindvla_jax.data import wod
 from mindvla_jax.data.prompt import PromptEncoder
 from mindvla_jax.data.streams import StreamSchedule, WindowIndex
 from mindvla_jax.train import config as TC
+from mindvla_jax.model import model as M
 from mindvla_jax.train import step as ST
 from mindvla_jax.train.source import StreamSource
 
@@ -100,8 +101,11 @@ def params():
 
 
 def chain(params, tcfg, frames, channel, rng, cfg=CFG):
-    sums, ch = ST.chain_loss(params, cfg, tcfg, frames, channel, "vqa_first", rng)
-    return sums["loss"] / sums["weight"], ch
+    """The chain's loss (token-mean AR + sample-mean FM) and final channel, with per-row frame keys."""
+    b, f = frames["valid"].shape
+    sums, ch = ST.chain_loss(params, cfg, tcfg, {**frames, "rng": ST.frame_keys(rng, b, f)}, channel, "vqa_first")
+    return (sums["ar_sum"] / jnp.maximum(sums["ar_count"], 1.0)
+            + sums["fm_sum"] / jnp.maximum(sums["fm_count"], 1.0)), ch
 
 
 def toy_frame_loss(params, cfg, batch, memory_tokens, ordering, rng, train=True):
@@ -109,14 +113,15 @@ def toy_frame_loss(params, cfg, batch, memory_tokens, ordering, rng, train=True)
     the memory tokens, read out against the future. Same contract as ``model.frame_loss``."""
     b = batch["past_states"].shape[0]
     x = jnp.tanh(batch["past_states"].reshape(b, -1) @ params["toy"]["w_in"])
-    x = x + 0.1 * jax.random.normal(rng, x.shape)
+    x = x + 0.1 * jax.vmap(lambda r: jax.random.normal(r, x.shape[1:]))(M.row_keys(rng, b))
     hidden = jnp.tanh((memory_tokens + x[:, None]) @ params["toy"]["w_mix"])
     pred = jnp.mean(hidden, axis=1) @ params["toy"]["w_out"]
     err = jnp.sum(jnp.square(pred - batch["future_xy"][:, -1]), -1)
     v = batch["valid"].astype(jnp.float32)
     loss = jnp.sum(err * v) / jnp.maximum(jnp.sum(v), 1.0)
-    return loss, {"loss_ar": loss, "loss_fm": loss, "hidden": hidden,
-                  "hidden_valid": jnp.ones(hidden.shape[:2], bool)}
+    zero = jnp.zeros((), jnp.float32)
+    return loss, {"loss_ar": zero, "loss_fm": loss, "ar_sum": zero, "ar_count": zero, "fm_sum": jnp.sum(err * v),
+                  "fm_count": jnp.sum(v), "hidden": hidden, "hidden_valid": jnp.ones(hidden.shape[:2], bool)}
 
 
 @pytest.fixture()
@@ -167,8 +172,7 @@ def test_carried_channel_links_windows_of_a_sequence_and_nothing_else(params):
     def second_loss(images1, carried=None):
         if carried is None:
             _, carried = chain(params, TCFG, {**b1, "images": images1}, ch0, rng1)
-        _, (sums, _) = ST.batch_loss(params, CFG, TCFG, b2, mem.reset(carried, reset), rng2)
-        return sums["vqa_first"]["loss"]
+        return chain(params, TCFG, b2, mem.reset(carried, reset), rng2)[0]
 
     base = float(second_loss(b1["images"]))
     noise = jnp.asarray(np.random.default_rng(0).integers(0, 255, b1["images"].shape[1:]), jnp.uint8)

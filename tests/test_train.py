@@ -113,43 +113,61 @@ def test_action_statistics_moments_add_up():
     np.testing.assert_allclose(stats["std"], a.std(0), rtol=1e-3)
 
 
-def test_orderings_partition_every_batch(monkeypatch):
-    """Each ordering gets its static slice; together they cover every sample once, and the rng decides which
-    samples land where (sample i carries the id 2**i, so a slice's loss sum spells out its members)."""
-    tcfg = TC.get_train_config("tiny", batch_size=8, microbatches=1, orderings=ORDERINGS,
-                               model_overrides=(("memory", {"enabled": False}),))
-    cfg = tcfg.model_config()
+def test_cells_partition_every_batch_whatever_the_microbatches():
+    """Each (microbatch, ordering) cell is a static slice; together they cover every row once; the rng
+    decides which row of each group of 4 neighbours gets which ordering, and that assignment is the same for
+    1, 2 or 4 microbatches (so microbatching cannot change a sample's loss). from_cells inverts to_cells."""
+    k, b = len(ORDERINGS), 16
+    ids = jnp.arange(b)
 
-    def fake_frame_loss(params, cfg_, batch, memory_tokens, ordering, rng, train=True):
-        b = batch["pose"].shape[0]
-        loss = jnp.mean(batch["pose"][:, 0])
-        return loss, {"loss_ar": loss, "loss_fm": loss, "hidden": jnp.zeros((b, 1, cfg_.hidden)),
-                      "hidden_valid": jnp.ones((b, 1), bool)}
-
-    monkeypatch.setattr(ST.M, "frame_loss", fake_frame_loss)
-    batch = random_windows(cfg, np.random.default_rng(0), 8, 2)
-    batch["pose"][:, :, 0] = (2.0 ** np.arange(8))[:, None]
-    batch = jax.tree.map(jnp.asarray, batch)
-
-    channel = empty_channel(cfg, 8)
-
-    def members(key, shuffle=True):
-        _, (sums, _) = ST.batch_loss({}, cfg, tcfg.replace(shuffle_orderings=shuffle), batch, channel, key)
-        # per frame: (mean of the slice's ids) x (its samples); two frames per window
-        sets = [int(round(float(sums[o]["loss"]) / 2)) for o in tcfg.orderings]
-        return [sorted(i for i in range(8) if s >> i & 1) for s in sets]
+    def assignment(m, perm):
+        cells = ST.to_cells(ids, k, m, perm)                       # [m, k, b / (k m)]
+        assert cells.shape == (m, k, b // (k * m))
+        np.testing.assert_array_equal(ST.from_cells(cells, perm), ids)
+        return {int(i): j for j in range(k) for i in np.asarray(cells[:, j]).ravel()}
 
     seen = set()
     for seed in range(4):
-        groups = members(jax.random.PRNGKey(seed))
-        assert sorted(i for g in groups for i in g) == list(range(8))
-        assert [len(g) for g in groups] == list(tcfg.ordering_sizes())
-        seen.add(tuple(map(tuple, groups)))
+        perm = jnp.argsort(jax.random.uniform(jax.random.PRNGKey(seed), (b // k, k)), axis=1)
+        by_m = [assignment(m, perm) for m in (1, 2, 4)]
+        assert by_m[0] == by_m[1] == by_m[2] and sorted(by_m[0]) == list(range(b))
+        # each group of 4 neighbours (rows a device holds together) sends one row to every ordering
+        assert all(sorted(by_m[0][4 * g + r] for r in range(4)) == [0, 1, 2, 3] for g in range(b // 4))
+        seen.add(tuple(sorted(by_m[0].items())))
     assert len(seen) > 1
-    assert members(jax.random.PRNGKey(0), shuffle=False) == [[0, 4], [1, 5], [2, 6], [3, 7]]
-    # Each group of 4 neighbours (one device's rows) sends exactly one sample to every ordering.
-    for groups in seen:
-        assert all(sorted(i // 4 for i in g) == [0, 1] for g in groups)
+    assert assignment(2, None) == {i: i % 4 for i in range(b)}
+    # microbatch g mod m of group g: with m = 2, microbatch 0 holds groups 0 and 2
+    assert set(np.asarray(ST.to_cells(ids, k, 2)[0]).ravel()) == {0, 1, 2, 3, 8, 9, 10, 11}
+
+
+@pytest.mark.slow
+def test_microbatches_give_the_big_batch_gradient_with_padding():
+    """1, 2 and 4 microbatches: the same gradients (1e-5) and loss, with padding frames (a short window at a
+    sequence end) and frames without a future in the batch. The step's loss is one mean over every answer
+    token and action sample, so how the batch is split cannot change it."""
+    tcfg = TC.get_train_config("tiny", batch_size=8, microbatches=1, orderings=("vqa_first", "action_only"),
+                               model_overrides=(("text", {"num_layers": 1}), ("vision", {"depth": 1})))
+    cfg = tcfg.model_config()
+    params = jax.jit(lambda k: S.init_params(k, cfg)[0])(jax.random.PRNGKey(0))
+    batch = random_windows(cfg, np.random.default_rng(3), 8, 2)
+    batch["valid"][1, 1] = batch["valid"][6, 1] = False   # padding frames
+    batch["has_future"][2, 0] = False                      # a frame without a logged future
+    batch["answer_mask"][5, :, 3:] = False                 # a shorter answer
+    batch = jax.tree.map(jnp.asarray, batch)
+    channel = empty_channel(cfg, 8)
+    out = {}
+    for m in (1, 2, 4):
+        fn = jax.jit(ST.make_grad_fn(cfg, tcfg.replace(microbatches=m)))
+        grads, sums, ch = fn(params, batch, channel, jax.random.PRNGKey(7))
+        out[m] = grads, ST.step_metrics(sums, tcfg)["loss"], ch
+    flat = {m: np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)]) for m, (g, _, _) in out.items()}
+    scale = np.abs(flat[1]).max()
+    assert scale > 0
+    for m in (2, 4):
+        np.testing.assert_allclose(flat[m], flat[1], rtol=1e-5, atol=1e-5 * scale)
+        np.testing.assert_allclose(float(out[m][1]), float(out[1][1]), rtol=1e-6)
+        for a, b in zip(jax.tree.leaves(out[m][2]), jax.tree.leaves(out[1][2])):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
 # -------------------------------------------------------------------------------------------- optimizer
@@ -386,13 +404,13 @@ POISON_ID = 77  # a question token that marks a poisoned batch
 def nan_gradient_loss(monkeypatch):
     """The real batch loss, with a NaN gradient (and an unchanged, finite loss) on batches whose first
     question token is POISON_ID in every row."""
-    real = ST.batch_loss
+    real = ST.cell_loss
 
-    def poisoned(params, cfg, tcfg, batch, channel, rng):
-        total, aux = real(params, cfg, tcfg, batch, channel, rng)
-        return _nan_gradient_if(total, jnp.all(batch["question_ids"][:, 0, 0] == POISON_ID)), aux
+    def poisoned(params, cfg, tcfg, cell, scale):
+        total, aux = real(params, cfg, tcfg, cell, scale)
+        return _nan_gradient_if(total, jnp.all(cell["frames"]["question_ids"][..., 0, 0] == POISON_ID)), aux
 
-    monkeypatch.setattr(ST, "batch_loss", poisoned)
+    monkeypatch.setattr(ST, "cell_loss", poisoned)
 
 
 class PoisonAt5(Recorder):

@@ -175,59 +175,103 @@ def context_slots(layout: tokens.Layout) -> np.ndarray:
     return np.isin(layout.roles, [ROLE[r] for r in "MVSQ"])
 
 
-def ar_loss(logits, answer_ids, answer_mask):
-    """Cross-entropy on answer tokens only: slot k predicts answer token k+1 (slot 0 is the answer start)."""
+def ar_loss_sum(logits, answer_ids, weight):
+    """Cross-entropy on answer tokens only, summed: slot k predicts answer token k+1 (slot 0 is the answer
+    start); ``weight`` [B, La - 1] marks the target tokens. Returns (sum, number of target tokens)."""
     lg = logits[:, :-1].astype(jnp.float32)
     tgt = answer_ids[:, 1:]
-    w = answer_mask[:, 1:].astype(jnp.float32)
     nll = -jnp.take_along_axis(jax.nn.log_softmax(lg, -1), tgt[..., None], axis=-1)[..., 0]
-    return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0), jnp.sum(w)
+    return jnp.sum(nll * weight), jnp.sum(weight)
+
+
+def ar_loss(logits, answer_ids, answer_mask):
+    """Token-mean answer cross-entropy and the number of target tokens."""
+    s, n = ar_loss_sum(logits, answer_ids, answer_mask[:, 1:].astype(jnp.float32))
+    return s / jnp.maximum(n, 1.0), n
+
+
+def fm_loss_sum(cfg: ModelConfig, v, target, weight):
+    """Weighted MSE of the velocity (per-component weights position 1.0, velocity 0.5, acceleration 0.5),
+    averaged over a sample's waypoints and channels and summed over the samples ``weight`` [B] keeps.
+    Returns (sum, number of samples)."""
+    err = jnp.square(v - target) * act.loss_weights(cfg)
+    per = jnp.mean(err, axis=(1, 2))
+    return jnp.sum(per * weight), jnp.sum(weight)
 
 
 def fm_loss(cfg: ModelConfig, v, target, weight=None):
-    """Weighted MSE of the velocity (per-component weights position 1.0, velocity 0.5, acceleration 0.5)."""
-    err = jnp.square(v - target) * act.loss_weights(cfg)
-    per = jnp.mean(err, axis=(1, 2))
-    if weight is None:
-        return jnp.mean(per)
-    return jnp.sum(per * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+    """Sample-mean flow-matching loss (over the samples ``weight`` keeps, all if None)."""
+    w = jnp.ones(v.shape[:1], jnp.float32) if weight is None else weight
+    s, n = fm_loss_sum(cfg, v, target, w)
+    return s / jnp.maximum(n, 1.0)
+
+
+def row_keys(rng, b: int):
+    """One key per batch element: ``rng`` is a single key (split into ``b``) or already ``[b]`` keys (raw
+    ``[b, 2]`` uint32 or typed). Per-row keys make a sample's noise independent of which microbatch, device or
+    ordering slice it is computed in."""
+    r = jnp.asarray(rng)
+    typed = jax.dtypes.issubdtype(r.dtype, jax.dtypes.prng_key)
+    return jax.random.split(r, b) if r.ndim == (0 if typed else 1) else r
+
+
+def loss_masks(batch):
+    """(flow-matching weight [..., B], answer-token weight [..., B, La - 1]) of a batch: a sample's action loss
+    counts where it has a logged future and is a real frame; an answer token counts where it is a real token
+    of a real frame (slot k predicts token k + 1, so token 0, the answer start, is never a target)."""
+    ok = batch["valid"].astype(bool)
+    fm = batch["has_future"].astype(bool) & ok if "has_future" in batch else ok
+    ar = batch["answer_mask"][..., 1:].astype(bool) & ok[..., None]
+    return fm.astype(jnp.float32), ar.astype(jnp.float32)
+
+
+def loss_counts(cfg: ModelConfig, batch, ordering: str):
+    """(answer tokens, flow-matching samples) that ``frame_loss`` sums over ``batch`` (any leading axes) under
+    ``ordering``: the normalisers of a step's loss, known before any forward pass."""
+    layout = tokens.build_layout(cfg, ordering)
+    fm, ar = loss_masks(batch)
+    zero = jnp.zeros((), jnp.float32)
+    return (jnp.sum(ar) if "A" in layout.segment else zero), (jnp.sum(fm) if "X" in layout.segment else zero)
 
 
 def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rng, train: bool = True):
-    """L = L_AR + L_FM for one frame-step. Returns (loss, aux) with aux holding the loss parts, the hidden
-    states and their validity (which the streaming memory writes back)."""
+    """L = L_AR + L_FM for one frame-step. Returns (loss, aux): ``loss`` is the frame's mean (token-mean
+    cross-entropy plus sample-mean flow matching); aux holds the parts (``loss_ar``, ``loss_fm``), their sums
+    and counts (``ar_sum`` / ``ar_count`` over answer tokens, ``fm_sum`` / ``fm_count`` over samples, from
+    which a step builds its exact mean over any split of the batch), the hidden states and their validity
+    (which the streaming memory writes back). ``rng``: one key, or one key per batch element."""
     layout = tokens.build_layout(cfg, ordering)
     b = batch["past_states"].shape[0]
-    k_noise, k_time, k_drop = jax.random.split(rng, 3)
+    k = jax.vmap(lambda r: jax.random.split(r, 3))(row_keys(rng, b))
+    k_noise, k_time, k_drop = k[:, 0], k[:, 1], k[:, 2]
     x_t = t = cls = target = None
     # Frames without a logged future (test frames) and padding frames of a short window carry no action loss;
     # padding frames carry no answer loss either.
-    frame_ok = batch["valid"].astype(bool) if "valid" in batch else jnp.ones((b,), bool)
-    weight = (batch["has_future"].astype(bool) & frame_ok) if "has_future" in batch else frame_ok
-    weight = weight.astype(jnp.float32)
+    weight, ar_weight = loss_masks(batch)
     if "X" in layout.segment:
         raw = act.action_targets(batch["future_xy"], batch["past_states"], batch.get("future_vel"),
                                  batch.get("has_future_vel"))
         x0 = act.normalize(params["action_stats"], raw)
-        eps = jax.random.normal(k_noise, x0.shape, jnp.float32)
-        t = act.sample_time(k_time, (b,), cfg)
+        eps = jax.vmap(lambda r: jax.random.normal(r, x0.shape[1:], jnp.float32))(k_noise)
+        t = jax.vmap(lambda r: act.sample_time(r, (), cfg))(k_time)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * x0
         target = eps - x0
         cls = act.intent_classes(cfg, batch["intent"])
         if train and cfg.action.intent_dropout > 0:
-            drop = jax.random.bernoulli(k_drop, cfg.action.intent_dropout, (b,))
+            drop = jax.vmap(lambda r: jax.random.bernoulli(r, cfg.action.intent_dropout))(k_drop)
             cls = jnp.where(drop, cfg.action.num_intents, cls)
     out = frame_forward(params, cfg, batch, memory_tokens, ordering, x_t, t, cls)
     zero = jnp.zeros((), jnp.float32)
+    ar_sum = ar_count = fm_sum = fm_count = zero
     if "logits" in out:
-        l_ar, n_tok = ar_loss(out["logits"], batch["answer_ids"], batch["answer_mask"] & frame_ok[:, None])
-    else:
-        l_ar, n_tok = zero, zero
-    l_fm = fm_loss(cfg, out["velocity"], target, weight) if "velocity" in out else zero
-    loss = l_ar + l_fm
-    aux = {"loss_ar": l_ar, "loss_fm": l_fm, "answer_tokens": n_tok, "hidden": out["hidden"],
+        ar_sum, ar_count = ar_loss_sum(out["logits"], batch["answer_ids"], ar_weight)
+    if "velocity" in out:
+        fm_sum, fm_count = fm_loss_sum(cfg, out["velocity"], target, weight)
+    l_ar, l_fm = ar_sum / jnp.maximum(ar_count, 1.0), fm_sum / jnp.maximum(fm_count, 1.0)
+    aux = {"loss_ar": l_ar, "loss_fm": l_fm, "answer_tokens": ar_count, "ar_sum": ar_sum, "ar_count": ar_count,
+           "fm_sum": fm_sum, "fm_count": fm_count, "hidden": out["hidden"],
            "hidden_valid": out["valid"] & jnp.asarray(context_slots(layout))[None]}
-    return loss, aux
+    return l_ar + l_fm, aux
 
 
 def trainable_mask(cfg: ModelConfig, params) -> dict:

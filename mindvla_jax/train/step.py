@@ -7,29 +7,34 @@ step:
 1. Carried state. Row r starts from the memory channel it ended the previous step with
    (``state["stream"]``), emptied where ``reset`` says the row begins a new sequence. The carried channel
    enters the step as data: gradients never cross a step boundary (truncated backpropagation through time).
-2. Orderings. The batch is split into one static slice per ordering of ``tcfg.orderings`` (each slice is its
-   own token layout, so shapes stay static); when ``shuffle_orderings`` is on, a random permutation of the
-   samples inside each group of k neighbours (drawn from the step's rng) decides which samples land in which
-   slice, so every sample sees every ordering over training. The channels travel with their rows and are
-   put back in row order afterwards.
-3. Streaming. Each slice's frames are cut into ``tcfg.chain_windows`` windows of ``tcfg.window`` frames,
+2. Cells. With k orderings and m microbatches, rows are taken in groups of k neighbours (group g = rows
+   [g k, g k + k)); each group sends one row to every ordering (a random permutation inside the group, drawn
+   from the step's rng, when ``shuffle_orderings`` is on, so every sample meets every ordering over training)
+   and group g goes to microbatch g mod m (:func:`to_cells`). Each (microbatch, ordering) cell is a static
+   slice with its own token layout. The assignment of a row depends on neither m nor the device count, and
+   every device keeps its own rows in every cell (the reshapes split only local axes).
+3. Randomness. Every row and frame has its own key (``fold_in`` of the step's key by global row, then
+   frame), carried with the frames as ``rng``: a sample's noise, time and intent dropout are the same in
+   whichever cell or device computes it.
+4. Streaming. Each cell's frames are cut into ``tcfg.chain_windows`` windows of ``tcfg.window`` frames,
    each scanned frame by frame through the memory (:func:`mindvla_jax.streaming.window_loss`: read -> frame
    forward -> write). Between the windows of a chain the channel is passed on with its gradient
    (``truncate_bptt=False``: the chain is one window of ``chain x window`` frames) or through
-   ``stop_gradient`` (``truncate_bptt=True``). Padding frames (``valid`` False) contribute no loss.
-4. Loss. L = L_AR + L_FM per frame, summed over frames, slices and microbatches weighted by each frame's
-   number of valid samples, divided once by the total weight: the per-sample mean over every valid frame
-   of the step, whatever the split into microbatches and orderings (padding included).
-5. Gradient accumulation. ``tcfg.microbatches`` > 1 reshapes the batch (and the channels) into microbatches
-   (sample ``i`` goes to microbatch ``i % m``, so every device keeps its own rows) and sums the gradients of
-   the loss sums in fp32 over a ``lax.scan``.
-6. Non-finite guard. The update is applied only if the loss, the gradient norm and the update norm are all
+   ``stop_gradient`` (``truncate_bptt=True``).
+5. Loss. L = L_AR + L_FM, where L_AR is the cross-entropy summed over every answer token of the step and
+   L_FM the flow-matching loss summed over every sample with a future, each divided by its count over the
+   whole step (:func:`mindvla_jax.model.model.loss_counts`, known before any forward pass). Padding frames
+   count for nothing. The loss of a microbatch is its share of that one mean, so the accumulated gradient
+   is the big batch's gradient exactly, for any m (tests/test_train.py).
+6. Gradient accumulation. ``tcfg.microbatches`` > 1 scans the microbatches and sums their gradients in
+   fp32 (pinned to the optimizer's sharding: reduce-scattered, never held whole).
+7. Non-finite guard. The update is applied only if the loss, the gradient norm and the update norm are all
    finite; otherwise parameters and optimizer state stay as they were and ``state["nonfinite"]`` counts the
    step (``count``; ``first``: the first such step). With ``tcfg.on_nonfinite="stop"`` a bad step also
    freezes every later update, so the host (which looks only at log and checkpoint steps, never per step)
    finds the state exactly as it was before the first bad step and never saves a bad update; with
    ``"skip"`` training goes on and the count is logged.
-7. Update. Clip + AdamW on the trainable leaves (:mod:`mindvla_jax.train.state`); the new channels are
+8. Update. Clip + AdamW on the trainable leaves (:mod:`mindvla_jax.train.state`); the new channels are
    stored in ``state["stream"]``.
 
 Sharding (``tcfg.sharding``). ``fsdp`` (ZeRO-3 style): parameters, gradients and Adam moments are all sharded
@@ -60,151 +65,156 @@ from mindvla_jax.train import state as S
 from mindvla_jax.train.config import TrainConfig
 
 BATCH_AXES = ("data", "fsdp")
-_SUMS = streaming.LOSS_PARTS + ("weight",)
+SUM_KEYS = streaming.SUM_KEYS
 
 
 # --------------------------------------------------------------------------------------------- one slice
 def chain_loss(params, cfg: ModelConfig, tcfg: TrainConfig, frames: dict, channel: mem.MemoryChannel,
-               ordering: str, rng):
-    """Loss sums of ``frames`` ([B, chain x W, ...]) under one ordering, from ``channel``; returns (sums,
-    final channel). The frames' keys are ``jax.random.split(rng, chain x W)`` in order, so a chain of two
-    untruncated windows of W frames is exactly one window of 2W frames."""
+               ordering: str):
+    """Loss sums of ``frames`` ([G, chain x W, ...], with per-row keys ``rng``) under one ordering, from
+    ``channel``; returns (sums, final channel). A chain of two untruncated windows of W frames is exactly one
+    window of 2W frames."""
     c, w = tcfg.chain_windows, tcfg.window
-    keys = jax.random.split(rng, c * w)
     if c == 1:
-        return streaming.window_loss(params, cfg, frames, channel, ordering, keys)
+        return streaming.window_loss(params, cfg, frames, channel, ordering)
     b = frames["valid"].shape[0]
     chunks = jax.tree.map(lambda x: jnp.swapaxes(x.reshape((b, c, w) + x.shape[2:]), 0, 1), frames)
-    zero = {k: jnp.zeros((), jnp.float32) for k in _SUMS}
+    zero = {k: jnp.zeros((), jnp.float32) for k in SUM_KEYS}
 
-    def body(carry, xs):
+    def body(carry, window):
         ch, acc = carry
-        window, ks = xs
-        sums, ch = streaming.window_loss(params, cfg, window, ch, ordering, ks)
+        sums, ch = streaming.window_loss(params, cfg, window, ch, ordering)
         if tcfg.truncate_bptt:
             ch = jax.lax.stop_gradient(ch)
-        return (ch, {k: acc[k] + sums[k] for k in _SUMS}), None
+        return (ch, {k: acc[k] + sums[k] for k in SUM_KEYS}), None
 
-    (channel, sums), _ = jax.lax.scan(body, (channel, zero), (chunks, keys.reshape((c, w) + keys.shape[1:])))
+    (channel, sums), _ = jax.lax.scan(body, (channel, zero), chunks)
     return sums, channel
 
 
-def split_orderings(tree, k: int, rng=None):
-    """Split a tree of ``[b, ...]`` arrays (a batch and its channels) into ``k`` ordering slices of ``b / k``.
-
-    Sample ``i`` belongs to group ``i // k``; each group of ``k`` neighbouring samples (which live on the same
-    device when every device holds a multiple of ``k`` samples) sends one sample to every ordering. With
-    ``rng`` the assignment inside each group is a random permutation, so every sample meets every ordering
-    over training; the shuffle is a gather along an unsharded axis, i.e. local to each device.
-    Returns (list of ``k`` trees ``[b / k, ...]``, perm [b / k, k] or None); :func:`merge_orderings` inverts it."""
-    b = jax.tree.leaves(tree)[0].shape[0]
-    groups = jax.tree.map(lambda x: x.reshape((b // k, k) + x.shape[1:]), tree)
-    perm = None
-    if rng is not None and k > 1:
-        perm = jnp.argsort(jax.random.uniform(rng, (b // k, k)), axis=1)
-        groups = _take(groups, perm)
-    groups = jax.tree.map(lambda x: constrain(x, ("batch",) + (None,) * (x.ndim - 1)), groups)
-    return [jax.tree.map(lambda x: x[:, j], groups) for j in range(k)], perm
+def to_cells(tree, k: int, m: int, perm=None):
+    """``[B, ...]`` arrays (frames and channels) to ``[m, k, B / (k m), ...]`` cells: group g = rows
+    [g k, g k + k) sends its row ``perm[g, j]`` (row j without ``perm``) to ordering j, and goes to
+    microbatch g mod m. Axis 2 keeps the rows' device order, so every device holds its own rows of every
+    cell; :func:`from_cells` inverts it."""
+    def f(x):
+        b = x.shape[0]
+        g = x.reshape((b // k, k) + x.shape[1:])
+        if perm is not None:
+            g = jnp.take_along_axis(g, perm.reshape(perm.shape + (1,) * (g.ndim - 2)), axis=1)
+        g = g.reshape((b // (k * m), m, k) + x.shape[1:])
+        g = constrain(g, ("batch",) + (None,) * (g.ndim - 1))
+        return jnp.moveaxis(jnp.moveaxis(g, 1, 0), 2, 1)
+    return jax.tree.map(f, tree)
 
 
-def _take(groups, idx):
-    return jax.tree.map(lambda x: jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1),
-                        groups)
+def from_cells(tree, perm=None):
+    """Inverse of :func:`to_cells`: ``[m, k, G, ...]`` back to ``[B, ...]`` in row order."""
+    def f(y):
+        m, k, g = y.shape[:3]
+        x = jnp.moveaxis(jnp.moveaxis(y, 1, 2), 0, 1).reshape((g * m, k) + y.shape[3:])
+        if perm is not None:
+            inv = jnp.argsort(perm, axis=1)
+            x = jnp.take_along_axis(x, inv.reshape(inv.shape + (1,) * (x.ndim - 2)), axis=1)
+        return x.reshape((g * m * k,) + y.shape[3:])
+    return jax.tree.map(f, tree)
 
 
-def merge_orderings(slices: list, perm):
-    """Inverse of :func:`split_orderings`: ``k`` trees ``[b / k, ...]`` back to ``[b, ...]`` in row order."""
-    groups = jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *slices)
-    if perm is not None:
-        groups = _take(groups, jnp.argsort(perm, axis=1))
-    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), groups)
+def frame_keys(rng, b: int, f: int):
+    """[B, F] raw keys: ``fold_in(fold_in(rng, row), frame)``, a pure function of the global row and frame."""
+    rows = jax.vmap(lambda i: jax.random.fold_in(rng, i))(jnp.arange(b))
+    return jax.vmap(lambda r: jax.vmap(lambda j: jax.random.fold_in(r, j))(jnp.arange(f)))(rows)
 
 
-def batch_loss(params, cfg: ModelConfig, tcfg: TrainConfig, batch, channel: mem.MemoryChannel, rng):
-    """Loss sums of a (micro)batch with its samples split over the orderings.
-
-    Returns (loss sum, (per-ordering sums, channels after the step in row order))."""
-    k = len(tcfg.orderings)
-    b = batch["past_states"].shape[0]
-    if b % k:
-        raise ValueError(f"microbatch of {b} samples does not split over {k} orderings")
-    k_perm, k_loss = jax.random.split(rng)
-    frames = {key: v for key, v in batch.items() if key != "reset"}
-    slices, perm = split_orderings({"frames": frames, "channel": channel}, k,
-                                   k_perm if tcfg.shuffle_orderings else None)
-    keys = jax.random.split(k_loss, k)
+def cell_loss(params, cfg: ModelConfig, tcfg: TrainConfig, cell, scale):
+    """One microbatch: ``cell`` {"frames", "channel"} with a leading ordering axis [k, G, ...]. ``scale`` =
+    (1 / answer tokens, 1 / action samples) of the WHOLE step. Returns (this microbatch's share of the step's
+    loss, (per-ordering sums, channels [k, G, ...]))."""
     sums, channels = {}, []
-    for i, (o, sl) in enumerate(zip(tcfg.orderings, slices)):
-        sums[o], ch = chain_loss(params, cfg, tcfg, sl["frames"], sl["channel"], o, keys[i])
+    for j, o in enumerate(tcfg.orderings):
+        sl = jax.tree.map(lambda x: x[j], cell)
+        sums[o], ch = chain_loss(params, cfg, tcfg, sl["frames"], sl["channel"], o)
         channels.append(ch)
-    total = sum(s["loss"] for s in sums.values())
-    return total, (sums, merge_orderings(channels, perm))
+    total = sum(s["ar_sum"] * scale[0] + s["fm_sum"] * scale[1] for s in sums.values())
+    return total, (sums, jax.tree.map(lambda *xs: jnp.stack(xs), *channels))
 
 
 def step_metrics(sums: dict, tcfg: TrainConfig) -> dict:
-    """Per-sample means from the per-ordering loss sums of a whole step."""
-    def mean(orderings, part):
-        num = sum(sums[o][part] for o in orderings)
-        den = sum(sums[o]["weight"] for o in orderings)
-        return num / jnp.maximum(den, 1.0) if orderings else jnp.zeros((), jnp.float32)
+    """The step's loss and parts (means over the step's answer tokens and action samples) and each
+    ordering's own, from the per-ordering sums of the whole step."""
+    def mean(orderings):
+        tot = {k: sum(sums[o][k] for o in orderings) for k in SUM_KEYS}
+        ar = tot["ar_sum"] / jnp.maximum(tot["ar_count"], 1.0)
+        fm = tot["fm_sum"] / jnp.maximum(tot["fm_count"], 1.0)
+        return ar + fm, ar, fm
 
-    metrics = {f"loss/{o}": mean([o], "loss") for o in tcfg.orderings}
-    metrics["loss"] = mean(list(tcfg.orderings), "loss")
-    metrics["loss_ar"] = mean([o for o in tcfg.orderings if o != "action_only"], "loss_ar")
-    metrics["loss_fm"] = mean([o for o in tcfg.orderings if o != "vqa_only"], "loss_fm")
-    metrics["frames"] = sum(sums[o]["weight"] for o in tcfg.orderings)
+    metrics = {f"loss/{o}": mean([o])[0] for o in tcfg.orderings}
+    metrics["loss"], metrics["loss_ar"], metrics["loss_fm"] = mean(list(tcfg.orderings))
+    metrics["answer_tokens"] = sum(sums[o]["ar_count"] for o in tcfg.orderings)
+    metrics["action_samples"] = sum(sums[o]["fm_count"] for o in tcfg.orderings)
     return metrics
 
 
 # ------------------------------------------------------------------------------------------------ the step
-def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: Mesh | None = None,
-                    grad_shardings=None):
-    """Build the pure ``train_step(state, batch, rng) -> (state, metrics)``. ``grad_shardings`` pins the
-    gradients (and the fp32 accumulator of gradient accumulation) to the optimizer's shardings
-    (:func:`mindvla_jax.train.state.grad_shardings`), so they are reduce-scattered rather than held whole on
-    every device."""
-    opt = S.make_optimizer(cfg, tcfg, abstract_params)
+def make_grad_fn(cfg: ModelConfig, tcfg: TrainConfig, grad_shardings=None):
+    """``grads(params, batch, channel, rng) -> (grads fp32, per-ordering sums, channels)``: steps 2-6 of the
+    module docstring, the gradient of the step's one mean loss over every microbatch. ``grad_shardings`` pins
+    the gradients and the fp32 accumulator (:func:`mindvla_jax.train.state.grad_shardings`), so they are
+    reduce-scattered rather than held whole on every device."""
+    k, m = len(tcfg.orderings), tcfg.microbatches
+    grad_fn = jax.value_and_grad(lambda p, cell, scale: cell_loss(p, cfg, tcfg, cell, scale), has_aux=True)
 
     def pin(tree):
         if grad_shardings is None:
             return tree
         return jax.tree.map(jax.lax.with_sharding_constraint, tree, grad_shardings)
 
+    def grads_of(params, batch, channel, rng):
+        b, f = batch["valid"].shape
+        k_perm, k_noise = jax.random.split(rng)
+        perm = None
+        if tcfg.shuffle_orderings and k > 1:
+            perm = jnp.argsort(jax.random.uniform(k_perm, (b // k, k)), axis=1)
+        frames = {key: v for key, v in batch.items() if key != "reset"}
+        frames["rng"] = frame_keys(k_noise, b, f)
+        cells = to_cells({"frames": frames, "channel": channel}, k, m, perm)
+        counts = [M.loss_counts(cfg, jax.tree.map(lambda x: x[:, j], cells["frames"]), o)
+                  for j, o in enumerate(tcfg.orderings)]
+        scale = (1.0 / jnp.maximum(sum(c[0] for c in counts), 1.0),
+                 1.0 / jnp.maximum(sum(c[1] for c in counts), 1.0))
+        zeros = pin(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params))
+
+        def body(acc, cell):
+            (_, (sums, ch)), g = grad_fn(params, cell, scale)
+            return pin(jax.tree.map(lambda a, x: a + x.astype(jnp.float32), acc, pin(g))), (sums, ch)
+
+        if m == 1:  # no loop (and no zero accumulator) for a single microbatch
+            grads, (sums, chans) = body(zeros, jax.tree.map(lambda x: x[0], cells))
+            chans = jax.tree.map(lambda x: x[None], chans)
+        else:
+            grads, (sums, chans) = jax.lax.scan(body, zeros, cells)
+            sums = jax.tree.map(jnp.sum, sums)
+        return grads, sums, from_cells(chans, perm)
+
+    return grads_of
+
+
+def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: Mesh | None = None,
+                    grad_shardings=None):
+    """Build the pure ``train_step(state, batch, rng) -> (state, metrics)`` (see the module docstring)."""
+    opt = S.make_optimizer(cfg, tcfg, abstract_params)
     schedule = S.lr_schedule(tcfg)
     trainable = M.trainable_mask(cfg, abstract_params)
-    m = tcfg.microbatches
-    grad_fn = jax.value_and_grad(lambda p, bt, ch, r: batch_loss(p, cfg, tcfg, bt, ch, r), has_aux=True)
+    grads_of = make_grad_fn(cfg, tcfg, grad_shardings)
 
     def train_step(state, batch, rng):
         with use_mesh(mesh):
             params = state["params"]
             channel = mem.reset(mem.from_state(state["stream"]), batch["reset"])
-            if m == 1:
-                (_, (sums, channel)), grads = grad_fn(params, batch, channel, rng)
-                grads = pin(jax.tree.map(lambda g: g.astype(jnp.float32), grads))
-            else:
-                def split(x):  # sample i -> microbatch i % m: each device keeps its own rows
-                    y = jnp.swapaxes(x.reshape((x.shape[0] // m, m) + x.shape[1:]), 0, 1)
-                    return constrain(y, (None, "batch") + (None,) * (y.ndim - 2))
-
-                def unsplit(y):
-                    return jnp.swapaxes(y, 0, 1).reshape((-1,) + y.shape[2:])
-
-                micro = jax.tree.map(split, (batch, channel))
-                zeros = pin(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params))
-
-                def body(acc, xs):
-                    (mb, ch), key = xs
-                    (_, (sums, ch)), g = grad_fn(params, mb, ch, key)
-                    return pin(jax.tree.map(lambda a, x: a + x.astype(jnp.float32), acc, pin(g))), (sums, ch)
-
-                grads, (sums, channel) = jax.lax.scan(body, zeros, (micro, jax.random.split(rng, m)))
-                sums = jax.tree.map(jnp.sum, sums)
-                channel = jax.tree.map(unsplit, channel)
+            grads, sums, channel = grads_of(params, batch, channel, rng)
             metrics = step_metrics(sums, tcfg)
-            # The loss sums' gradient over the step's total weight: the gradient of the per-sample mean.
-            norm = jnp.maximum(metrics["frames"], 1.0)
-            grads = jax.tree.map(lambda g, p: (g / norm).astype(p.dtype), grads, params)
+            metrics["frames"] = jnp.sum(batch["valid"].astype(jnp.float32))
+            grads = jax.tree.map(lambda g, p: g.astype(p.dtype), grads, params)
             train_grads = jax.tree.map(lambda g, t: g if t else jnp.zeros_like(g), grads, trainable)
             metrics["grad_norm"] = optax.tree.norm(train_grads)
             metrics["lr"] = schedule(state["step"])
@@ -214,11 +224,10 @@ def make_train_step(cfg: ModelConfig, tcfg: TrainConfig, abstract_params, mesh: 
                       & jnp.isfinite(metrics["update_norm"]))
             nonfinite = state["nonfinite"]
             apply = finite & (nonfinite["count"] == 0) if tcfg.on_nonfinite == "stop" else finite
-            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, old)
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, old)  # noqa: E731
             new_params = keep(optax.apply_updates(params, updates), params)
             opt_state = keep(opt_state, state["opt_state"])
-            bad = (~finite).astype(jnp.int32)
-            nonfinite = {"count": nonfinite["count"] + bad,
+            nonfinite = {"count": nonfinite["count"] + (~finite).astype(jnp.int32),
                          "first": jnp.where((nonfinite["first"] < 0) & ~finite, state["step"] + 1,
                                             nonfinite["first"])}
             metrics["nonfinite_steps"] = nonfinite["count"]
