@@ -20,3 +20,12 @@ def test_bench_stream_times_the_deployed_and_training_steps(capsys):
     assert rows[0]["infer_step_bytes"] == rows[1]["infer_step_bytes"]
     stream._print(res)
     assert "deployed ms/frame" in capsys.readouterr().out
+
+
+def test_bench_sample_refuses_disagreeing_samplers():
+    from mindvla_jax.bench import sample
+
+    row = dict(config="tiny", ordering="action_only", action_scale=1.0, diff_cached=1e-7, diff_batched=1e-7)
+    assert sample.disagreements([row], 1e-3) == []
+    bad = sample.disagreements([dict(row, diff_batched=0.5), dict(row, diff_cached=float("nan"))], 1e-3)
+    assert len(bad) == 2 and "batched vs naive" in bad[0] and "cached vs naive" in bad[1]

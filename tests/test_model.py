@@ -119,6 +119,18 @@ def test_mask_rules(ordering, nq, na):
     assert not m[:, ~v].any()
 
 
+
+def test_branch_mask_keeps_branches_apart():
+    """Two copies of a 2-token action block after a 3-token prefix: each branch sees the prefix and itself."""
+    qb = np.array([3, 3, 3, 3]); kb = np.concatenate([np.arange(3), qb])
+    branch = np.array([0, 0, 1, 1])
+    m = np.asarray(masks.attention_mask(qb, kb, jnp.ones((1, 7), bool), q_branch=branch,
+                                        k_branch=np.concatenate([[-1, -1, -1], branch])))[0]
+    assert m[:, :3].all()
+    np.testing.assert_array_equal(m[:, 3:], np.kron(np.eye(2, dtype=bool), np.ones((2, 2), bool)))
+    with pytest.raises(ValueError, match="both"):
+        masks.attention_mask(qb, kb, jnp.ones((1, 7), bool), q_branch=branch)
+
 def test_positions_ignore_padding():
     lay = tokens.build_layout(CFG, "vqa_first")
     qa = np.ones((1, CFG.tokens.question_len), bool)
@@ -239,6 +251,77 @@ def test_cfg_scale_one_and_batched_cfg(setup):
     np.testing.assert_allclose(s1["action_norm"], cond["action_norm"], atol=1e-5)
     assert np.abs(np.asarray(batched["action_norm"]) - np.asarray(s1["action_norm"])).max() > 1e-4
 
+
+
+@pytest.mark.slow
+def test_batched_cfg_equals_two_passes_after_decoding(setup):
+    """vqa_first with a decoded answer (the cache and validity grow during decoding) and a padded row: the
+    branch-folded batched CFG computes the two-pass CFG exactly."""
+    params, _, batch, mem = setup
+    rng = jax.random.PRNGKey(5)
+    run = lambda bc: jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="vqa_first",
+                                                                intent_source="gt", cfg_scale=2.0,
+                                                                batched_cfg=bc))(params, batch, mem, rng)
+    with jax.default_matmul_precision("highest"):
+        batched, two = run(True), run(False)
+    np.testing.assert_array_equal(batched["answer_ids"], two["answer_ids"])
+    np.testing.assert_allclose(batched["action_norm"], two["action_norm"], atol=1e-5)
+
+
+def _avals(jaxpr):
+    """Every intermediate abstract value of a jaxpr, sub-jaxprs (loops, conds, jit calls) included."""
+    out = []
+    for eqn in jaxpr.eqns:
+        out += [v.aval for v in eqn.outvars]
+        for val in eqn.params.values():
+            for sub in val if isinstance(val, (tuple, list)) else (val,):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    out += _avals(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    out += _avals(sub)
+    return out
+
+
+def test_batched_cfg_reads_the_prefix_cache_at_batch_size(setup):
+    """The CFG branches share one prefix cache: no key/value array as long as the prefix ever carries more
+    rows than the batch (copying the cache once per branch would give [2B, S, nkv, d] arrays)."""
+    params, _, batch, mem = setup
+    lay = tokens.build_layout(CFG, "action_only")
+    s = lay.segment["X"][0]
+    tail = (CFG.text.num_kv_heads, CFG.text.head_dim)
+    jaxpr = jax.make_jaxpr(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="action_only",
+                                                              intent_source="gt", cfg_scale=1.5))(
+        params, batch, mem, jax.random.PRNGKey(0))
+    kv = [a.shape for a in _avals(jaxpr.jaxpr)
+          if len(getattr(a, "shape", ())) >= 4 and a.shape[-2:] == tail and a.shape[-3] >= s]
+    assert kv, "no prefix-length key/value arrays found: the check would hold by construction"
+    assert all(shape[-4] == B for shape in kv), sorted(set(kv))
+
+
+def _loop_avals(jaxpr):
+    """Abstract values computed inside loop bodies (scan / while) of a jaxpr, at any depth."""
+    out = []
+    for eqn in jaxpr.eqns:
+        for val in eqn.params.values():
+            for sub in val if isinstance(val, (tuple, list)) else (val,):
+                inner = getattr(sub, "jaxpr", sub)
+                if isinstance(inner, jax.extend.core.Jaxpr):
+                    out += _avals(inner) if eqn.primitive.name in ("scan", "while") else _loop_avals(inner)
+    return out
+
+
+def test_naive_sampler_runs_the_vision_tower_once(setup):
+    """The paper's naive procedure: no patch array ([.., patches, C*tp*p*p]) inside the Euler loop."""
+    params, _, batch, mem = setup
+    v = CFG.vision
+    patch_dim = v.in_channels * v.temporal_patch_size * v.patch_size ** 2
+    jaxpr = jax.make_jaxpr(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering="action_only",
+                                                                    intent_source="gt"))(
+        params, batch, mem, jax.random.PRNGKey(0))
+    inside = _loop_avals(jaxpr.jaxpr)
+    assert inside, "no Euler loop found"
+    assert not [a.shape for a in inside if getattr(a, "shape", ())[-1:] == (patch_dim,)]
+    assert [a for a in _avals(jaxpr.jaxpr) if getattr(a, "shape", ())[-1:] == (patch_dim,)]
 
 FROZEN = CFG.replace(vision=dataclasses.replace(CFG.vision, frozen=True))
 

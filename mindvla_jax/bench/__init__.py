@@ -6,7 +6,7 @@ import importlib
 import sys
 
 BENCHMARKS = {
-    "sample": ("mindvla_jax.bench.sample", "cached+batched vs naive sampling latency, per ordering"),
+    "sample": ("mindvla_jax.bench.sample", "naive vs cached vs cached+batched-CFG sampling latency, per ordering"),
     "stream": ("mindvla_jax.bench.stream", "per-frame time and peak memory of streaming over 4/16/64 frames"),
 }
 

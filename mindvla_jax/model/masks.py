@@ -23,11 +23,16 @@ ROLE_NAMES = ("M", "V", "S", "Q", "A", "X")  # memory, vision, ego-state, questi
 ROLE = {name: i for i, name in enumerate(ROLE_NAMES)}
 
 
-def attention_mask(q_block, k_block, k_valid, q_valid=None):
+def attention_mask(q_block, k_block, k_valid, q_valid=None, q_branch=None, k_branch=None):
     """[B, Tq, Tk] bool: key j is visible to query i iff ``k_valid[j]`` and ``k_block[j] <= q_block[i]``.
 
     Blocks may be shared ``[T]`` arrays or per-example ``[B, T]``. Padding queries (``q_valid`` False) see
     nothing, which keeps their (unused) outputs finite and independent of everything else.
+
+    Parallel branches (``q_branch`` [Tq], ``k_branch`` [Tk] int, static): several copies of the same tokens in
+    one sequence, e.g. the conditional and unconditional action tokens of Intent-CFG side by side after one
+    shared prefix. A key of branch ``r >= 0`` is visible only to queries of branch ``r``; keys of branch -1
+    (the shared prefix) to every branch. Each branch then computes exactly what it would alone.
     """
     q_block = jnp.asarray(q_block)
     k_block = jnp.asarray(k_block)
@@ -38,6 +43,11 @@ def attention_mask(q_block, k_block, k_valid, q_valid=None):
     mask = (k_block[:, None, :] <= q_block[:, :, None]) & jnp.asarray(k_valid)[:, None, :]
     if q_valid is not None:
         mask = mask & jnp.asarray(q_valid)[:, :, None]
+    if (q_branch is None) != (k_branch is None):
+        raise ValueError("give both q_branch and k_branch, or neither")
+    if q_branch is not None:
+        qb, kb = np.asarray(q_branch), np.asarray(k_branch)
+        mask = mask & jnp.asarray((kb[None, :] < 0) | (kb[None, :] == qb[:, None]))[None]
     return mask
 
 

@@ -146,11 +146,21 @@ def frame_forward(params, cfg: ModelConfig, batch, memory_tokens, ordering: str,
     Returns a dict with ``hidden`` [B, T, H] (final-normed), ``valid`` [B, T], ``logits`` [B, La, V] (answer
     slots, if the ordering has an answer) and ``velocity`` [B, N, 6] (if it has action tokens).
     """
-    layout = tokens.build_layout(cfg, ordering)
     dtype = nn.DTYPES[cfg.dtype]
     p = nn.cast({k: v for k, v in params.items() if k != "action_stats"}, dtype)
     seg, deep = prefix_embeddings(p, cfg, batch, memory_tokens, dtype)
+    return embedded_forward(p, cfg, batch, ordering, seg, deep, x_t, t, intent_cls)
+
+
+def embedded_forward(p, cfg: ModelConfig, batch, ordering: str, segments: dict, deep, x_t=None, t=None,
+                     intent_cls=None):
+    """The backbone part of :func:`frame_forward`, from the prefix embeddings that :func:`prefix_embeddings`
+    returned (``p`` already cast to the compute dtype). Split out so that a caller running several passes over
+    one frame (the naive sampler's Euler steps) runs the vision tower once."""
+    layout = tokens.build_layout(cfg, ordering)
+    dtype = nn.DTYPES[cfg.dtype]
     b = batch["past_states"].shape[0]
+    seg = dict(segments)
     if "X" in layout.segment:
         seg["X"] = act.embed_actions(p["action"], cfg, x_t.astype(dtype), t, intent_cls)
     x = assemble(layout, seg)

@@ -9,14 +9,18 @@ Cached path (``sample``):
    the cache, its keys/values written back), unless a templated answer is given (``vqa_first`` fast mode).
    The first decoded token is the intent token, which selects the intent embedding when
    ``intent_source="predicted"``.
-3. Euler steps from t = 1 to 0 run only the N action tokens against the immutable cache. With CFG, the
-   conditional and unconditional action tokens are stacked along the batch and share the prefix cache, so one
-   backbone pass per step serves both: v = v_u + s (v_c - v_u).
+3. Euler steps from t = 1 to 0 run only the N action tokens against the immutable cache. With batched CFG
+   the conditional and unconditional action tokens sit side by side in ONE sequence per row (2N query tokens,
+   positions duplicated), and a branch mask (:func:`masks.attention_mask` ``q_branch``/``k_branch``) lets
+   each branch see the prefix and its own tokens only: the math of two separate passes, one backbone pass per
+   step, and the prefix cache is read at its batch size B, never copied per branch. v = v_u + s (v_c - v_u).
+   ``batched_cfg=False`` runs the two branches as two passes over the same cache.
 4. ``action_first``: after denoising, the clean trajectory (x_0 at t = 0) is embedded and cached, and the
    answer is decoded after it, so the commentary sees the trajectory.
 
-``sample_naive`` recomputes the whole sequence at every Euler step and runs CFG as two passes; it is the
-reference for tests and for ``mindvla bench sample``.
+``sample_naive`` is the paper's procedure and the reference for tests and ``mindvla bench sample``: the prefix
+embeddings (vision tower included) once per frame, then the whole sequence through the backbone at every Euler
+step, CFG as two passes.
 """
 
 from __future__ import annotations
@@ -131,15 +135,17 @@ def _select_intent(cfg, batch, intent_source, predicted=None):
 
 
 def _guided(v_fn, x, t, cls, n_uncond, cfg_scale, use_cfg: bool, batched: bool):
-    """Velocity with Intent-CFG. ``v_fn(x, t, cls)`` runs the backbone over the action tokens."""
+    """Velocity with Intent-CFG. ``v_fn(xs, ts, cs)`` evaluates R branches stacked on a leading axis (xs
+    [R, B, N, D], ts and cs [R, B]) and returns their velocities [R, B, N, D]; ``batched`` asks for the
+    conditional and unconditional branches in one call, otherwise they are two calls."""
+    one = lambda c: v_fn(x[None], t[None], c[None])[0]
     if not use_cfg:
-        return v_fn(x, t, cls)
+        return one(cls)
     unc = jnp.full_like(cls, n_uncond)
     if batched:
-        v = v_fn(jnp.concatenate([x, x]), jnp.concatenate([t, t]), jnp.concatenate([cls, unc]))
-        v_c, v_u = jnp.split(v, 2)
+        v_c, v_u = v_fn(jnp.stack([x, x]), jnp.stack([t, t]), jnp.stack([cls, unc]))
     else:
-        v_c, v_u = v_fn(x, t, cls), v_fn(x, t, unc)
+        v_c, v_u = one(cls), one(unc)
     return v_u + cfg_scale * (v_c - v_u)
 
 
@@ -206,18 +212,23 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
     cls = _select_intent(cfg, batch, intent_source, predicted)
     use_cfg = intent_source != "none" and cfg_scale != 1.0
 
-    def v_fn_raw(x, t, c):
-        reps = x.shape[0] // b
-        kv = cache if reps == 1 else {k: jnp.concatenate([v] * reps, axis=1) for k, v in cache.items()}
-        kval = jnp.concatenate([valid[:, :x0_slot]] * reps)
-        mask = attention_mask(layout.blocks[xs], np.concatenate([layout.blocks[:x0_slot], layout.blocks[xs]]),
-                              jnp.concatenate([kval, jnp.ones((x.shape[0], n), bool)], axis=1))
-        tok = act.embed_actions(p["action"], cfg, x.astype(dtype), t, c)
-        ppos = jnp.concatenate([pos[:, :, xs]] * reps, axis=1)
-        h, _ = backbone.forward(p["text"], cfg, tok, ppos, mask, groups, prefix_kv=kv)
-        return act.velocity(p["action"], h)
+    def v_branches(x, t, c):
+        # R branches' action tokens side by side in one sequence per row ([B, R*N], branch-major, positions
+        # repeated): the cache keeps batch B and each branch sees the prefix and its own tokens only.
+        r = x.shape[0]
+        branch = np.repeat(np.arange(r), n)
+        mask = attention_mask(np.tile(layout.blocks[xs], r),
+                              np.concatenate([layout.blocks[:x0_slot], np.tile(layout.blocks[xs], r)]),
+                              jnp.concatenate([valid[:, :x0_slot], jnp.ones((b, r * n), bool)], axis=1),
+                              q_branch=branch, k_branch=np.concatenate([np.full(x0_slot, -1), branch]))
+        tok = act.embed_actions(p["action"], cfg, x.reshape((r * b,) + x.shape[2:]).astype(dtype),
+                                t.reshape(-1), c.reshape(-1))
+        tok = tok.reshape(r, b, n, -1).transpose(1, 0, 2, 3).reshape(b, r * n, -1)
+        g = groups if r == 1 else backbone.groups_for_modalities(cfg, ("A",) * (r * n))
+        h, _ = backbone.forward(p["text"], cfg, tok, jnp.tile(pos[:, :, xs], (1, 1, r)), mask, g, prefix_kv=cache)
+        return act.velocity(p["action"], h.reshape(b, r, n, -1).transpose(1, 0, 2, 3))
 
-    v_fn = lambda x, t: _guided(v_fn_raw, x, t, cls, cfg.action.num_intents, cfg_scale, use_cfg, batched_cfg)
+    v_fn = lambda x, t: _guided(v_branches, x, t, cls, cfg.action.num_intents, cfg_scale, use_cfg, batched_cfg)
     noise = jax.random.normal(k_noise, (b, n, cfg.action.dim), jnp.float32)
     x0 = _euler(v_fn, noise, steps)
     raw = act.denormalize(stats, x0)
@@ -236,20 +247,25 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
 
 def sample_naive(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = "vqa_first",
                  intent_source: str = "gt", cfg_scale: float | None = None, steps: int | None = None):
-    """Reference sampler: the full frame-step is recomputed at every Euler step and CFG runs two passes.
-    The answer (for orderings that have one) is taken from ``batch`` as given."""
+    """Reference sampler, the paper's procedure: the prefix embeddings (the vision tower included) are computed
+    once, then the full frame-step sequence runs through the backbone at every Euler step, and CFG runs as two
+    passes. The answer (for orderings that have one) is taken from ``batch`` as given."""
     steps = steps or cfg.action.euler_steps
     cfg_scale = cfg.action.cfg_scale if cfg_scale is None else cfg_scale
+    dtype = nn.DTYPES[cfg.dtype]
+    p = nn.cast({k: v for k, v in params.items() if k != "action_stats"}, dtype)
+    seg, deep = M.prefix_embeddings(p, cfg, batch, memory_tokens, dtype)
     b = batch["past_states"].shape[0]
     _, k_noise, _ = jax.random.split(rng, 3)
     predicted = _intent_from_tokens(cfg, batch["answer_ids"][:, 1]) if "answer_ids" in batch else None
     cls = _select_intent(cfg, batch, intent_source, predicted)
     use_cfg = intent_source != "none" and cfg_scale != 1.0
 
-    def v_fn_raw(x, t, c):
-        return M.frame_forward(params, cfg, batch, memory_tokens, ordering, x, t, c)["velocity"]
+    def v_branches(x, t, c):  # one full backbone pass per branch
+        return jnp.stack([M.embedded_forward(p, cfg, batch, ordering, seg, deep, x[i], t[i], c[i])["velocity"]
+                          for i in range(x.shape[0])])
 
-    v_fn = lambda x, t: _guided(v_fn_raw, x, t, cls, cfg.action.num_intents, cfg_scale, use_cfg, False)
+    v_fn = lambda x, t: _guided(v_branches, x, t, cls, cfg.action.num_intents, cfg_scale, use_cfg, False)
     noise = jax.random.normal(k_noise, (b, cfg.action.horizon, cfg.action.dim), jnp.float32)
     x0 = _euler(v_fn, noise, steps)
     raw = act.denormalize(params["action_stats"], x0)
