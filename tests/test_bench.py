@@ -29,3 +29,53 @@ def test_bench_sample_refuses_disagreeing_samplers():
     assert sample.disagreements([row], 1e-3) == []
     bad = sample.disagreements([dict(row, diff_batched=0.5), dict(row, diff_cached=float("nan"))], 1e-3)
     assert len(bad) == 2 and "batched vs naive" in bad[0] and "cached vs naive" in bad[1]
+
+
+def test_matmul_flops_counts_scan_bodies_by_their_length():
+    """XLA's cost analysis counts a loop body once; the jaxpr count multiplies it by the trip count."""
+    import jax
+    import jax.numpy as jnp
+
+    from mindvla_jax.bench import flops
+
+    x = jnp.ones((32, 32))
+    one = 2 * 32 ** 3
+    loop = lambda x: jax.lax.fori_loop(0, 10, lambda i, y: y @ x, x)
+    nested = lambda x: jax.lax.scan(lambda c, _: (loop(c), None), x, None, length=3)[0]
+    assert flops.matmul_flops(lambda x: x @ x, x)["flops"] == one
+    assert flops.matmul_flops(loop, x)["flops"] == 10 * one
+    assert flops.matmul_flops(nested, x)["flops"] == 30 * one
+    assert flops.xla_flops(jax.jit(loop).lower(x).compile()) < 2 * one  # why the jaxpr count exists
+    grad = flops.matmul_flops(jax.grad(lambda x: jnp.sum(x @ x)), x)["flops"]
+    assert grad == 3 * one  # forward, and one matmul per operand backward
+    while_ = lambda x: jax.lax.while_loop(lambda c: c[0] < 5, lambda c: (c[0] + 1, c[1] @ x), (0, x))[1]
+    assert flops.matmul_flops(while_, x) == {"flops": one, "unknown_loops": 1}
+
+
+def test_parse_overrides():
+    from mindvla_jax.bench import train
+
+    assert train.parse_overrides(["dtype=bfloat16", "text.num_layers=4", "text.mrope_section=[8,4,4]"]) == (
+        ("dtype", "bfloat16"), ("text", {"num_layers": 4, "mrope_section": (8, 4, 4)}))
+    with pytest.raises(ValueError, match="FIELD=VALUE"):
+        train.parse_overrides(["text.num_layers"])
+
+
+@pytest.mark.slow
+def test_bench_train_rows_are_finite_and_positive(tmp_path, capsys):
+    import math
+
+    from mindvla_jax.bench import train
+
+    tcfg = train.train_config("tiny", batch=2, window=1, microbatches=1, ordering=None)
+    res = train.run(tcfg, reps=1, peak_n=128)
+    step, hf = res["train_step"], res["backbone_vs_hf"]
+    for v in (*res["peak_flops_per_s"].values(), step["step_s"], step["matmul_flops"], step["xla_flops"],
+              step["mfu_vs_float32_peak"], step["mfu_vs_bfloat16_peak"], hf["ours_s"], hf["hf_s"],
+              hf["hf_over_ours"]):
+        assert math.isfinite(v) and v > 0
+    assert hf["params_ours"] == hf["params_hf"] and hf["hidden_rel_diff"] < 1e-4
+    assert hf["torch_threads"] == res["jax_threads"]
+    train.print_result(res)
+    out = capsys.readouterr().out
+    assert "MFU" in out and "HF / ours" in out

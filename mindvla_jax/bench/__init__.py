@@ -8,6 +8,7 @@ import sys
 BENCHMARKS = {
     "sample": ("mindvla_jax.bench.sample", "naive vs cached vs cached+batched-CFG sampling latency, per ordering"),
     "stream": ("mindvla_jax.bench.stream", "per-frame time and peak memory of streaming over 4/16/64 frames"),
+    "train": ("mindvla_jax.bench.train", "train-step MFU vs the matmul peak; backbone fwd+bwd vs HF transformers"),
 }
 
 
