@@ -79,3 +79,16 @@ def test_bench_train_rows_are_finite_and_positive(tmp_path, capsys):
     train.print_result(res)
     out = capsys.readouterr().out
     assert "MFU" in out and "HF / ours" in out
+
+
+def test_bench_gpu_refuses_without_a_gpu_and_unknown_phases(tmp_path, capsys):
+    import jax
+
+    from mindvla_jax.bench import gpu
+
+    if jax.devices()[0].platform == "gpu":
+        pytest.skip("a GPU is present")
+    assert gpu.cli(["--require-gpu", "--workdir", str(tmp_path)]) == 2
+    assert "not a GPU" in capsys.readouterr().err
+    assert gpu.cli(["--quick", "--phases", "latency,bogus", "--workdir", str(tmp_path)]) == 2
+    assert "bogus" in capsys.readouterr().err

@@ -233,6 +233,23 @@ def test_decoded_answer_then_actions_equal_full_recompute(setup):
     np.testing.assert_allclose(a["action_norm"], n["action_norm"], atol=1e-5 * float(jnp.abs(n["action_norm"]).max()))
 
 
+
+@pytest.mark.slow
+def test_answer_length_limit_may_be_traced(setup):
+    """One executable serves every decoding limit: limit 2 stops after one decoded token, limit La decodes
+    what the static default decodes."""
+    params, _, batch, mem = setup
+    rng = jax.random.PRNGKey(3)
+    f = jax.jit(lambda p, b, m, r, n: sampling.sample(p, CFG, b, m, r, ordering="vqa_only", intent_source="none",
+                                                      max_answer_len=n))
+    short, full = f(params, batch, mem, rng, 2), f(params, batch, mem, rng, CFG.tokens.answer_len)
+    ref = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="vqa_only",
+                                                     intent_source="none"))(params, batch, mem, rng)
+    assert (np.asarray(short["answer_mask"]).sum(-1) <= 2).all()
+    np.testing.assert_array_equal(full["answer_ids"], ref["answer_ids"])
+    np.testing.assert_array_equal(full["answer_mask"], ref["answer_mask"])
+    assert np.asarray(full["answer_mask"]).sum() > np.asarray(short["answer_mask"]).sum()
+
 @pytest.mark.slow
 def test_cfg_scale_one_and_batched_cfg(setup):
     params, _, batch, mem = setup

@@ -222,7 +222,8 @@ def run(tcfg, reps: int = 3, peak_n: int = 2048, mfu: bool = True, hf: bool = Tr
 
 
 def print_result(r: dict, hf_tol: float = 1e-4) -> None:
-    print(f"bench train: device={r['device']} ({r['platform']}), {r['jax_threads']} XLA CPU threads")
+    threads = f", {r['jax_threads']} XLA CPU threads" if r["platform"] == "cpu" else ""
+    print(f"bench train: device={r['device']} ({r['platform']}){threads}")
     if "train_step" in r:
         _print_mfu(r)
     if "backbone_vs_hf" in r:

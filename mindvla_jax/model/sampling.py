@@ -72,11 +72,13 @@ def _decode_answer(p, cfg, layout, cache, valid, rng, temperature, max_len):
     """Greedy/temperature decoding into the answer slots. ``cache`` covers slots [0, A_start); ``valid`` [B, T]
     is the full-layout validity (answer slots beyond the start are filled in here).
 
+    ``max_len`` (None = La) may be a traced integer: one executable serves every length limit.
+
     Returns (answer_ids [B, La], answer_mask [B, La], cache over [0, A_end), valid)."""
     tk = cfg.tokens
     a0, la = layout.segment["A"]
     b = valid.shape[0]
-    max_len = min(max_len or la, la)
+    max_len = la if max_len is None else jnp.minimum(max_len, la)
     ids = jnp.full((b, la), tk.pad_id, jnp.int32).at[:, 0].set(tk.answer_start_id)
     amask = jnp.zeros((b, la), bool).at[:, 0].set(True)
     valid = valid.at[:, a0:a0 + la].set(amask)
