@@ -15,7 +15,8 @@ Two comparisons, one process:
   ``Qwen3VLTextModel`` (PyTorch, CPU, fp32) holding the same weights (written through
   :func:`mindvla_jax.hf.weights.write_weights`); their hidden states must agree (``--hf-tol``) before the
   ratio is printed.
-  torch runs with as many intra-op threads as XLA's CPU client (one per schedulable core).
+  torch runs with as many intra-op threads as XLA's CPU client (one per schedulable core), and with
+  ``OMP_WAIT_POLICY=PASSIVE`` unless set otherwise (spinning OpenMP workers are ~10x slower on shared cores).
 
 Results are written to ``WORKDIR/bench_train.json``.
 """
@@ -141,7 +142,12 @@ def _hf_text_model(cfg: C.ModelConfig, params):
     return model.to(torch.float32).train()
 
 
-def backbone_row(cfg: C.ModelConfig, batch: int, seq: int, reps: int, threads: int) -> dict:
+def backbone_row(cfg: C.ModelConfig, batch: int, seq: int, reps: int, threads: int, peak_n: int = 2048) -> dict:
+    # Spinning OpenMP workers make torch ~10x slower on a machine whose cores other work shares (measured on
+    # 2 shared cores: 35 ms passive vs 400 ms spinning, 2 threads); XLA's pool does not spin that way. Takes
+    # effect only if torch is not imported yet; the policy in force is recorded.
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
     from mindvla_jax.model import backbone
@@ -191,6 +197,9 @@ def backbone_row(cfg: C.ModelConfig, batch: int, seq: int, reps: int, threads: i
         hf_step()
         times.append(time.perf_counter() - t0)
     hf_s = statistics.median(times)
+    a = torch.randn(peak_n, peak_n)
+    torch.matmul(a, a)
+    best = min(_median_s(lambda: torch.matmul(a, a), 1) for _ in range(5))
     n_ours = sum(int(np.prod(v.shape)) for v in jax.tree.leaves(trained))
     n_hf = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("embed_tokens"))
     return {"batch": batch, "seq": seq, "hidden": cfg.hidden, "layers": cfg.text.num_layers, "dtype": "float32",
@@ -198,7 +207,10 @@ def backbone_row(cfg: C.ModelConfig, batch: int, seq: int, reps: int, threads: i
             "loss_rel_diff": abs(ours_loss - hf_loss) / max(abs(hf_loss), 1e-30),
             "hidden_rel_diff": float(np.abs(ours_h - hf_h).max() / np.abs(hf_h).max()),
             "ours_s": ours_s, "hf_s": hf_s, "hf_over_ours": hf_s / ours_s, "torch_threads": threads,
-            "hf_attention": model.config._attn_implementation, "torch_version": torch.__version__}
+            "hf_attention": model.config._attn_implementation, "torch_version": torch.__version__,
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
+            "torch_matmul_peak_flops_per_s": 2.0 * peak_n ** 3 / best, "peak_n": peak_n,
+            "jax_matmul_peak_flops_per_s": F.matmul_peak(peak_n, jnp.float32)}
 
 
 # ------------------------------------------------------------------------------------------------ run
@@ -217,7 +229,7 @@ def run(tcfg, reps: int = 3, peak_n: int = 2048, mfu: bool = True, hf: bool = Tr
     if hf:
         cfg = tcfg.model_config()
         seq = hf_seq or tokens.build_layout(cfg, tcfg.orderings[0]).length
-        out["backbone_vs_hf"] = backbone_row(cfg, hf_batch or tcfg.micro_batch, seq, reps, threads)
+        out["backbone_vs_hf"] = backbone_row(cfg, hf_batch or tcfg.micro_batch, seq, reps, threads, peak_n)
     return out
 
 
@@ -252,12 +264,15 @@ def _print_hf(h: dict, tol: float) -> None:
           f"{1e3 * h['hf_s']:>9.2f} ms   loss {h['loss_hf']:.6g}")
     print(f"  same function: hidden states differ by {h['hidden_rel_diff']:.1e} (max |diff| / max |h|), "
           f"losses by {h['loss_rel_diff']:.1e} (relative)")
+    print(f"  fp32 matmul peak ({h['peak_n']}^3) in the same process: torch {h['torch_matmul_peak_flops_per_s'] / 1e9:.1f}"
+          f" GFLOP/s, XLA {h['jax_matmul_peak_flops_per_s'] / 1e9:.1f} GFLOP/s (the libraries' GEMMs, apart from "
+          "the models)")
     if not h["hidden_rel_diff"] <= tol:
         print(f"  no ratio: the hidden states differ by more than --hf-tol {tol:g}, so the two sides are not the same "
               "model")
         return
     print(f"  HF / ours = {h['hf_over_ours']:.2f}x  (torch.set_num_threads({h['torch_threads']}) = XLA's "
-          f"CPU threads, so both use the same cores)")
+          f"CPU threads, so both use the same cores; OMP_WAIT_POLICY={h['omp_wait_policy'] or 'unset'})")
 
 
 def cli(argv: list[str]) -> int:
