@@ -13,7 +13,9 @@ Cached path (``sample``):
    the conditional and unconditional action tokens sit side by side in ONE sequence per row (2N query tokens,
    positions duplicated), and a branch mask (:func:`masks.attention_mask` ``q_branch``/``k_branch``) lets
    each branch see the prefix and its own tokens only: the math of two separate passes, one backbone pass per
-   step, and the prefix cache is read at its batch size B, never copied per branch. v = v_u + s (v_c - v_u).
+   step, and the prefix cache keeps its batch size B instead of being duplicated per branch (what remains is
+   ``backbone.forward``'s own join of cache and new keys, once per layer, as in every cached pass).
+   v = v_u + s (v_c - v_u).
    ``batched_cfg=False`` runs the two branches as two passes over the same cache.
 4. ``action_first``: after denoising, the clean trajectory (x_0 at t = 0) is embedded and cached, and the
    answer is decoded after it, so the commentary sees the trajectory.
