@@ -14,7 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("mindvla_jax.commands.eval", "evaluate a trained work directory: RFS, ADE, language, intent"),
     "data": ("mindvla_jax.data.cli", "synthetic data (`data synth`) and frame inspection (`data inspect`)"),
     "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`"),
-    "config": ("mindvla_jax.config_cli", "print a model or training preset"),
+    "config": ("mindvla_jax.commands.config", "print a model or training preset"),
 }
 
 

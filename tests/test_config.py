@@ -26,3 +26,23 @@ def test_validation_names_field():
                                                           intermediate_size=(None, None)))
     with pytest.raises(C.ConfigError, match="unknown model preset"):
         C.get_model_config("nope")
+
+
+def test_mindvla_config_prints_every_preset(capsys):
+    """`mindvla config NAME` for every model and training preset: exit 0 and JSON that rebuilds the config."""
+    import json
+
+    from mindvla_jax.commands.config import cli
+    from mindvla_jax.train import config as TC
+
+    for name in sorted(set(C.MODEL_PRESETS) - set(TC.TRAIN_PRESETS)):
+        assert cli([name]) == 0
+        assert C.from_dict(C.ModelConfig, json.loads(capsys.readouterr().out)) == C.get_model_config(name)
+    for name in sorted(TC.TRAIN_PRESETS):
+        assert cli([name]) == 0
+        out = json.loads(capsys.readouterr().out)
+        tcfg = TC.get_train_config(name)
+        assert TC.from_dict(out["train"]) == tcfg
+        assert C.from_dict(C.ModelConfig, out["model"]) == tcfg.model_config()
+    assert cli(["no-such-preset"]) == 2
+    assert "training presets" in capsys.readouterr().err

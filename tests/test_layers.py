@@ -19,7 +19,7 @@ ALLOWED = {
     "streaming": {"model", "memory"},
     "train": {"streaming", "model", "memory", "data"},
     "evaluation": {"streaming", "model", "memory", "data", "metrics"},
-    "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train"},
+    "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf"},
     "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics"},
 }
 

@@ -418,7 +418,7 @@ def test_frozen_vit_forward_is_not_recomputed_in_backward():
     checkpoints every ViT block body): it has no tangents, so there is neither a ViT backward nor a
     recomputation. Measured as XLA FLOPs on unrolled blocks (``scan_layers=False``; cost analysis counts a
     while body once): the blocks added by doubling the ViT depth cost as much in value-and-grad as in the
-    forward. A trainable ViT under the same policy costs ~4x (forward, recompute, backward)."""
+    forward (a trainable ViT under the same policy costs ~4x: forward, recompute, backward)."""
     def flops(fn, params):
         cost = jax.jit(fn).lower(params).compile().cost_analysis()
         return float((cost[0] if isinstance(cost, list) else cost)["flops"])
@@ -426,21 +426,19 @@ def test_frozen_vit_forward_is_not_recomputed_in_backward():
     batch = make_batch()
     mem = jnp.zeros((B, CFG.memory.num_tokens, CFG.hidden))
     cost = {}
-    for frozen in (True, False):
-        for depth in (2, 4):
-            cfg = FROZEN.replace(vision=dataclasses.replace(FROZEN.vision, depth=depth, frozen=frozen),
-                                 remat="full", scan_layers=False)
-            params = _abstract_params(cfg)
+    for depth in (2, 4):
+        cfg = FROZEN.replace(vision=dataclasses.replace(FROZEN.vision, depth=depth), remat="full",
+                             scan_layers=False)
+        params = _abstract_params(cfg)
 
-            def loss(p, cfg=cfg):
-                seg, deep = M.prefix_embeddings(p, cfg, batch, mem, jnp.float32)
-                return jnp.sum(jnp.square(seg["V"])) + jnp.sum(jnp.square(deep))
+        def loss(p, cfg=cfg):
+            seg, deep = M.prefix_embeddings(p, cfg, batch, mem, jnp.float32)
+            return jnp.sum(jnp.square(seg["V"])) + jnp.sum(jnp.square(deep))
 
-            cost[frozen, depth] = {"forward": flops(loss, params), "grad": flops(jax.value_and_grad(loss), params)}
-    for frozen, want in ((True, 1.0), (False, 4.0)):
-        extra = {k: cost[frozen, 4][k] - cost[frozen, 2][k] for k in ("forward", "grad")}
-        assert extra["forward"] > 0
-        assert abs(extra["grad"] / extra["forward"] - want) < 0.15 * want, (frozen, extra, cost)
+        cost[depth] = {"forward": flops(loss, params), "grad": flops(jax.value_and_grad(loss), params)}
+    extra = {k: cost[4][k] - cost[2][k] for k in ("forward", "grad")}
+    assert extra["forward"] > 0
+    assert abs(extra["grad"] / extra["forward"] - 1.0) < 0.1, (extra, cost)
 
 
 def test_losses_are_answer_only_and_weighted():

@@ -3,6 +3,8 @@ and in gradients; remat changes neither; a checkpoint of the old unscanned layou
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -99,3 +101,45 @@ def test_old_unscanned_checkpoint_is_named():
     assert "UNSCANNED" in problems[0] and "layers.layer_<i>" in problems[0] and "blocks.block_<i>" in problems[0]
     assert any("missing in checkpoint: text.layers.group_0.q_proj.kernel" in p for p in problems)
     assert not any("UNSCANNED" in p for p in tree_diff(target, target))
+
+
+def _window_loss_flops(cfg):
+    """XLA FLOPs of a training window's loss and of its value-and-grad (the ``tiny`` preset unrolls its
+    layers and frames, so cost analysis, which counts a while body once, sees all of them)."""
+
+    from mindvla_jax import memory as mem
+    from mindvla_jax import streaming
+    from mindvla_jax.train import step as ST
+    from mindvla_jax.train.source import random_windows
+
+    assert not cfg.scan_layers
+    params = jax.eval_shape(lambda k: streaming.init_params(k, cfg)[0], jax.random.PRNGKey(0))
+    w = jax.tree.map(jnp.asarray, random_windows(cfg, np.random.default_rng(0), 2, 2))
+    w.pop("reset", None)
+    w["rng"] = ST.frame_keys(jax.random.PRNGKey(0), 2, 2)
+    ch = mem.empty_channel(cfg, 2)
+
+    def loss(p):
+        s, _ = streaming.window_loss(p, cfg, w, ch, "vqa_first")
+        return s["ar_sum"] + s["fm_sum"]
+
+    def flops(fn):
+        c = jax.jit(fn).lower(params).compile().cost_analysis()
+        return float((c[0] if isinstance(c, list) else c)["flops"])
+
+    return flops(loss), flops(jax.value_and_grad(loss))
+
+
+@pytest.mark.slow
+def test_full_remat_recomputes_each_layer_at_most_once():
+    """A property of the compiled program, not a timing: with the paper's frozen ViT, the gradient program of
+    a memory-on training window costs at most 3.5 forwards under ``remat="full"``, and full remat adds at
+    most one forward over no remat (each layer body is recomputed once; the nested per-frame checkpoint this
+    replaced cost 4.24 forwards at 2B)."""
+    tiny = C.get_model_config("tiny")
+    frozen = tiny.replace(vision=dataclasses.replace(tiny.vision, frozen=True))
+    fwd_none, grad_none = _window_loss_flops(frozen)
+    fwd_full, grad_full = _window_loss_flops(frozen.replace(remat="full"))
+    assert abs(fwd_full / fwd_none - 1) < 1e-6
+    assert 3.0 < grad_full / fwd_full <= 3.5, (grad_full / fwd_full, grad_none / fwd_none)
+    assert 0 < grad_full - grad_none <= fwd_full

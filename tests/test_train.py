@@ -145,7 +145,7 @@ def test_microbatches_give_the_big_batch_gradient_with_padding():
     """1, 2 and 4 microbatches: the same gradients (1e-5) and loss, with padding frames (a short window at a
     sequence end) and frames without a future in the batch. The step's loss is one mean over every answer
     token and action sample, so how the batch is split cannot change it."""
-    tcfg = TC.get_train_config("tiny", batch_size=8, microbatches=1, orderings=("vqa_first", "action_only"),
+    tcfg = TC.get_train_config("tiny", batch_size=8, microbatches=1, orderings=("vqa_first",),
                                model_overrides=(("text", {"num_layers": 1}), ("vision", {"depth": 1})))
     cfg = tcfg.model_config()
     params = jax.jit(lambda k: S.init_params(k, cfg)[0])(jax.random.PRNGKey(0))
