@@ -67,8 +67,9 @@ def test_bench_train_rows_are_finite_and_positive(tmp_path, capsys):
 
     from mindvla_jax.bench import train
 
-    tcfg = train.train_config("tiny", batch=2, window=1, microbatches=1, ordering=None)
-    res = train.run(tcfg, reps=1, peak_n=128)
+    # The tiny preset as trained: its step executable is the one the training tests compile (shared cache).
+    tcfg = train.train_config("tiny", batch=None, window=None, microbatches=None, ordering=None)
+    res = train.run(tcfg, reps=1, peak_n=128, hf_batch=2, hf_seq=16)
     step, hf = res["train_step"], res["backbone_vs_hf"]
     for v in (*res["peak_flops_per_s"].values(), step["step_s"], step["matmul_flops"], step["xla_flops"],
               step["mfu_vs_float32_peak"], step["mfu_vs_bfloat16_peak"], hf["ours_s"], hf["hf_s"],

@@ -88,21 +88,32 @@ def train_config(preset: str, batch: int | None, window: int | None, microbatche
 
 # ---------------------------------------------------------------------------------------------- MFU
 def train_step_row(tcfg, reps: int) -> dict:
+    """The real train step (``jit_train_step`` on a one-device mesh: the shardings and donation of training,
+    so its executable is the trainer's) timed over ``reps`` steps, with its FLOPs counted two ways."""
     from mindvla_jax.bench.stream import synthetic_window
+    from mindvla_jax.sharding import make_mesh
     from mindvla_jax.train import state as S
     from mindvla_jax.train import step as ST
 
     cfg = tcfg.model_config()
-    state = jax.jit(lambda k: S.init_state(cfg, tcfg, k))(jax.random.key(0))
+    mesh = make_mesh(devices=jax.devices()[:1])
+    abstract = S.abstract_state(cfg, tcfg)
+    shardings = S.state_shardings(cfg, tcfg, mesh, abstract)
+    box = {"state": S.create_state(cfg, tcfg, mesh, shardings)}
     batch = {k: jnp.asarray(v) for k, v in synthetic_window(cfg, tcfg.batch_size, tcfg.frames_per_step).items()}
     batch["reset"] = jnp.zeros((tcfg.batch_size,), bool)
-    fn = ST.make_train_step(cfg, tcfg, state["params"])
-    rng = jax.random.key(2)
+    rng = np.asarray(jax.random.key_data(jax.random.key(2)), np.uint32)
+    step_fn = ST.jit_train_step(cfg, tcfg, mesh, shardings, abstract["params"])
     t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(state, batch, rng).compile()
+    compiled = step_fn.lower(box["state"], batch, rng).compile()
     compile_s = time.perf_counter() - t0
-    counted = F.matmul_flops(fn, state, batch, rng)
-    step_s = _median_s(lambda: compiled(state, batch, rng), reps)
+
+    def one():
+        box["state"], metrics = compiled(box["state"], batch, rng)  # the state is donated: thread it
+        return metrics
+
+    counted = F.matmul_flops(ST.make_train_step(cfg, tcfg, abstract["params"]), abstract, batch, rng)
+    step_s = _median_s(one, reps)
     return {"train_preset": tcfg.name, "model": tcfg.model, "dtype": cfg.dtype, "remat": cfg.remat,
             "batch": tcfg.batch_size, "frames": tcfg.frames_per_step, "microbatches": tcfg.microbatches,
             "orderings": list(tcfg.orderings), "tokens_per_step": ST.tokens_per_step(cfg, tcfg),

@@ -229,7 +229,8 @@ def loss_masks(batch):
     """(flow-matching weight [..., B], answer-token weight [..., B, La - 1]) of a batch: a sample's action loss
     counts where it has a logged future and is a real frame; an answer token counts where it is a real token
     of a real frame (slot k predicts token k + 1, so token 0, the answer start, is never a target)."""
-    ok = batch["valid"].astype(bool)
+    lead = batch["past_states"].shape[:-2]
+    ok = batch["valid"].astype(bool) if "valid" in batch else jnp.ones(lead, bool)
     fm = batch["has_future"].astype(bool) & ok if "has_future" in batch else ok
     ar = batch["answer_mask"][..., 1:].astype(bool) & ok[..., None]
     return fm.astype(jnp.float32), ar.astype(jnp.float32)

@@ -166,9 +166,9 @@ class TrainConfig:
 
 
 def _tiny() -> TrainConfig:
-    # One ordering keeps the test compiles affordable on CPU (each ordering is its own token layout, i.e. its
-    # own backbone graph); two microbatches of 8 exercise gradient accumulation and split over 8 devices.
-    return TrainConfig(name="tiny", model="tiny", data="random", batch_size=16, microbatches=2, window=2, steps=6,
+    # One ordering and one microbatch keep the test compiles affordable on CPU (each ordering is its own token
+    # layout, i.e. its own backbone graph; accumulation is tested on its own); 8 rows split over 8 devices.
+    return TrainConfig(name="tiny", model="tiny", data="random", batch_size=8, microbatches=1, window=2, steps=6,
                        lr=1e-3, warmup_steps=2, orderings=("vqa_first",), stats_windows=16, checkpoint_every=3,
                        log_every=1, eval_sequences=0)
 
@@ -184,15 +184,15 @@ def _synth_tiny() -> TrainConfig:
 
 
 def _wod_qwen3vl_2b() -> TrainConfig:
-    # 8 x H200 in the paper (ZeRO-2 there; `sharding="zero2"` is that, the default fsdp mode also shards the
-    # parameters: docs/training.md "Sharding modes" says when each wins). A microbatch of
+    # 8 x H200 in the paper, with DeepSpeed ZeRO-2: `sharding="zero2"` is that scheme, and for 2B it is also the
+    # cheaper one (one all-gather per step; lower dry-run peak, docs/training.md "Sharding"). A microbatch of
     # 32 windows puts one window of every ordering on each of the 8 devices.
     # Streaming: windows of 4 frames 0.5 s apart (gradient through 1.5 s of the channel), state carried over
     # the whole ~20 s segment.
     return TrainConfig(name="wod-qwen3vl-2b", model="qwen3vl-2b", data="wod", data_dir="data/wod_e2e",
                        batch_size=64, window=4, frame_step_s=0.5, microbatches=2, steps=50_000, lr=1e-4, warmup_steps=1000,
                        stats_windows=2048, log_every=20, checkpoint_every=1000, eval_every=5000,
-                       eval_sequences=64, mesh="fsdp=8")
+                       eval_sequences=64, mesh="fsdp=8", sharding="zero2")
 
 
 TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "wod-qwen3vl-2b": _wod_qwen3vl_2b}
