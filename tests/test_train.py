@@ -59,7 +59,7 @@ def test_nested_model_overrides_and_errors():
     with pytest.raises(ConfigError, match="MemoryConfig has no field"):
         TC.get_train_config("tiny", model_overrides=(("memory", {"nope": 1}),)).model_config()
     with pytest.raises(ConfigError, match="`microbatches`"):
-        TC.get_train_config("tiny", batch_size=15)
+        TC.get_train_config("tiny", batch_size=15, microbatches=2)
     with pytest.raises(ConfigError, match="`orderings`"):
         TC.get_train_config("tiny", orderings=("vqa_first", "sideways"))
     with pytest.raises(ConfigError, match="`batch_size`"):

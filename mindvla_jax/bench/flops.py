@@ -81,3 +81,18 @@ def matmul_peak(n: int = 2048, dtype=jnp.float32, reps: int = 5) -> float:
         jax.block_until_ready(f(a, a))
         best = min(best, time.perf_counter() - t0)
     return 2.0 * n ** 3 / best
+
+
+def median_seconds(fn, reps: int, warmup: bool = True) -> float:
+    """Median wall seconds of ``fn()`` (blocked until ready) over ``reps`` calls, after one warm-up call."""
+    import statistics
+    import time
+
+    if warmup:
+        jax.block_until_ready(fn())
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)

@@ -25,7 +25,6 @@ import argparse
 import dataclasses
 import json
 import os
-import statistics
 import sys
 import time
 
@@ -40,12 +39,9 @@ PAPER = {"latency_ms": 103.0, "decode_ms_per_token": 30.4}
 
 def _timed(fn, reps: int) -> float:
     """Median seconds per call of an already warmed-up function."""
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    from mindvla_jax.bench.flops import median_seconds
+
+    return median_seconds(fn, reps, warmup=False)
 
 
 def _compile(jitted, *args):

@@ -40,13 +40,7 @@ from mindvla_jax.bench import flops as F
 
 
 def _median_s(fn, reps: int) -> float:
-    jax.block_until_ready(fn())  # warm-up
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return F.median_seconds(fn, reps)
 
 
 def jax_threads() -> int:

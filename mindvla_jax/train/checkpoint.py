@@ -90,7 +90,24 @@ class CheckpointCorruptError(ValueError):
 
 
 # ------------------------------------------------------------------------------------------------- assets
-class AssetsHandler:
+class _PlainHandler:
+    """The parts of orbax's handler protocol that this project's own items (assets, checksums) do not use."""
+
+    def metadata(self, directory):
+        return None
+
+    def finalize(self, directory):
+        pass
+
+    def close(self):
+        pass
+
+    @classmethod
+    def typestr(cls):
+        return f"{cls.__module__}.{cls.__qualname__}"
+
+
+class AssetsHandler(_PlainHandler):
     """Writes the run's assets (JSON dicts and a tokenizer directory) from the primary process only."""
 
     def save(self, directory: epath.Path, args: "AssetsSave"):
@@ -113,18 +130,6 @@ class AssetsHandler:
     def structure(self, directory):
         return None
 
-    def metadata(self, directory):
-        return None
-
-    def finalize(self, directory):
-        pass
-
-    def close(self):
-        pass
-
-    @classmethod
-    def typestr(cls):
-        return f"{cls.__module__}.{cls.__qualname__}"
 
 
 @ocp.args.register_with_handler(AssetsHandler, for_save=True)
@@ -222,7 +227,7 @@ def host_shards(items: dict[str, Any]) -> dict[str, dict]:
     return out
 
 
-class ChecksumsHandler(ocp.AsyncCheckpointHandler):
+class ChecksumsHandler(_PlainHandler, ocp.AsyncCheckpointHandler):
     """Writes this process's ``process_<i>-of-<n>.json`` (crc32c per owned shard) in the background commit."""
 
     def _write(self, directory: Path, arrays: dict[str, dict]) -> None:
@@ -246,18 +251,6 @@ class ChecksumsHandler(ocp.AsyncCheckpointHandler):
     def restore(self, directory: epath.Path, args: "ChecksumsRestore" = None) -> dict | None:
         return read_checksums(Path(directory).parent)
 
-    def metadata(self, directory):
-        return None
-
-    def finalize(self, directory):
-        pass
-
-    def close(self):
-        pass
-
-    @classmethod
-    def typestr(cls):
-        return f"{cls.__module__}.{cls.__qualname__}"
 
 
 @ocp.args.register_with_handler(ChecksumsHandler, for_save=True)
