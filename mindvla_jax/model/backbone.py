@@ -33,7 +33,7 @@ import numpy as np
 
 from mindvla_jax import nn
 from mindvla_jax.config import ModelConfig
-from mindvla_jax.model import rope
+from mindvla_jax.model import attention, rope
 from mindvla_jax.sharding import constrain
 
 Groups = tuple[tuple[int, ...], ...] | None
@@ -111,6 +111,13 @@ def attend(q, k, v, mask, scale: float):
     return out.reshape(b, tq, nq, d).astype(q.dtype)
 
 
+def _attention(dtype):
+    """The fused kernel (``jax.nn.dot_product_attention``, cuDNN) where the backend has one for ``dtype``
+    (a GPU in bf16/fp16, :mod:`mindvla_jax.model.attention`), else :func:`attend`: same contract, same
+    numbers (tests/test_attention.py)."""
+    return attention.dot_product_attention if attention.choose_implementation(dtype) == "cudnn" else attend
+
+
 def _split(x, groups: Groups):
     if groups is None:
         return [x]
@@ -160,7 +167,7 @@ def _layer(lp: nn.Params, cfg: ModelConfig, x, cos, sin, mask, groups: Groups, p
             outs.append(None)
             continue
         p = lp[f"group_{g}"]
-        o = attend(qs[g], k_all, v_all, masks[g], d ** -0.5)
+        o = _attention(qs[g].dtype)(qs[g], k_all, v_all, masks[g], d ** -0.5)
         xg = xg + nn.dense(p["o_proj"], o.reshape(b, xg.shape[1], -1))
         hg = nn.rms_norm(p["post_attn_norm"], xg, eps)
         mp = p["mlp"]
