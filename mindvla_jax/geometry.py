@@ -5,6 +5,15 @@ A pose is an array ``[..., 3] = (x, y, yaw)``: the ego frame expressed in a pare
 ``p_parent = R(yaw) @ p_local + (x, y)``. Every function is pure, broadcasts over leading axes, and works on
 numpy arrays (numpy out, for the data pipeline) and on JAX arrays inside ``jit`` (JAX out).
 
+**Stitching at a standstill.** Two clips are joined by the points they share. When the car stands still those
+points all coincide, the rigid fit's rotation is noise, and so is every pose after the join, while the
+alignment residual stays at the noise level: the residual cannot tell. A join therefore also estimates how
+well its points determine the rotation (:class:`Join`: the spread of the shared points, the noise the residual
+implies, the yaw's standard error) and mixes in the *carried heading*: a car does not turn in place, so its
+heading changes by at most ``MAX_CURVATURE`` radians per metre travelled. At a standstill the carried heading
+decides the yaw and the translation is solved alone; in motion the points decide; in between, the two are
+weighted by their inverse variances (:func:`solve_join`).
+
 The paper writes the relative transform as ``T_{j->i} = P_i P_j^{-1}`` with ``P`` mapping world coordinates into
 the ego frame; our pose is the inverse of that ``P``, so the same transform is
 ``relative_transform(pose_i, pose_j) = inverse(pose_i) o pose_j``: it maps coordinates in frame j to frame i.
@@ -12,6 +21,7 @@ the ego frame; our pose is the inverse of that ``P``, so the same transform is
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import jax
@@ -98,15 +108,156 @@ def fit_rigid(src, dst):
     return pose, residual
 
 
-def recover_pose_chain(clip_trajectories: Sequence[np.ndarray], overlap: int):
+# A passenger car's tightest turn has a radius of about 5 m: its heading changes by at most 0.2 rad per metre
+# travelled. This bounds how far the heading carried across a join can be off.
+MAX_CURVATURE = 0.2
+# The smallest position noise assumed (m): float32 storage of coordinates of ~100 m.
+NOISE_FLOOR = 1e-5
+# The smallest velocity noise assumed (m/s) where logged velocities join the yaw estimate.
+VEL_NOISE_FLOOR = 1e-3
+# Heading priors never claim to be better than this (rad).
+_PRIOR_FLOOR = 1e-4
+
+
+@dataclasses.dataclass(frozen=True)
+class Join:
+    """One solved join: ``pose`` [3] maps the source clip's frame into the destination's; ``residual`` the max
+    alignment error (m); ``spread`` sqrt(sum |p_i - mean|^2) of the shared points (m), the rotation's lever
+    arm (0 at a standstill); ``noise`` the per-coordinate noise the residual implies (m); ``yaw_sigma`` the
+    standard error of the solved yaw (rad); ``carried`` the weight of the carried heading in it (0: the points
+    decide, 1: the heading is carried and only the translation is fitted)."""
+
+    pose: np.ndarray
+    residual: float
+    spread: float
+    noise: float
+    yaw_sigma: float
+    carried: float
+
+
+def _yaw_fit(a: np.ndarray, b: np.ndarray, floor: float) -> tuple[float, float, float]:
+    """Yaw ``theta`` rotating vectors a [N, 2] onto b, its information (1 / variance) and the per-coordinate
+    noise its residual implies (at least ``floor``)."""
+    cross, dot = np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)
+    theta = float(np.arctan2(cross, dot))
+    c, s = np.cos(theta), np.sin(theta)
+    res = np.stack([c * a[:, 0] - s * a[:, 1], s * a[:, 0] + c * a[:, 1]], -1) - b
+    noise2 = max(float(np.sum(res ** 2)) / max(2 * len(a) - 3, 1), floor ** 2)
+    return theta, float(np.hypot(cross, dot)) / noise2, float(np.sqrt(noise2))
+
+
+def solve_join(src, dst, prior_yaw: float = 0.0, prior_sigma: float = np.inf, *, src_vel=None, dst_vel=None,
+               noise_floor: float = NOISE_FLOOR, vel_noise_floor: float = VEL_NOISE_FLOOR) -> Join:
+    """Rigid 2-D transform ``T`` with ``apply(T, src) ~= dst``, its yaw combined with other evidence.
+
+    src, dst [N, 2] corresponding points. The points alone give yaw ``theta_pts`` (2-D Kabsch) with variance
+    ``noise^2 / M``, where ``M ~ spread^2`` and ``noise`` is estimated from the fit residual (at least
+    ``noise_floor``). Optional ``src_vel`` / ``dst_vel`` [N, 2] (NaN where unknown): the velocities at the same
+    points, a rotation of free vectors that needs no spread (the car need only move). The prior
+    ``prior_yaw +- prior_sigma`` is the carried heading. The yaw is the inverse-variance mean of all three;
+    the translation is then solved for that yaw. With no prior (``inf``) and no velocities this is
+    :func:`fit_rigid`; with coincident points and no motion it is the prior's yaw and a translation-only fit.
+    """
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 2 or not len(src):
+        raise ValueError(f"solve_join: src {src.shape} and dst {dst.shape} must both be [N, 2], N >= 1")
+    cs, cd = src.mean(0), dst.mean(0)
+    a, b = src - cs, dst - cd
+    theta_pts, w_pts, noise = _yaw_fit(a, b, noise_floor)
+    evidence = [(theta_pts, w_pts)]
+    if src_vel is not None and dst_vel is not None:
+        u, v = np.asarray(src_vel, np.float64), np.asarray(dst_vel, np.float64)
+        ok = np.all(np.isfinite(u), -1) & np.all(np.isfinite(v), -1)
+        if ok.sum() >= 2:
+            evidence.append(_yaw_fit(u[ok], v[ok], vel_noise_floor)[:2])
+    if np.isfinite(prior_sigma):
+        evidence.append((float(prior_yaw), 1.0 / max(float(prior_sigma), _PRIOR_FLOOR) ** 2))
+    total = sum(w for _, w in evidence)
+    if total == 0.0:
+        theta, carried, sigma = theta_pts, 0.0, np.inf
+    else:
+        ref = max(evidence, key=lambda e: e[1])[0]
+        theta = float(wrap_angle(ref + sum(w * wrap_angle(t - ref) for t, w in evidence) / total))
+        carried = evidence[-1][1] / total if np.isfinite(prior_sigma) else 0.0
+        sigma = float(1.0 / np.sqrt(total))
+    t = cd - rotation(theta) @ cs
+    pose = np.array([t[0], t[1], theta])
+    residual = float(np.max(np.linalg.norm(apply(pose, src) - dst, axis=-1)))
+    return Join(pose, residual, float(np.sqrt(np.sum(a * a))), noise, sigma, carried)
+
+
+def _witnesses(clip: np.ndarray, edge: int, step: int, noise: float, max_curvature: float):
+    """Points of a clip where the car's heading (in the clip's own frame) is known: ``(index, heading, sigma)``.
+
+    * The clip point nearest the origin: the clip's frame is the car's own frame at some instant, when the
+      car stood at the origin heading along +x; a point d away is off by at most ``max_curvature * d``.
+    * The point ``edge`` of the shared points, with the direction of travel from (``step = -1``: into it) or to
+      (``step = +1``: out of it) a point r away: noise / r from the noise, ``max_curvature * r / 2`` from the
+      road's curvature (the closest r that is not worse is kept). Assumes the car drives forwards."""
+    dist = np.linalg.norm(clip, axis=-1)
+    k = int(np.argmin(dist))
+    out = [(k, 0.0, max_curvature * float(dist[k]))]
+    best = None
+    i = edge + step
+    while 0 <= i < len(clip):
+        v = (clip[edge] - clip[i]) * -step
+        r = float(np.hypot(*v))
+        sigma = np.sqrt(2.0) * noise / max(r, 1e-12) + max_curvature * r / 2
+        if best is None or sigma < best[2]:
+            best = (edge, float(np.arctan2(v[1], v[0])), sigma)
+        elif max_curvature * r / 2 > best[2]:
+            break
+        i += step
+    return out + ([best] if best is not None else [])
+
+
+def carried_heading(dst: np.ndarray, src: np.ndarray, overlap: int, noise: float,
+                    max_curvature: float = MAX_CURVATURE) -> tuple[float, float]:
+    """The yaw of clip ``src``'s frame in clip ``dst``'s frame that carrying the heading gives, and its
+    standard error: the last ``overlap`` points of ``dst`` are the first of ``src``.
+
+    A car does not turn in place: between two points of its path its heading changes by at most
+    ``max_curvature`` times the path length between them. So a heading known at a point A of ``dst``
+    (:func:`_witnesses`) and one known at a point B of ``src`` give the yaw ``h_A - h_B``, uncertain by
+    ``sigma_A + sigma_B + max_curvature * path(A, B)``, the path measured along both clips through the shared
+    points (segment lengths corrected for the noise, which alone would make a standing car travel). The best
+    pair wins. At a standstill A and B coincide in space and the yaw is pinned; in motion the bound is loose
+    and the shared points decide (:func:`solve_join`)."""
+    s = len(dst) - overlap
+
+    def seg(c):
+        d2 = np.sum(np.diff(c, axis=0) ** 2, -1) - 4.0 * noise ** 2
+        return np.sqrt(np.maximum(d2, 0.0))
+
+    segs = np.concatenate([seg(dst), seg(src)[overlap - 1:]])  # the path, in the combined index of both clips
+    best = (0.0, np.inf)
+    for ia, ha, sa in _witnesses(dst, s, -1, noise, max_curvature):
+        for ib, hb, sb in _witnesses(src, overlap - 1, +1, noise, max_curvature):
+            lo, hi = sorted((ia, ib + s))
+            sigma = sa + sb + max_curvature * float(segs[lo:hi].sum())
+            if sigma < best[1]:
+                best = (float(wrap_angle(ha - hb)), sigma)
+    return best
+
+
+def recover_pose_chain(clip_trajectories: Sequence[np.ndarray], overlap: int, *, details: bool = False,
+                       max_curvature: float = MAX_CURVATURE, velocities: Sequence[np.ndarray] | None = None):
     """Stitch clips, each in its own local ego frame, into the first clip's frame.
 
     ``clip_trajectories``: list of [T_j, 2] position arrays; the last ``overlap`` points of clip j are the same
-    physical points as the first ``overlap`` points of clip j+1. Each join is solved by rigid 2-D least squares,
-    giving ``T_{(j+1)->j}``; composing along the chain gives every clip's pose in clip 0's frame.
+    physical points as the first ``overlap`` points of clip j+1. Each join gives ``T_{(j+1)->j}`` by
+    :func:`solve_join`; composing along the chain gives every clip's pose in clip 0's frame. Where the shared
+    points do not pin the rotation down (a standstill that outlasts the overlap: they all coincide) the
+    heading is carried across the join (:func:`carried_heading`: the car does not turn in place)
+    and only the translation is fitted.
 
     Returns ``(poses [J, 3], residuals [J-1])``: (x, y, yaw) of each clip's frame in clip 0's frame, and the max
-    alignment error of each join in metres (large when the overlap assumption is wrong).
+    alignment error of each join in metres (large when the overlap assumption is wrong). With
+    ``details=True`` also the list of J-1 :class:`Join` records, whose ``yaw_sigma`` says how well each
+    join's rotation is determined (the residual cannot: at a standstill it stays small whatever the yaw).
+    ``velocities``: optional [T_j, 2] per clip (NaN where unknown), the velocity at each point, used as
+    rotation evidence of its own (:func:`solve_join`).
     """
     clips = [np.asarray(c, np.float64) for c in clip_trajectories]
     if not clips:
@@ -119,9 +270,16 @@ def recover_pose_chain(clip_trajectories: Sequence[np.ndarray], overlap: int):
         if len(c) < overlap:
             raise ValueError(f"recover_pose_chain: clip {j} has {len(c)} points, fewer than overlap={overlap}")
     poses = [np.zeros(3)]
-    residuals = []
+    joins = []
     for j in range(len(clips) - 1):
-        rel, res = fit_rigid(clips[j + 1][:overlap], clips[j][-overlap:])  # frame j+1 -> frame j
-        poses.append(compose(poses[-1], rel))
-        residuals.append(res)
-    return np.stack(poses), np.asarray(residuals, np.float64)
+        src, dst = clips[j + 1][:overlap], clips[j][-overlap:]     # frame j+1 -> frame j
+        vel = {} if velocities is None else {"src_vel": np.asarray(velocities[j + 1], np.float64)[:overlap],
+                                             "dst_vel": np.asarray(velocities[j], np.float64)[-overlap:]}
+        join = solve_join(src, dst, **vel)
+        if join.yaw_sigma > 1e-3:  # the points leave the yaw loose: bring in the carried heading
+            yaw, sigma = carried_heading(clips[j], clips[j + 1], overlap, join.noise, max_curvature)
+            join = solve_join(src, dst, yaw, sigma, **vel)
+        poses.append(compose(poses[-1], join.pose))
+        joins.append(join)
+    out = np.stack(poses), np.asarray([jn.residual for jn in joins], np.float64)
+    return (*out, joins) if details else out

@@ -43,6 +43,53 @@ def drive_pose(t):
     return np.concatenate([drive_xy(t), np.arctan2(v[..., 1], v[..., 0])[..., None]], -1)
 
 
+class StopDrive:
+    """The analytic drive, ``speed`` times faster, with a standstill of ``stop_s`` seconds starting at
+    ``stop_at`` (a cosine speed ramp of ``ramp_s`` seconds down before it and up after it). Time is warped,
+    u(t) = integral of the speed factor g(t), so the path is the same curve and the heading is constant while
+    the car stands (it does not turn in place)."""
+
+    def __init__(self, stop_at: float, stop_s: float, ramp_s: float = 2.0, speed: float = 3.0):
+        self.a, self.b, self.r, self.c = stop_at, stop_at + stop_s, ramp_s, speed
+
+    def _g(self, t):
+        """(u, u', u'') at t."""
+        t = np.asarray(t, np.float64)
+        a, b, r = self.a, self.b, self.r
+        u0 = a - r  # u at the start of the ramp down
+        down = np.clip(t - u0, 0, r)
+        u = np.minimum(t, u0) + (0.5 * down + 0.5 * r / np.pi * np.sin(np.pi * down / r))
+        up = np.clip(t - b, 0, r)
+        u = u + (0.5 * up - 0.5 * r / np.pi * np.sin(np.pi * up / r)) + np.maximum(t - b - r, 0)
+        g = np.where(t < u0, 1.0, np.where(t < a, 0.5 * (1 + np.cos(np.pi * down / r)), np.where(
+            t < b, 0.0, np.where(t < b + r, 0.5 * (1 - np.cos(np.pi * up / r)), 1.0))))
+        dg = np.where((t >= u0) & (t < a), -0.5 * np.pi / r * np.sin(np.pi * down / r), np.where(
+            (t >= b) & (t < b + r), 0.5 * np.pi / r * np.sin(np.pi * up / r), 0.0))
+        return u, g, dg
+
+    def xy(self, t):
+        u, _, _ = self._g(t)
+        return drive_xy(self.c * u)
+
+    def vel(self, t):
+        u, g, _ = self._g(t)
+        return drive_vel(self.c * u) * (self.c * g)[..., None]
+
+    def acc(self, t):
+        u, g, dg = self._g(t)
+        return drive_acc(self.c * u) * ((self.c * g) ** 2)[..., None] + drive_vel(self.c * u) * (self.c * dg)[..., None]
+
+    def pose(self, t):
+        u, _, _ = self._g(t)
+        v = drive_vel(self.c * u)
+        return np.concatenate([drive_xy(self.c * u), np.arctan2(v[..., 1], v[..., 0])[..., None]], -1)
+
+
+class _Default:
+    xy, vel, acc, pose = staticmethod(drive_xy), staticmethod(drive_vel), staticmethod(drive_acc), \
+        staticmethod(drive_pose)
+
+
 def _to_local(pose, vec, translate: bool):
     c, s = np.cos(pose[2]), np.sin(pose[2])
     d = vec - pose[:2] if translate else vec
@@ -50,19 +97,28 @@ def _to_local(pose, vec, translate: bool):
 
 
 def make_frame(seq: str, index: int, t: float, *, with_future=True, with_pose=False, cameras=(1, 2, 3),
-               raters=((7.5,), (3.0,), (-1.0,)), t0: float = 100.0, with_future_vel=False) -> DrivingFrame:
+               raters=((7.5,), (3.0,), (-1.0,)), t0: float = 100.0, with_future_vel=False, drive=None,
+               noise: float = 0.0, placeholders: bool = False) -> DrivingFrame:
     """Frame `index` of sequence `seq` at drive time t (seconds); states exact in float64. ``with_future_vel``
-    also logs the future velocities (which the official release leaves out)."""
-    pose = drive_pose(t)
+    also logs the future velocities (which the official release leaves out). ``drive``: an object with
+    xy/vel/acc/pose(t) (default: the analytic drive); ``noise``: std (m) of Gaussian noise on every logged
+    position; ``placeholders``: the frame is unrated the way the release writes it (three score-only -1
+    entries, no positions)."""
+    d = drive or _Default
+    pose = d.pose(t)
     past_t = t + np.arange(-15, 1) * 0.25
     fut_t = t + np.arange(1, 21) * 0.25
-    past = np.concatenate([_to_local(pose, drive_xy(past_t), True), _to_local(pose, drive_vel(past_t), False),
-                           _to_local(pose, drive_acc(past_t), False)], -1)
-    future = _to_local(pose, drive_xy(fut_t), True) if with_future else None
-    future_vel = _to_local(pose, drive_vel(fut_t), False) if with_future and with_future_vel else None
+    rng = np.random.default_rng([index, int(1e3 * t) % (1 << 31)])
+    past = np.concatenate([_to_local(pose, d.xy(past_t), True), _to_local(pose, d.vel(past_t), False),
+                           _to_local(pose, d.acc(past_t), False)], -1)
+    past[:, :2] += noise * rng.normal(size=(16, 2))
+    future = _to_local(pose, d.xy(fut_t), True) + noise * rng.normal(size=(20, 2)) if with_future else None
+    future_vel = _to_local(pose, d.vel(fut_t), False) if with_future and with_future_vel else None
     prefs = []
     for r, (score,) in enumerate(raters):
-        if future is not None:
+        if placeholders:
+            prefs.append((None, -1.0))
+        elif future is not None:
             prefs.append((future + np.array([0.0, 0.3 * (r - 1)]), score))
     cals = [CameraCalibration(name=c, intrinsic=np.array([20.0 + c, 21.0, 8.0, 8.5, 0.01, -0.02, 0.0, 0.001, 0.0]),
                               extrinsic=np.eye(4) + 0.01 * c, width=16, height=16) for c in cameras]

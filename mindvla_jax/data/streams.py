@@ -54,8 +54,22 @@ TABLE_SUFFIX = ".frames.npz"
 _TABLE_VERSION = 1
 
 
+# A join's yaw may be this uncertain (rad) before the sequence counts as unstitchable.
+MAX_YAW_SIGMA = 0.05
+# Frame.pose and the stitched pose of a join may differ by this much (metres, radians) before it is an error.
+# A join spans 0.5 s; stitching on clean float32 states agrees to ~1e-5 m, 1 mm of position noise gives
+# ~1e-3 m and ~1e-3 rad, an offset between the pose's and the trajectories' reference point of ~1 m adds up
+# to ~0.1 m in a sharp turn. Mixed-up frames or a pose in another convention are off by metres or tenths of
+# a radian.
+POSE_TOL = (0.25, 0.05)
+
+
 class PoseRecoveryError(ValueError):
     """Consecutive frames of a sequence cannot be stitched into one pose chain."""
+
+
+class PoseMismatchError(PoseRecoveryError):
+    """``Frame.pose`` disagrees with the poses stitched from the frames' own state trajectories."""
 
 
 # ------------------------------------------------------------------------------------------------- frame table
@@ -175,29 +189,107 @@ def _se2_from_matrix(m: np.ndarray) -> np.ndarray:
     return np.array([m[0, 3], m[1, 3], np.arctan2(m[1, 0], m[0, 0])])
 
 
+def _match_world(poses, partners, world_se2, has_world, tol, name, names):
+    """Raise :class:`PoseMismatchError` at the first join whose stitched relative pose disagrees with the
+    one ``Frame.pose`` gives (both ends logged) by more than ``tol = (metres, radians)``."""
+    for j in np.flatnonzero(partners >= 0):
+        p = int(partners[j])
+        if not (has_world[j] and has_world[p]):
+            continue
+        want = geometry.relative_transform(world_se2[p], world_se2[j])
+        got = geometry.relative_transform(poses[p], poses[j])
+        dxy = float(np.hypot(*(got[:2] - want[:2])))
+        dyaw = float(abs(geometry.wrap_angle(got[2] - want[2])))
+        if dxy > tol[0] or dyaw > tol[1]:
+            fj, fp = (names[j], names[p]) if names is not None else (f"frame {j}", f"frame {p}")
+            raise PoseMismatchError(
+                f"{name}: Frame.pose disagrees with the stitched pose of {fj} relative to {fp}: "
+                f"{dxy:.3f} m and {dyaw:.4f} rad apart (tolerance {tol[0]} m, {tol[1]} rad); the frames' "
+                f"states and poses describe different motions")
+
+
 def sequence_poses(times: np.ndarray, past: np.ndarray, future: Sequence[np.ndarray | None],
                    world: np.ndarray | None = None, *, min_overlap: int = 4, max_residual: float = 0.25,
-                   max_candidates: int = 64, name: str = "sequence"):
+                   max_candidates: int = 64, name: str = "sequence", has_world: np.ndarray | None = None,
+                   max_yaw_sigma: float = MAX_YAW_SIGMA, pose_tol: tuple[float, float] = POSE_TOL,
+                   names: Sequence[str] | None = None, details: bool = False):
     """Global poses of one time-ordered sequence.
 
     times [N] seconds (increasing); past [N, 16, 6]; future: N arrays [20, 2] or None; world [N, 4, 4] or None
-    (then stitching). Returns ``(poses [N, 3], residuals [N], partners [N])``: poses in frame 0's ego frame,
-    the alignment residual (m) of each frame's join and the partner index (-1 for frame 0 and for poses read
-    from ``world``).
+    (``Frame.pose``; ``has_world`` [N] says which rows are logged, default all). The frames are stitched
+    (module docstring). Where ``Frame.pose`` is logged on both frames of a join it is checked against the
+    stitched relative pose (:class:`PoseMismatchError` beyond ``pose_tol``); when every frame has it, the
+    poses are read from it (and used unchecked if the states cannot be stitched at all). A join whose
+    rotation is determined neither by its shared points nor by the carried heading (yaw standard error
+    above ``max_yaw_sigma`` rad) raises :class:`PoseRecoveryError`.
+
+    Returns ``(poses [N, 3], residuals [N], partners [N])``: poses in frame 0's ego frame, the alignment
+    residual (m) of each frame's join and the partner index (-1 for frame 0, and for every frame when the
+    poses come from ``world``). ``details=True`` adds a dict: ``yaw_sigma`` [N] (rad), ``carried`` [N] (the
+    carried heading's weight in each join's yaw), ``source`` ("frame.pose" or "stitched").
     """
     n = len(times)
     times = np.asarray(times, np.float64)
     if n and np.any(np.diff(times) <= 0):
         raise PoseRecoveryError(f"{name}: timestamps must increase with the frame index")
     if world is not None:
-        p = np.stack([_se2_from_matrix(m) for m in world])
-        return geometry.relative_transform(p[:1], p), np.zeros(n), np.full(n, -1)
+        has_world = np.ones(n, bool) if has_world is None else np.asarray(has_world, bool)
+        world_se2 = np.stack([_se2_from_matrix(m) for m in world])
+    all_world = world is not None and bool(has_world.all())
+    try:
+        poses, residuals, partners, sig, car = _stitch(times, past, future, min_overlap, max_residual,
+                                                        max_candidates, max_yaw_sigma, name, names)
+    except PoseRecoveryError:
+        if not all_world:
+            raise
+        poses = None  # unstitchable (a gap) but every frame is logged: the poses stand on their own
+    if world is not None and poses is not None:
+        _match_world(poses, partners, world_se2, has_world, pose_tol, name, names)
+    if all_world:
+        out = (geometry.relative_transform(world_se2[:1], world_se2), np.zeros(n), np.full(n, -1))
+        info = {"yaw_sigma": np.zeros(n), "carried": np.zeros(n), "source": "frame.pose"}
+    else:
+        out = (poses, residuals, partners)
+        info = {"yaw_sigma": sig, "carried": car, "source": "stitched"}
+    return (*out, info) if details else out
+
+
+_LOOSE_YAW = 1e-3  # rad: a join this uncertain makes the stitcher look for a better partner
+
+
+def _join(j: int, p: int, tq: np.ndarray, shared: np.ndarray, past: np.ndarray, trajectories: list):
+    """Solve the join of frame j to its partner p over the shared points (``recover_pose_chain`` on two clips)."""
+    knots, xy, tan = trajectories[p]
+    i0 = int(np.flatnonzero(shared)[0])
+    tq = np.clip(tq[shared], knots[0], knots[-1])
+    # Two clips: frame p's trajectory up to the shared points, then the shared points (frame j's past,
+    # interpolated in frame p); frame j's past from the shared points on, which ends at its own origin. The
+    # points around the shared ones are what carries the heading across a standstill
+    # (geometry.carried_heading); logged velocities, where both frames have them (frame p's past knots hit
+    # exactly), are rotation evidence of their own.
+    before = knots < tq[0] - 1e-9
+    clip_p = np.concatenate([xy[before], _hermite(knots, xy, tan, tq)])
+    k = np.clip(np.searchsorted(PAST_TAU, tq), 0, NUM_PAST - 1)
+    vel_p = np.where((np.abs(PAST_TAU[k] - tq) < GRID_TOL)[:, None], past[p][k, 2:4], np.nan)
+    vel_p = np.concatenate([np.full((int(before.sum()), 2), np.nan), vel_p])
+    chain, res, joins = geometry.recover_pose_chain([clip_p, past[j][i0:, :2]], overlap=len(tq), details=True,
+                                                    velocities=[vel_p, past[j][i0:, 2:4]])
+    return chain[1], joins[0]
+
+
+def _stitch(times, past, future, min_overlap, max_residual, max_candidates, max_yaw_sigma, name, names):
+    """The partner tree (module docstring). Each frame's yaw variance is accumulated along the tree. When the
+    preferred partner's path is loose (a weak join on it: slow motion out of or into a standstill), the other
+    exact (on-grid) candidates with a smaller accumulated variance are solved too and the smallest total
+    wins, so one weak join does not tilt every later frame of the sequence."""
+    n = len(times)
     poses = np.zeros((n, 3))
-    residuals = np.zeros(n)
+    residuals, yaw_sigma, carried, yaw_var = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
     partners = np.full(n, -1)
+    label = (lambda k: names[k]) if names is not None else (lambda k: f"frame {k}")
     trajectories = [_trajectory(past[i], future[i]) for i in range(n)]
     for j in range(1, n):
-        best = None
+        cands = []
         for p in range(j - 1, max(-1, j - 1 - max_candidates), -1):
             dt = times[j] - times[p]
             knots = trajectories[p][0]
@@ -208,27 +300,39 @@ def sequence_poses(times: np.ndarray, past: np.ndarray, future: Sequence[np.ndar
             off = round(_off_grid(dt), 6)
             if off > GRID_TOL and (shared & (tq <= 0)).sum() >= min_overlap:
                 shared = shared & (tq <= 0)  # off the grid: interpolate only where logged velocities exist
-            key = (off > GRID_TOL, off if off > GRID_TOL else 0.0, dt)
-            if best is None or key < best[0]:
-                best = (key, p, shared, tq)
-        if best is None:
+            cands.append(((off > GRID_TOL, off if off > GRID_TOL else 0.0, dt), p, shared, tq))
+        if not cands:
             raise PoseRecoveryError(
-                f"{name}: frame {j} (t = {times[j] - times[0]:.3f} s) shares fewer than {min_overlap} state "
+                f"{name}: {label(j)} (t = {times[j] - times[0]:.3f} s) shares fewer than {min_overlap} state "
                 f"points with every earlier frame; the sequence has a gap that cannot be stitched")
-        _, p, shared, tq = best
-        knots, xy, tan = trajectories[p]
-        tq = np.clip(tq[shared], knots[0], knots[-1])
-        clip_p = _hermite(knots, xy, tan, tq)       # frame j's past points, in frame p's coordinates
-        clip_j = past[j][shared, :2]                # the same points in frame j's own coordinates
-        chain, res = geometry.recover_pose_chain([clip_p, clip_j], overlap=len(tq))
-        if res[0] > max_residual:
+        cands.sort(key=lambda c: c[0])
+        # After the preferred partner, the exact candidates with the smallest accumulated yaw variance.
+        exact = sorted((c for c in cands[1:] if not c[0][0]), key=lambda c: yaw_var[c[1]])
+        best = None
+        for rank, (key, p, shared, tq) in enumerate([cands[0]] + exact[:8]):
+            if rank and yaw_var[best[0]] + best[2].yaw_sigma ** 2 <= yaw_var[p] + _LOOSE_YAW ** 2:
+                break  # no candidate left can beat the best so far by more than a tight join's variance
+            rel, jn = _join(j, p, tq, shared, past, trajectories)
+            if jn.residual > max_residual:
+                if rank == 0:
+                    raise PoseRecoveryError(
+                        f"{name}: joining {label(j)} to {label(p)} leaves an alignment residual of "
+                        f"{jn.residual:.3f} m (> max_residual = {max_residual} m); the frames' trajectories are "
+                        f"inconsistent")
+                continue
+            if best is None or yaw_var[p] + jn.yaw_sigma ** 2 < yaw_var[best[0]] + best[2].yaw_sigma ** 2:
+                best = (p, rel, jn)
+        p, rel, jn = best
+        if jn.yaw_sigma > max_yaw_sigma:
             raise PoseRecoveryError(
-                f"{name}: joining frame {j} to frame {p} leaves an alignment residual of {res[0]:.3f} m "
-                f"(> max_residual = {max_residual} m); the frames' trajectories are inconsistent")
-        poses[j] = geometry.compose(poses[p], chain[1])
-        residuals[j] = res[0]
+                f"{name}: joining {label(j)} to {label(p)}: the rotation is undetermined (shared points spread "
+                f"{jn.spread:.3f} m, yaw standard error {jn.yaw_sigma:.3f} rad > {max_yaw_sigma}) and no "
+                f"heading can be carried across it")
+        poses[j] = geometry.compose(poses[p], rel)
+        residuals[j], yaw_sigma[j], carried[j] = jn.residual, jn.yaw_sigma, jn.carried
+        yaw_var[j] = yaw_var[p] + jn.yaw_sigma ** 2
         partners[j] = p
-    return poses, residuals, partners
+    return poses, residuals, partners, yaw_sigma, carried
 
 
 # ---------------------------------------------------------------------------------------------------- windows

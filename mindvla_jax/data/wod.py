@@ -7,6 +7,17 @@ timestamp, one JPEG per camera, optionally ``pose``), ``past_states`` (16 x [x, 
 [vx, vy], which the official release leaves empty and the synthetic world fills), ``intent`` and up to three
 ``preference_trajectories`` (20 x [x, y] + a score in [0, 10], -1 meaning "no rating").
 
+Every form of the release is read: unrated frames whose ``preference_trajectories`` are score-only
+placeholders (``preference_score = -1`` and no positions, as the official proto comment and tutorial describe)
+or absent -- a placeholder means "no rating" and is left out of ``DrivingFrame.preference_trajectories``;
+test frames whose ``future_states`` is absent or empty; repeated scalars packed or unpacked; no ``Frame.pose``.
+:func:`frame_to_proto` writes a placeholder for a ``(None, -1.0)`` entry, so tests can build such shards.
+
+**Layouts** (:func:`split_shards`): ``ROOT/<split>/`` directories, or the official flat layout where every
+split's shards lie in one folder and the split is the file-name prefix (``training_*.tfrecord-*``,
+``val_*`` / ``validation_*``, ``test_*``). A folder whose shards belong to several splits is never read as one
+data set: :func:`shard_paths` refuses it and names the prefixes it found.
+
 Decoding validates everything the model relies on -- required fields present, state arrays of the right
 length, finite numbers, known camera names, JPEG payloads -- and raises :class:`FrameFormatError` naming the
 source (``"<shard>:<byte offset>"``) and the field. Repeated scalars are accepted packed or unpacked (the
@@ -17,6 +28,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
@@ -117,7 +129,12 @@ def frame_to_proto(frame: DrivingFrame) -> e2e_pb2.E2EDFrame:
                                f"{len(frame.preference_trajectories)} trajectories, at most {NUM_RATERS}")
     for r, (xy, score) in enumerate(frame.preference_trajectories):
         t = msg.preference_trajectories.add()
-        _set_xy(t, _shaped(src, f"preference_trajectories[{r}]", xy, (NUM_FUTURE, 2)))
+        if xy is None:  # the release's score-only placeholder of an unrated frame
+            if float(score) != -1.0:
+                raise FrameFormatError(src, f"preference_trajectories[{r}]",
+                                       f"a trajectory without points must have score -1, got {score}")
+        else:
+            _set_xy(t, _shaped(src, f"preference_trajectories[{r}]", xy, (NUM_FUTURE, 2)))
         t.preference_score = _check_score(src, r, float(score))
     return msg
 
@@ -211,7 +228,9 @@ def decode_frame(data: bytes, source: str = "<bytes>") -> DrivingFrame:
     past_msg = _required(source, msg, "past_states", "past_states")
     past = np.stack([_array(source, f"past_states.{n}", getattr(past_msg, n), NUM_PAST) for n in _STATE_FIELDS], -1)
     future = future_vel = None
-    if msg.HasField("future_states"):
+    # Test frames carry no future: the field absent, or present with no points (both read as "no future").
+    if msg.HasField("future_states") and (len(msg.future_states.pos_x) or len(msg.future_states.pos_y)
+                                          or len(msg.future_states.vel_x) or len(msg.future_states.vel_y)):
         fs = msg.future_states
         future = _xy(source, "future_states", fs, NUM_FUTURE)
         if len(fs.vel_x) or len(fs.vel_y):  # the official release has none; a partial set is malformed
@@ -226,7 +245,15 @@ def decode_frame(data: bytes, source: str = "<bytes>") -> DrivingFrame:
         if r >= NUM_RATERS:
             raise FrameFormatError(source, "preference_trajectories",
                                    f"{len(msg.preference_trajectories)} trajectories, at most {NUM_RATERS}")
-        score = float(_required(source, t, "preference_score", f"{p}.preference_score"))
+        score = float(t.preference_score) if t.HasField("preference_score") else None
+        if not len(t.pos_x) and not len(t.pos_y):
+            # The release's placeholder on unrated frames: a score of -1 (or none) and no positions. It says
+            # "no rating", so it is left out; a real score with no trajectory to go with it is malformed.
+            if score is None or score == -1.0:
+                continue
+            raise FrameFormatError(source, f"{p}.pos_x", f"has no points but a rating of {score}")
+        if score is None:
+            raise FrameFormatError(source, f"{p}.preference_score", "missing")
         prefs.append((_xy(source, p, t, NUM_FUTURE), _check_score(source, r, score)))
 
     return DrivingFrame(name=name, timestamp_micros=int(timestamp), images=images, calibrations=calibrations,
@@ -283,16 +310,24 @@ def camera_ids(cameras: Sequence[str | int]) -> tuple[int, ...]:
 
 def decode_jpeg(jpeg: bytes, size: tuple[int, int], source: str = "<jpeg>", field: str = "image") -> np.ndarray:
     """JPEG bytes -> uint8 [H, W, 3] RGB resized (bilinear) to ``size = (H, W)``."""
+    return decode_jpeg_sized(jpeg, size, source, field)[0]
+
+
+def decode_jpeg_sized(jpeg: bytes, size: tuple[int, int], source: str = "<jpeg>",
+                      field: str = "image") -> tuple[np.ndarray, tuple[int, int]]:
+    """Like :func:`decode_jpeg`, also returning the JPEG's own ``(height, width)`` before any resizing (what
+    the intrinsics are rescaled from)."""
     from PIL import Image
 
     h, w = size
     try:
         img = Image.open(io.BytesIO(jpeg))
+        orig_w, orig_h = img.size  # from the JPEG header, before draft() downscales
         img.draft("RGB", (w, h))  # let the JPEG decoder downscale by a power of two first (much faster)
         img = img.convert("RGB")
         if img.size != (w, h):
             img = img.resize((w, h), Image.BILINEAR)
-        return np.asarray(img, np.uint8)
+        return np.asarray(img, np.uint8), (int(orig_h), int(orig_w))
     except (OSError, ValueError, SyntaxError) as e:
         raise FrameFormatError(source, field, f"cannot decode JPEG ({e})") from None
 
@@ -302,7 +337,7 @@ def frame_to_sample(frame: DrivingFrame, cameras: Sequence[int], image_size: tup
     """The per-frame numeric fields of ``SAMPLE_FIELDS`` (pose, time, valid and text are added by the pipeline).
 
     ``images`` [V, H, W, 3] uint8 in ``cameras`` order; ``intrinsics`` [V, 9] rescaled to the resized image
-    (f_u, c_u by W'/width, f_v, c_v by H'/height; distortion unchanged); ``extrinsics`` [V, 4, 4] camera to
+    (f_u, c_u by W'/W_jpeg, f_v, c_v by H'/H_jpeg, the decoded JPEG's own size; distortion unchanged); ``extrinsics`` [V, 4, 4] camera to
     vehicle. Rated trajectories with score -1 are dropped; the rest are padded to 3 with score -1.
     """
     source = source or f"frame {frame.name!r}"
@@ -315,11 +350,15 @@ def frame_to_sample(frame: DrivingFrame, cameras: Sequence[int], image_size: tup
         if cam not in cals:
             raise FrameFormatError(source, "frame.context.camera_calibrations",
                                    f"camera {_CAMERA_BY_ID[cam]} has no calibration")
-        images.append(decode_jpeg(frame.images[cam], (h, w), source, f"frame.images[{_CAMERA_BY_ID[cam]}]"))
+        img, (jh, jw) = decode_jpeg_sized(frame.images[cam], (h, w), source, f"frame.images[{_CAMERA_BY_ID[cam]}]")
+        images.append(img)
         c = cals[cam]
         k = np.asarray(c.intrinsic, np.float64).copy()
-        k[[0, 2]] *= w / c.width
-        k[[1, 3]] *= h / c.height
+        # Scaled from the JPEG's own size, not the calibration's width/height: the intrinsics describe the
+        # pixels of the image they ship with, and a release whose JPEGs were re-encoded at another size
+        # keeps its stale width/height fields.
+        k[[0, 2]] *= w / jw
+        k[[1, 3]] *= h / jh
         intrinsics.append(k)
         extrinsics.append(np.asarray(c.extrinsic, np.float64))
     rated = [(np.asarray(xy), s) for xy, s in frame.preference_trajectories if s >= 0]
@@ -347,15 +386,91 @@ def frame_to_sample(frame: DrivingFrame, cameras: Sequence[int], image_size: tup
     }
 
 
+# The split names a user gives, and the file-name prefixes (and directory names) that mean each split. The
+# official release names its shards training_*, val_* (validation_* in some mirrors) and test_*; the
+# synthetic world writes <split>-*-of-*.tfrecord.
+SPLIT_ALIASES = {"train": ("train", "training"), "val": ("val", "validation"), "test": ("test", "testing")}
+_SPLIT_OF = {alias: split for split, aliases in SPLIT_ALIASES.items() for alias in aliases}
+
+
+def canonical_split(split: str) -> str:
+    """``"training"`` -> ``"train"``, ``"validation"`` -> ``"val"``, ...; raises on an unknown split name."""
+    got = _SPLIT_OF.get(split.lower())
+    if got is None:
+        raise ValueError(f"unknown split {split!r}; choose from {sorted(_SPLIT_OF)}")
+    return got
+
+
+def shard_split(path: str | os.PathLike) -> str | None:
+    """The split a shard's file name declares by its prefix (``training_2025...tfrecord-00000-of-00263`` ->
+    ``"train"``), or None for a name with no split prefix (``s.tfrecord``)."""
+    m = re.match(r"[A-Za-z]+", Path(path).name)
+    return _SPLIT_OF.get(m.group(0).lower()) if m else None
+
+
+def _list_shards(p: Path) -> list[Path]:
+    return sorted(x for x in p.glob("*.tfrecord*")
+                  if x.is_file() and not any(t in x.name for t in (".idx", ".tmp", ".frames.npz")))
+
+
+def _prefix_counts(paths: Sequence[Path]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for x in paths:
+        m = re.match(r"[A-Za-z]+", x.name)
+        key = m.group(0) if m else x.name
+        counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+def split_shards(root: str | os.PathLike, split: str | None = None) -> list[Path]:
+    """The shards of one split of a data set root, whichever layout it has.
+
+    * ``ROOT/<split>/`` (any alias of the split: ``ROOT/val/`` or ``ROOT/validation/``): every shard in it;
+    * the official flat layout: the shards in ``ROOT`` whose file-name prefix names ``split``
+      (``training_*`` for ``"train"``, ``val_*`` / ``validation_*`` for ``"val"``, ``test_*`` for ``"test"``);
+    * ``split=None``: ``ROOT`` itself as one data set, which :func:`shard_paths` refuses if its shards belong
+      to more than one split.
+
+    So train and validation never leak into each other, whatever the layout. Raises ``FileNotFoundError``
+    naming the prefixes present when the split has no shards.
+    """
+    root = Path(root)
+    if split is None:
+        return shard_paths(root)
+    split = canonical_split(split)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: not a directory")
+    for alias in SPLIT_ALIASES[split]:
+        if (root / alias).is_dir():
+            return shard_paths(root / alias)
+    flat = _list_shards(root)
+    paths = [x for x in flat if shard_split(x) == split]
+    if not paths:
+        subdirs = sorted(d.name for d in root.iterdir() if d.is_dir())
+        raise FileNotFoundError(
+            f"{root}: no shards of split {split!r}: neither a directory {root}/<{'|'.join(SPLIT_ALIASES[split])}>/ "
+            f"nor flat shards named {'_* / '.join(SPLIT_ALIASES[split])}_* (shard prefixes here: "
+            f"{_prefix_counts(flat) or 'none'}; directories: {subdirs or 'none'})")
+    return paths
+
+
 def shard_paths(data: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
-    """A directory (every ``*.tfrecord*`` file in it that is not an index or temp file), or a list of files."""
+    """A directory (every ``*.tfrecord*`` file in it that is not an index or temp file), or a list of files.
+
+    A directory whose shards' file-name prefixes name more than one split (the official flat layout) raises
+    ``ValueError`` listing the prefixes: pick one with :func:`split_shards`.
+    """
     if isinstance(data, (str, os.PathLike)):
         p = Path(data)
         if p.is_dir():
-            paths = sorted(x for x in p.glob("*.tfrecord*")
-                           if x.is_file() and not any(t in x.name for t in (".idx", ".tmp", ".frames.npz")))
+            paths = _list_shards(p)
             if not paths:
                 raise FileNotFoundError(f"{p}: no *.tfrecord* shards found")
+            splits = {shard_split(x) for x in paths} - {None}
+            if len(splits) > 1:
+                raise ValueError(f"{p} holds the shards of several splits (file-name prefixes "
+                                 f"{_prefix_counts(paths)}); read one split with split_shards(root, split) "
+                                 f"(--split {'/'.join(sorted(splits))}) instead of mixing them")
             return paths
         data = [p]
     paths = [Path(x) for x in data]
