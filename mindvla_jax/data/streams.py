@@ -43,6 +43,8 @@ import numpy as np
 
 from mindvla_jax import geometry
 from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, STATE_HZ
+from mindvla_jax.data.skips import (CORRUPT_RECORD, INCONSISTENT_SEQUENCE, INVALID_FRAME, POSE_MISMATCH, Skip,
+                                    count_skips)
 from mindvla_jax.data.tfrecord import CorruptRecordError, RecordIndex, RecordReader, load_index
 from mindvla_jax.data.wod import FrameFormatError, decode_frame, parse_frame_name, shard_paths
 
@@ -51,7 +53,8 @@ PAST_TAU = np.arange(-(NUM_PAST - 1), 1) * PERIOD      # [16] -3.75 .. 0
 FUTURE_TAU = np.arange(1, NUM_FUTURE + 1) * PERIOD     # [20] 0.25 .. 5
 GRID_TOL = 1e-3  # seconds: offsets this close to the 0.25 s grid count as aligned
 TABLE_SUFFIX = ".frames.npz"
-_TABLE_VERSION = 1
+GAP_FACTOR = 1.5  # a time step this many median steps long is a gap (frames are missing)
+_TABLE_VERSION = 2
 
 
 # A join's yaw may be this uncertain (rad) before the sequence counts as unstitchable.
@@ -77,9 +80,11 @@ class PoseMismatchError(PoseRecoveryError):
 
 @dataclasses.dataclass
 class FrameTable:
-    """The small per-frame fields of one shard that grouping and pose recovery need (no images).
+    """The small per-frame fields of one shard that grouping, pose recovery and ``mindvla data stats`` need (no
+    images), and what a skip-policy scan dropped.
 
-    Row i describes record ``record[i]`` of the shard's :class:`RecordIndex`.
+    Row i describes record ``record[i]`` of the shard's :class:`RecordIndex`. ``skip_*`` [K]: the records left
+    out (byte offset, reason of :mod:`mindvla_jax.data.skips`, the message that "raise" would have raised).
     """
 
     record: np.ndarray        # [N] int64
@@ -90,6 +95,13 @@ class FrameTable:
     has_future: np.ndarray    # [N] bool
     world: np.ndarray         # [N, 4, 4] float64 Frame.pose (identity where has_world is False)
     has_world: np.ndarray     # [N] bool
+    future_vel: np.ndarray    # [N, 20, 2] float64 logged future velocities (zeros where has_future_vel is False)
+    has_future_vel: np.ndarray  # [N] bool
+    rated: np.ndarray         # [N] bool: at least one preference trajectory with a score >= 0
+    cameras: np.ndarray       # [N] int64 bit mask: bit c set when camera c has an image
+    skip_offset: np.ndarray   # [K] int64
+    skip_reason: np.ndarray   # [K] str
+    skip_message: np.ndarray  # [K] str
 
     def __len__(self) -> int:
         return len(self.record)
@@ -100,9 +112,9 @@ def _table_path(path: Path) -> Path:
 
 
 def build_frame_table(reader: RecordReader, on_corrupt: str = "raise", skipped: list | None = None) -> FrameTable:
-    """Decode and validate every record of a shard once. Under ``"skip"`` invalid frames are left out (and
-    ``(offset, reason)`` appended to ``skipped``)."""
-    rows = []
+    """Decode and validate every record of a shard once. Under ``"skip"`` invalid frames are left out and
+    recorded in the table's ``skip_*`` fields (and ``(offset, message)`` appended to ``skipped``)."""
+    rows, skips = [], []
     for i in range(len(reader)):
         src = f"{reader.path}:{reader.offset(i)}"
         try:
@@ -110,16 +122,20 @@ def build_frame_table(reader: RecordReader, on_corrupt: str = "raise", skipped: 
         except (FrameFormatError, CorruptRecordError) as e:
             if on_corrupt == "raise":
                 raise
+            reason = CORRUPT_RECORD if isinstance(e, CorruptRecordError) else INVALID_FRAME
+            skips.append((reader.offset(i), reason, str(e)))
             if skipped is not None:
                 skipped.append((reader.offset(i), str(e)))
             continue
         rows.append((i, f))
     n = len(rows)
-    future = np.zeros((n, NUM_FUTURE, 2))
+    future, future_vel = np.zeros((n, NUM_FUTURE, 2)), np.zeros((n, NUM_FUTURE, 2))
     world = np.tile(np.eye(4), (n, 1, 1))
     for k, (_, f) in enumerate(rows):
         if f.future_states is not None:
             future[k] = f.future_states
+        if f.future_vel is not None:
+            future_vel[k] = f.future_vel
         if f.pose is not None:
             world[k] = f.pose
     return FrameTable(
@@ -131,26 +147,35 @@ def build_frame_table(reader: RecordReader, on_corrupt: str = "raise", skipped: 
         has_future=np.asarray([f.future_states is not None for _, f in rows], bool),
         world=world,
         has_world=np.asarray([f.pose is not None for _, f in rows], bool),
+        future_vel=future_vel,
+        has_future_vel=np.asarray([f.future_vel is not None for _, f in rows], bool),
+        rated=np.asarray([any(sc >= 0 for _, sc in f.preference_trajectories) for _, f in rows], bool),
+        cameras=np.asarray([sum(1 << int(c) for c in f.images) for _, f in rows], np.int64),
+        skip_offset=np.asarray([o for o, _, _ in skips], np.int64),
+        skip_reason=np.asarray([r for _, r, _ in skips], dtype=str),
+        skip_message=np.asarray([m for _, _, m in skips], dtype=str),
     )
 
 
 def load_frame_table(reader: RecordReader, on_corrupt: str = "raise") -> FrameTable:
-    """The shard's :class:`FrameTable`, cached as ``<shard>.frames.npz`` and stamped like the record index."""
+    """The shard's :class:`FrameTable`, cached as ``<shard>.frames.npz`` and stamped like the record index.
+
+    The cache keeps the skipped records with their reasons, so a cached reopen reports the same skips; a
+    table built under "skip" that dropped records is never reused under "raise" (the rebuild raises)."""
     index: RecordIndex = reader.index
     cache = _table_path(reader.path)
     try:
         with np.load(cache, allow_pickle=False) as z:
             if (int(z["version"]), int(z["size"]), int(z["mtime_ns"]), int(z["num_records"])) == (
                     _TABLE_VERSION, index.size, index.mtime_ns, len(index)) and (
-                    on_corrupt == "skip" or not int(z["num_skipped"])):
+                    on_corrupt == "skip" or not len(z["skip_offset"])):
                 return FrameTable(**{f.name: z[f.name] for f in dataclasses.fields(FrameTable)})
     except (OSError, KeyError, ValueError):
         pass
-    skipped: list = []
-    table = build_frame_table(reader, on_corrupt, skipped)
+    table = build_frame_table(reader, on_corrupt)
     buf = io.BytesIO()
     np.savez(buf, version=_TABLE_VERSION, size=index.size, mtime_ns=index.mtime_ns, num_records=len(index),
-             num_skipped=len(skipped), **dataclasses.asdict(table))
+             **dataclasses.asdict(table))
     tmp = cache.with_name(cache.name + f".tmp{os.getpid()}")
     try:
         tmp.write_bytes(buf.getvalue())
@@ -353,9 +378,29 @@ def window_starts(n: int, window: int, stride: int, frame_step: int, pad_short: 
     return [s + np.arange(window) * frame_step for s in range(0, n - span, stride)]
 
 
+def contiguous_runs(frame_index: np.ndarray, time: np.ndarray, max_gap: float = GAP_FACTOR) -> np.ndarray:
+    """``[R, 2]`` (start, stop) positions of the gap-free runs of a sorted sequence.
+
+    A gap is a jump of the frame index by more than 1 (a frame is missing), or a time step longer than
+    ``max_gap`` times the sequence's median step (frames dropped without renumbering)."""
+    n = len(frame_index)
+    if n < 2:
+        return np.asarray([[0, n]], np.int64)
+    dt = np.diff(np.asarray(time, np.float64))
+    period = float(np.median(dt))
+    cut = (np.diff(np.asarray(frame_index)) > 1) | (dt > max_gap * period)
+    edges = np.concatenate([[0], np.flatnonzero(cut) + 1, [n]])
+    return np.stack([edges[:-1], edges[1:]], -1).astype(np.int64)
+
+
 @dataclasses.dataclass
 class SequenceInfo:
-    """One sequence, frames sorted by index: where each frame lives and its pose and time."""
+    """One sequence, frames sorted by index: where each frame lives and its pose and time.
+
+    ``runs`` [R, 2]: (start, stop) positions of the gap-free stretches (:func:`contiguous_runs`); windows
+    never cross from one run to the next. ``yaw_sigma`` / ``carried`` [N]: each frame's join yaw standard
+    error (rad) and the weight the carried heading had in it (1 at a standstill). ``has_future``, ``rated``
+    [N] bool and ``cameras`` [N] bit masks are what ``mindvla data stats`` counts."""
 
     sequence_id: str
     shard: np.ndarray          # [N] int, index into WindowIndex.readers
@@ -366,12 +411,34 @@ class SequenceInfo:
     pose: np.ndarray           # [N, 3] in the first frame's ego frame
     residual: np.ndarray       # [N] join residual (m)
     pose_source: str           # "frame.pose" or "stitched"
+    runs: np.ndarray = None            # [R, 2]
+    yaw_sigma: np.ndarray = None       # [N]
+    carried: np.ndarray = None         # [N]
+    has_future: np.ndarray = None      # [N]
+    rated: np.ndarray = None           # [N]
+    cameras: np.ndarray = None         # [N]
+
+    def __post_init__(self):
+        n = len(self.names)
+        if self.runs is None:
+            self.runs = np.asarray([[0, n]], np.int64)
+        for f, dtype in (("yaw_sigma", float), ("carried", float), ("has_future", bool), ("rated", bool),
+                         ("cameras", np.int64)):
+            if getattr(self, f) is None:
+                setattr(self, f, np.zeros(n, dtype))
 
 
 class WindowIndex:
     """All sequences of a set of shards and their windows.
 
-    ``index.windows[i] = (sequence number, positions [W])``, read with ``get_window(i)``; ``index.readers[s]`` reads shard s. Picklable.
+    ``index.windows[i] = (sequence number, positions [W])``, read with ``get_window(i)``; ``index.readers[s]``
+    reads shard s. Picklable.
+
+    Under ``on_corrupt="skip"`` a corrupt record, an invalid or duplicated frame, and a sequence that cannot
+    be stitched (or whose ``Frame.pose`` disagrees with the stitching) are left out, each recorded as a
+    :class:`~mindvla_jax.data.skips.Skip` in ``index.skips`` and counted in ``summary()["skips"]``; under
+    ``"raise"`` the same failures raise with the same message. Windows are cut within the gap-free runs of
+    each sequence (``SequenceInfo.runs``): a window never bridges missing frames.
     """
 
     def __init__(self, data: str | os.PathLike | Sequence[str | os.PathLike], *, window: int = 1,
@@ -379,8 +446,16 @@ class WindowIndex:
                  min_overlap: int = 4, max_residual: float = 0.25, frame_step_s: float = 0.0):
         self.paths = shard_paths(data)
         self.window, self.stride = window, stride
+        self.on_corrupt = on_corrupt
+        self.skips: list[Skip] = []
         self.readers = [RecordReader(p, on_corrupt, load_index(p, on_corrupt)) for p in self.paths]
         tables = [load_frame_table(r, on_corrupt) for r in self.readers]
+        for path, reader, t in zip(self.paths, self.readers, tables):
+            for off, reason in zip(reader.index.corrupt_offsets, reader.index.corrupt_reasons):
+                self.skips.append(Skip(str(path), CORRUPT_RECORD, f"{path}:{int(off)}",
+                                       f"{path}: corrupt TFRecord record at byte offset {int(off)}: {reason}"))
+            for off, reason, msg in zip(t.skip_offset, t.skip_reason, t.skip_message):
+                self.skips.append(Skip(str(path), str(reason), f"{path}:{int(off)}", str(msg)))
         groups: dict[str, list[tuple[int, int, int, int, str]]] = {}
         for s, t in enumerate(tables):
             for row in range(len(t)):
@@ -389,32 +464,63 @@ class WindowIndex:
                 groups.setdefault(seq, []).append((idx, s, row, int(t.record[row]), name))
         self.sequences: list[SequenceInfo] = []
         for seq in sorted(groups):
-            rows = sorted(groups[seq])
+            rows = self._unique(seq, sorted(groups[seq]))
             idxs = [r[0] for r in rows]
-            dup = [i for i, j in zip(idxs, idxs[1:]) if i == j]
-            if dup:
-                where = [f"{self.paths[s]}:{self.readers[s].offset(rec)}" for i, s, _, rec, _ in rows if i == dup[0]]
-                raise FrameFormatError(where[0], "frame.context.name",
-                                       f"frame {seq}-{dup[0]} appears more than once (also at {where[1:]})")
             ts = np.asarray([tables[s].timestamp[row] for _, s, row, _, _ in rows], np.int64)
             times = (ts - ts[0]) / 1e6
             past = np.stack([tables[s].past[row] for _, s, row, _, _ in rows])
             future = [tables[s].future[row] if tables[s].has_future[row] else None for _, s, row, _, _ in rows]
-            has_world = all(bool(tables[s].has_world[row]) for _, s, row, _, _ in rows)
-            world = np.stack([tables[s].world[row] for _, s, row, _, _ in rows]) if has_world else None
-            pose, residual, _ = sequence_poses(times, past, future, world, min_overlap=min_overlap,
-                                               max_residual=max_residual, name=f"sequence {seq!r}")
+            has_world = np.asarray([bool(tables[s].has_world[row]) for _, s, row, _, _ in rows])
+            world = np.stack([tables[s].world[row] for _, s, row, _, _ in rows]) if has_world.any() else None
+            names = [r[4] for r in rows]
+            try:
+                pose, residual, _, info = sequence_poses(
+                    times, past, future, world, has_world=has_world, min_overlap=min_overlap,
+                    max_residual=max_residual, name=f"sequence {seq!r}", names=names, details=True)
+            except PoseRecoveryError as e:
+                if on_corrupt == "raise":
+                    raise
+                reason = POSE_MISMATCH if isinstance(e, PoseMismatchError) else INCONSISTENT_SEQUENCE
+                self.skips.append(Skip(str(self.paths[rows[0][1]]), reason, f"sequence {seq}", str(e), len(rows)))
+                continue
             self.sequences.append(SequenceInfo(
                 sequence_id=seq, shard=np.asarray([r[1] for r in rows]), record=np.asarray([r[3] for r in rows]),
-                names=np.asarray([r[4] for r in rows], dtype=str), frame_index=np.asarray(idxs), time=times,
-                pose=pose, residual=residual, pose_source="frame.pose" if has_world else "stitched"))
+                names=np.asarray(names, dtype=str), frame_index=np.asarray(idxs), time=times,
+                pose=pose, residual=residual, pose_source=info["source"],
+                runs=contiguous_runs(np.asarray(idxs), times), yaw_sigma=info["yaw_sigma"], carried=info["carried"],
+                has_future=np.asarray([bool(tables[s].has_future[row]) for _, s, row, _, _ in rows]),
+                rated=np.asarray([bool(tables[s].rated[row]) for _, s, row, _, _ in rows]),
+                cameras=np.asarray([int(tables[s].cameras[row]) for _, s, row, _, _ in rows], np.int64)))
+        self._tables = tables  # kept for frame_arrays (stats); dropped when pickled
         # A frame step in seconds (``frame_step_s`` > 0) overrides the one in frames: the model's memory is
         # trained and evaluated at one spacing in time, whatever the data's frame rate.
         self.frame_step = frame_steps(frame_step_s, self.frame_period()) if frame_step_s > 0 else frame_step
         frame_step = self.frame_step
         self.windows: list[tuple[int, np.ndarray]] = [
-            (q, pos) for q, info in enumerate(self.sequences)
-            for pos in window_starts(len(info.names), window, stride, frame_step, pad_short)]
+            (q, np.where(pos >= 0, pos + a, -1)) for q, info in enumerate(self.sequences) for a, b in info.runs
+            for pos in window_starts(int(b - a), window, stride, frame_step, pad_short)]
+
+    def _unique(self, seq: str, rows: list) -> list:
+        """``rows`` without repeated frame indices: a repeat raises, or under "skip" is dropped as an invalid
+        frame (the first occurrence, in shard order, is kept)."""
+        out = []
+        for r in rows:
+            if out and out[-1][0] == r[0]:
+                first = f"{self.paths[out[-1][1]]}:{self.readers[out[-1][1]].offset(out[-1][3])}"
+                where = f"{self.paths[r[1]]}:{self.readers[r[1]].offset(r[3])}"
+                err = FrameFormatError(first, "frame.context.name",
+                                       f"frame {seq}-{r[0]} appears more than once (also at {[where]})")
+                if self.on_corrupt == "raise":
+                    raise err
+                self.skips.append(Skip(str(self.paths[r[1]]), INVALID_FRAME, where, str(err)))
+                continue
+            out.append(r)
+        return out
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_tables", None)
+        return state
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -458,10 +564,32 @@ class WindowIndex:
         return float(np.median(gaps)) if len(gaps) else 0.0
 
     def summary(self) -> dict:
+        """Counts for logs: shards, sequences, frames, windows, gaps (run boundaries inside sequences), the
+        largest join residual and yaw uncertainty, and the skips (:func:`~mindvla_jax.data.skips.count_skips`)."""
         res = [float(s.residual.max()) if len(s.residual) else 0.0 for s in self.sequences]
+        sig = [float(s.yaw_sigma.max()) if len(s.yaw_sigma) else 0.0 for s in self.sequences]
         return {"shards": len(self.paths), "sequences": len(self.sequences),
                 "frames": int(sum(len(s.names) for s in self.sequences)), "windows": len(self.windows),
-                "max_join_residual_m": max(res, default=0.0)}
+                "gaps": int(sum(len(s.runs) - 1 for s in self.sequences)),
+                "max_join_residual_m": max(res, default=0.0), "max_join_yaw_sigma_rad": max(sig, default=0.0),
+                "skips": count_skips(self.skips)}
+
+    def frame_arrays(self, seq: int) -> dict[str, np.ndarray]:
+        """The state arrays of sequence ``seq``'s frames, in order, from the frame tables (no decoding):
+        ``past_states`` [N, 16, 6], ``future_xy`` [N, 20, 2], ``has_future`` [N], ``future_vel`` [N, 20, 2],
+        ``has_future_vel`` [N]. Available on the index that read the shards (not after pickling)."""
+        info = self.sequences[seq]
+        tables = self.__dict__.get("_tables")
+        if tables is None:
+            raise RuntimeError("frame_arrays: this WindowIndex was unpickled; its frame tables are not kept")
+        rows = {}
+        for s in np.unique(info.shard):
+            t = tables[int(s)]
+            rows[int(s)] = {int(r): k for k, r in enumerate(t.record)}
+        pick = [(int(s), rows[int(s)][int(r)]) for s, r in zip(info.shard, info.record)]
+        get = lambda f: np.stack([getattr(tables[s], f)[k] for s, k in pick])  # noqa: E731
+        return {"past_states": get("past"), "future_xy": get("future"), "has_future": get("has_future"),
+                "future_vel": get("future_vel"), "has_future_vel": get("has_future_vel")}
 
 
 def frame_steps(seconds: float, period: float) -> int:
