@@ -189,3 +189,101 @@ def test_frame_to_sample():
         wod.frame_to_sample(f, (7,), (8, 8))
     with pytest.raises(ValueError, match="unknown camera"):
         wod.camera_ids(["TOP"])
+
+
+# ------------------------------------------------------------------------------------ the release's own forms
+
+
+def _release_shard_records(packed: bool) -> tuple[list[bytes], dict]:
+    """One sequence as the release writes it: rated frames, unrated frames with score-only -1 placeholders,
+    unrated frames with no preference_trajectories at all, no Frame.pose; plus test frames, half with no
+    future_states and half with an empty one. Repeated scalars packed or unpacked."""
+    rated = [make_frame("seqR", i, 0.5 * i) for i in range(2)]
+    placeholders = [make_frame("seqR", i, 0.5 * i, placeholders=True) for i in range(2, 5)]
+    none = [make_frame("seqR", i, 0.5 * i, raters=()) for i in range(5, 7)]
+    test = [make_frame("seqT", i, 0.5 * i, with_future=False, raters=()) for i in range(4)]
+    msgs = [wod.frame_to_proto(f) for f in rated + placeholders + none + test]
+    for m in msgs[-2:]:
+        m.future_states.SetInParent()  # present but empty: still "no future"
+    records = [repack(m.SerializeToString(), E2E, packed=packed) for m in msgs]
+    return records, {"frames": 11, "rated": 2, "placeholder": 3, "test": 4}
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_release_shaped_shard_is_read_in_full(tmp_path, packed):
+    records, want = _release_shard_records(packed)
+    raw = e2e_pb2.E2EDFrame.FromString(records[2])
+    assert [t.preference_score for t in raw.preference_trajectories] == [-1.0] * 3
+    assert not any(len(t.pos_x) for t in raw.preference_trajectories)  # the placeholder has no positions
+    assert (("preference_trajectories.preference_score", 5) in wire_types(records[2], E2E))
+    path = tmp_path / "training_000.tfrecord-00000-of-00001"
+    tfr.write_tfrecord(path, records)
+    got = list(wod.read_shard(path))  # on_corrupt="raise": nothing may be dropped
+    assert len(got) == want["frames"]
+    assert sum(any(s >= 0 for _, s in f.preference_trajectories) for f in got) == want["rated"]
+    assert all(f.preference_trajectories == [] for f in got[2:])  # placeholders read as "no rating"
+    assert sum(f.future_states is None for f in got) == want["test"]
+    assert all(f.pose is None for f in got)
+    sample = wod.frame_to_sample(got[3], (1,), (8, 8))
+    np.testing.assert_array_equal(sample["rater_scores"], [-1.0, -1.0, -1.0])  # RFS skips the frame
+
+
+def test_placeholder_encoding_and_malformed_ratings():
+    msg = wod.frame_to_proto(make_frame("seqP", 0, 0.0, placeholders=True))
+    assert [(len(t.pos_x), t.preference_score) for t in msg.preference_trajectories] == [(0, -1.0)] * 3
+    with pytest.raises(wod.FrameFormatError, match="without points must have score -1"):
+        wod.frame_to_proto(dataclasses.replace(make_frame("seqP", 0, 0.0), preference_trajectories=[(None, 5.0)]))
+    # A rating with no trajectory, or a trajectory of the wrong length, is still an error.
+    with pytest.raises(wod.FrameFormatError, match=r"preference_trajectories\[0\].pos_x.*no points.*rating of 5"):
+        wod.decode_frame(_mutated(lambda m: (m.preference_trajectories[0].ClearField("pos_x"),
+                                             m.preference_trajectories[0].ClearField("pos_y"),
+                                             setattr(m.preference_trajectories[0], "preference_score", 5.0))))
+    with pytest.raises(wod.FrameFormatError, match=r"pos_y`: has 19 values, expected 20"):
+        wod.decode_frame(_mutated(lambda m: m.preference_trajectories[1].pos_y.pop()))
+
+
+def _touch_shards(d, names):
+    d.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        wod.write_shard(d / n, [make_frame("seqL", 0, 0.0)])
+
+
+def test_split_shards_both_layouts(tmp_path):
+    flat = tmp_path / "flat"
+    _touch_shards(flat, ["training_2025_a.tfrecord-00000-of-00002", "training_2025_a.tfrecord-00001-of-00002",
+                         "val_2025_b.tfrecord-00000-of-00001", "test_2025_c.tfrecord-00000-of-00001"])
+    names = lambda ps: [p.name for p in ps]  # noqa: E731
+    assert names(wod.split_shards(flat, "train")) == ["training_2025_a.tfrecord-00000-of-00002",
+                                                       "training_2025_a.tfrecord-00001-of-00002"]
+    assert names(wod.split_shards(flat, "validation")) == ["val_2025_b.tfrecord-00000-of-00001"]
+    assert names(wod.split_shards(flat, "test")) == ["test_2025_c.tfrecord-00000-of-00001"]
+    # The flat folder as one data set would mix splits: refused, naming the prefixes.
+    with pytest.raises(ValueError, match=r"several splits.*'test': 1, 'training': 2, 'val': 1"):
+        wod.shard_paths(flat)
+    with pytest.raises(ValueError, match="several splits"):
+        wod.split_shards(flat)
+    with pytest.raises(ValueError, match="unknown split"):
+        wod.split_shards(flat, "dev")
+    # ROOT/<split>/ directories (the synthetic world's names), an alias directory, and a missing split.
+    tree = tmp_path / "tree"
+    _touch_shards(tree / "train", ["train-00000-of-00001.tfrecord"])
+    _touch_shards(tree / "validation", ["val_x.tfrecord-00000-of-00001"])
+    assert names(wod.split_shards(tree, "train")) == ["train-00000-of-00001.tfrecord"]
+    assert names(wod.split_shards(tree, "val")) == ["val_x.tfrecord-00000-of-00001"]
+    with pytest.raises(FileNotFoundError, match=r"no shards of split 'test'.*directories: \['train', 'validation'\]"):
+        wod.split_shards(tree, "test")
+    assert wod.shard_split("validation_1.tfrecord-0") == "val" and wod.shard_split("s.tfrecord") is None
+
+
+def test_intrinsics_scale_with_the_jpegs_own_size():
+    """The calibration says 16 x 16, the JPEG is 40 wide and 24 high: the intrinsics describe the JPEG."""
+    from _wod_fixtures import tiny_jpeg
+
+    f = make_frame("seqK", 0, 0.0, cameras=(1,))
+    f = dataclasses.replace(f, images={1: tiny_jpeg(3, size=(24, 40))})
+    s = wod.frame_to_sample(f, (1,), (12, 10))
+    k = f.calibrations[0].intrinsic
+    np.testing.assert_allclose(s["intrinsics"][0, :4], [k[0] * 10 / 40, k[1] * 12 / 24, k[2] * 10 / 40,
+                                                        k[3] * 12 / 24], rtol=1e-6)
+    np.testing.assert_allclose(s["intrinsics"][0, 4:], k[4:], rtol=1e-6)
+    assert s["images"].shape == (1, 12, 10, 3)
