@@ -192,24 +192,43 @@ def _witnesses(clip: np.ndarray, edge: int, step: int, noise: float, max_curvatu
 
     * The clip point nearest the origin: the clip's frame is the car's own frame at some instant, when the
       car stood at the origin heading along +x; a point d away is off by at most ``max_curvature * d``.
-    * The point ``edge`` of the shared points, with the direction of travel from (``step = -1``: into it) or to
-      (``step = +1``: out of it) a point r away: noise / r from the noise, ``max_curvature * r / 2`` from the
-      road's curvature (the closest r that is not worse is kept). Assumes the car drives forwards."""
+    * The point ``edge`` of the shared points, with the direction of travel into it (``step = -1``) or out of
+      it (``step = +1``) from the path beside it (:func:`_end_tangent`). Assumes the car drives forwards."""
     dist = np.linalg.norm(clip, axis=-1)
     k = int(np.argmin(dist))
     out = [(k, 0.0, max_curvature * float(dist[k]))]
+    tangent = _end_tangent(clip, edge, step, noise)
+    return out + ([(edge, *tangent)] if tangent is not None else [])
+
+
+def _end_tangent(clip: np.ndarray, edge: int, step: int, noise: float, max_points: int = 16):
+    """Direction of travel at ``clip[edge]`` (into it for ``step = -1``, out of it for ``+1``) and its standard
+    error, from a quadratic fitted to the path beside it: y = a + b x + c x^2 in the frame of the chord, so
+    the road's curvature is fitted rather than bounded. The longest stretch whose fit stays at the noise
+    level (residual <= 3 x noise: the quadratic still describes it) and gives the smallest error wins."""
+    e = clip[edge]
     best = None
-    i = edge + step
-    while 0 <= i < len(clip):
-        v = (clip[edge] - clip[i]) * -step
-        r = float(np.hypot(*v))
-        sigma = np.sqrt(2.0) * noise / max(r, 1e-12) + max_curvature * r / 2
-        if best is None or sigma < best[2]:
-            best = (edge, float(np.arctan2(v[1], v[0])), sigma)
-        elif max_curvature * r / 2 > best[2]:
-            break
-        i += step
-    return out + ([best] if best is not None else [])
+    idx = [edge + step * m for m in range(max_points) if 0 <= edge + step * m < len(clip)]
+    for n in range(4, len(idx) + 1):
+        pts = clip[idx[:n]] - e
+        far = pts[-1] * -step if step < 0 else pts[-1]
+        chord = float(np.hypot(*far))
+        if chord < 1e-9:
+            continue
+        u = (-pts[-1] if step < 0 else pts[-1]) / chord  # the direction of travel along the chord
+        nrm = np.array([-u[1], u[0]])
+        x, y = pts @ u, pts @ nrm
+        design = np.stack([np.ones(n), x, x * x], -1)
+        coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+        rms = float(np.sqrt(np.sum((design @ coef - y) ** 2) / max(n - 3, 1)))
+        sigma_pt = max(noise, rms)
+        if rms > 3 * max(noise, NOISE_FLOOR) and n > 4:
+            break  # the quadratic no longer fits: longer stretches only get worse
+        cov = np.linalg.pinv(design.T @ design)
+        se = sigma_pt * float(np.sqrt(max(cov[1, 1], 0.0))) / (1 + coef[1] ** 2)
+        if best is None or se < best[1]:
+            best = (float(np.arctan2(u[1], u[0]) + np.arctan(coef[1])), se)
+    return best
 
 
 def carried_heading(dst: np.ndarray, src: np.ndarray, overlap: int, noise: float,
@@ -231,14 +250,13 @@ def carried_heading(dst: np.ndarray, src: np.ndarray, overlap: int, noise: float
         return np.sqrt(np.maximum(d2, 0.0))
 
     segs = np.concatenate([seg(dst), seg(src)[overlap - 1:]])  # the path, in the combined index of both clips
-    best = (0.0, np.inf)
-    for ia, ha, sa in _witnesses(dst, s, -1, noise, max_curvature):
-        for ib, hb, sb in _witnesses(src, overlap - 1, +1, noise, max_curvature):
-            lo, hi = sorted((ia, ib + s))
-            sigma = sa + sb + max_curvature * float(segs[lo:hi].sum())
-            if sigma < best[1]:
-                best = (float(wrap_angle(ha - hb)), sigma)
-    return best
+    cum = np.concatenate([[0.0], np.cumsum(segs)])
+    wa = np.asarray(_witnesses(dst, s, -1, noise, max_curvature))
+    wb = np.asarray(_witnesses(src, overlap - 1, +1, noise, max_curvature))
+    ia, ib = wa[:, 0].astype(int)[:, None], wb[:, 0].astype(int)[None, :] + s
+    sigma = wa[:, 2:3] + wb[None, :, 2] + max_curvature * np.abs(cum[ia] - cum[ib])
+    i, j = np.unravel_index(int(np.argmin(sigma)), sigma.shape)
+    return float(wrap_angle(wa[i, 1] - wb[j, 1])), float(sigma[i, j])
 
 
 def recover_pose_chain(clip_trajectories: Sequence[np.ndarray], overlap: int, *, details: bool = False,

@@ -103,3 +103,93 @@ def test_recover_pose_chain_rejects_bad_input():
         G.recover_pose_chain([np.zeros((5, 2)), np.zeros((5, 3))], 2)
     with pytest.raises(ValueError, match="overlap"):
         G.recover_pose_chain([np.zeros((5, 2))], 1)
+
+
+# ------------------------------------------------------------------------------------------------ standstill
+
+
+def _stop_clips(noise: float, seed: int, stop_s: float = 14.0, stop_at: float = 8.0, first: float = 0.0):
+    """Clips as the release's frames are (16 past + 20 future points at 4 Hz, origin at the 16th), one every
+    5 s (overlap 16 points = 4 s), over a drive that stands still for ``stop_s`` seconds: longer than the
+    overlap, so some joins share only coincident points."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _wod_fixtures import StopDrive
+
+    drive = StopDrive(stop_at, stop_s)
+    rng = np.random.default_rng(seed)
+    refs = np.arange(first, first + 40.0, 5.0)
+    truth = drive.pose(refs)
+    clips = [G.apply_inverse(p, drive.xy(t + np.arange(-15, 21) * 0.25)) + noise * rng.normal(size=(36, 2))
+             for p, t in zip(truth, refs)]
+    return clips, G.relative_transform(truth[0], truth)
+
+
+def _errors(poses, expected):
+    return (float(np.linalg.norm(poses[:, :2] - expected[:, :2], axis=-1).max()),
+            float(np.abs(G.wrap_angle(poses[:, 2] - expected[:, 2])).max()))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_recover_pose_chain_across_a_stop_longer_than_the_overlap(seed):
+    clips, expected = _stop_clips(1e-3, seed)
+    poses, residuals, joins = G.recover_pose_chain(clips, 16, details=True)
+    dxy, dyaw = _errors(poses, expected)
+    assert dxy <= 0.1 and dyaw <= 0.01, (dxy, dyaw)
+    # The joins inside the stop carried the heading and say so; the residual alone would not have told.
+    assert sum(j.carried > 0.99 for j in joins) >= 2 and residuals.max() < 0.01
+    # The plain rigid fit on the same clips (what the chain did before) is off by metres and radians.
+    naive = [np.zeros(3)]
+    for a, b in zip(clips, clips[1:]):
+        naive.append(G.compose(naive[-1], G.fit_rigid(b[:16], a[-16:])[0]))
+    assert _errors(np.stack(naive), expected)[1] > 0.5
+
+
+def test_degenerate_rotation_is_detectable():
+    """Coincident shared points: the yaw's standard error says the rotation is undetermined, whatever the
+    (small) residual; a moving join is tight."""
+    rng = np.random.default_rng(0)
+    still = 1e-3 * rng.normal(size=(16, 2))
+    j = G.solve_join(still, 1e-3 * rng.normal(size=(16, 2)) + [3.0, 1.0])
+    assert j.residual < 0.01 and j.yaw_sigma > 0.1 and j.spread < 0.01
+    moving = np.stack([np.linspace(0, 20, 16), np.zeros(16)], -1)
+    j = G.solve_join(moving, G.apply(np.array([1.0, 2.0, 0.3]), moving) + 1e-3 * rng.normal(size=(16, 2)))
+    assert j.yaw_sigma < 1e-3 and abs(j.pose[2] - 0.3) < 1e-3
+
+
+@settings(max_examples=40, deadline=None)
+@given(pose_st, st.floats(-3, 3), st.floats(0.05, 1.0))
+def test_solve_join_carries_the_heading_at_a_standstill(rel, prior, prior_sigma):
+    """All shared points coincide: the yaw is the prior's, and the translation still maps the point exactly."""
+    src = np.tile([[0.7, -0.2]], (8, 1))
+    dst = G.apply(rel, src)
+    j = G.solve_join(src, dst, prior, prior_sigma)
+    assert abs(G.wrap_angle(j.pose[2] - prior)) < 1e-9 and j.carried > 0.999
+    np.testing.assert_allclose(G.apply(j.pose, src), dst, atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(pose_st, st.integers(0, 2**31 - 1))
+def test_solve_join_without_evidence_beyond_points_is_the_rigid_fit(rel, seed):
+    """With spread points and no prior the blend is exactly fit_rigid, and exact data are recovered."""
+    src = np.random.default_rng(seed).uniform(-30, 30, size=(10, 2))
+    dst = G.apply(rel, src)
+    j = G.solve_join(src, dst)
+    pose, res = G.fit_rigid(src, dst)
+    np.testing.assert_allclose(j.pose, pose, atol=1e-9)
+    close_pose(j.pose, np.array([rel[0], rel[1], G.wrap_angle(rel[2])]), tol=1e-7)
+    # A (wrong) loose prior does not move a well-determined yaw.
+    j2 = G.solve_join(src, dst, rel[2] + 0.5, 1.0)
+    assert abs(G.wrap_angle(j2.pose[2] - rel[2])) < 1e-6
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(3.0, 14.0), st.floats(2.0, 16.0), st.floats(0.0, 5.0))
+def test_recover_pose_chain_through_any_stop(stop_at, stop_s, first):
+    """Wherever the stop falls relative to the clips and however long it is, the chain carries the heading
+    through it: float32-level data, errors far below the metres and radians of the plain rigid fit."""
+    clips, expected = _stop_clips(0.0, 0, stop_s, stop_at, first)
+    poses, _ = G.recover_pose_chain(clips, 16)
+    dxy, dyaw = _errors(poses, expected)
+    assert dxy <= 0.25 and dyaw <= 0.005, (dxy, dyaw)
