@@ -219,12 +219,15 @@ def _end_tangent(clip: np.ndarray, edge: int, step: int, noise: float, max_point
         nrm = np.array([-u[1], u[0]])
         x, y = pts @ u, pts @ nrm
         design = np.stack([np.ones(n), x, x * x], -1)
-        coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+        gram = design.T @ design
+        if np.linalg.cond(gram) > 1e12:
+            continue  # the points do not spread along the chord yet
+        cov = np.linalg.inv(gram)
+        coef = cov @ (design.T @ y)
         rms = float(np.sqrt(np.sum((design @ coef - y) ** 2) / max(n - 3, 1)))
         sigma_pt = max(noise, rms)
         if rms > 3 * max(noise, NOISE_FLOOR) and n > 4:
             break  # the quadratic no longer fits: longer stretches only get worse
-        cov = np.linalg.pinv(design.T @ design)
         se = sigma_pt * float(np.sqrt(max(cov[1, 1], 0.0))) / (1 + coef[1] ** 2)
         if best is None or se < best[1]:
             best = (float(np.arctan2(u[1], u[0]) + np.arctan(coef[1])), se)

@@ -313,19 +313,21 @@ def _stitch(times, past, future, min_overlap, max_residual, max_candidates, max_
     partners = np.full(n, -1)
     label = (lambda k: names[k]) if names is not None else (lambda k: f"frame {k}")
     trajectories = [_trajectory(past[i], future[i]) for i in range(n)]
+    span_end = np.asarray([tr[0][-1] for tr in trajectories])  # every trajectory starts at PAST_TAU[0]
     for j in range(1, n):
         cands = []
-        for p in range(j - 1, max(-1, j - 1 - max_candidates), -1):
-            dt = times[j] - times[p]
-            knots = trajectories[p][0]
-            tq = dt + PAST_TAU
-            shared = (tq >= knots[0] - 1e-9) & (tq <= knots[-1] + 1e-9)
+        ps = np.arange(j - 1, max(-1, j - 1 - max_candidates), -1)
+        dts = times[j] - times[ps]
+        tqs = dts[:, None] + PAST_TAU[None, :]                                  # [P, 16]
+        shared_all = (tqs >= PAST_TAU[0] - 1e-9) & (tqs <= span_end[ps, None] + 1e-9)
+        offs = np.round(np.abs(dts - np.round(dts / PERIOD) * PERIOD), 6)
+        for p, dt, tq, shared, off in zip(ps, dts, tqs, shared_all, offs):
             if shared.sum() < min_overlap:
                 continue
-            off = round(_off_grid(dt), 6)
             if off > GRID_TOL and (shared & (tq <= 0)).sum() >= min_overlap:
                 shared = shared & (tq <= 0)  # off the grid: interpolate only where logged velocities exist
-            cands.append(((off > GRID_TOL, off if off > GRID_TOL else 0.0, dt), p, shared, tq))
+            cands.append(((bool(off > GRID_TOL), float(off) if off > GRID_TOL else 0.0, float(dt)), int(p), shared,
+                          tq))
         if not cands:
             raise PoseRecoveryError(
                 f"{name}: {label(j)} (t = {times[j] - times[0]:.3f} s) shares fewer than {min_overlap} state "
