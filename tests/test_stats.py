@@ -174,3 +174,12 @@ def test_data_stats_command(flat_root, tmp_path, capsys):
     assert cli.cli(["stats", str(root)]) == 2
     assert "training" in capsys.readouterr().err
     assert cli.cli(["stats", str(tmp_path), "--split", "test"]) == 2
+
+
+def test_inspect_finds_frames_in_the_flat_layout(flat_root):
+    from mindvla_jax.data.frame_view import find_frame
+
+    root, _ = flat_root
+    frame, shard_dir = find_frame(root, "seqTest-005")
+    assert frame.future_states is None and shard_dir == root
+    assert find_frame(root)[0].preference_trajectories  # the first rated frame, whichever split

@@ -23,17 +23,21 @@ _LAYOUT = (("FRONT_LEFT", "FRONT", "FRONT_RIGHT"), ("SIDE_LEFT", None, "SIDE_RIG
 
 def find_frame(data: str | os.PathLike, name: str | None = None) -> tuple[DrivingFrame, Path]:
     """The frame called ``name`` (default: the first rated frame, else the first frame) under ``data`` (a shard
-    directory, a data set root with split directories, or a shard file); also returns its shard's directory."""
-    from mindvla_jax.data.wod import read_shard, shard_paths
+    directory, the official flat layout, a data set root with split directories, or a shard file); also returns
+    its shard's directory. Looking at one frame mixes no splits, so every split's shards are searched."""
+    from mindvla_jax.data.wod import list_shards, read_shard, shard_paths
 
     p = Path(data)
-    if p.is_dir() and not any(p.glob("*.tfrecord*")):
-        subs = [d for d in sorted(p.iterdir()) if d.is_dir() and any(d.glob("*.tfrecord*"))]
-        if not subs:
+    if p.is_dir():
+        shards = list_shards(p)
+        if not shards:
+            shards = [x for d in sorted(p.iterdir()) if d.is_dir() for x in list_shards(d)]
+        if not shards:
             raise FileNotFoundError(f"{p}: no shards here or in a split directory below")
-        p = subs[0]
+    else:
+        shards = shard_paths(p)
     first = None
-    for shard in shard_paths(p):
+    for shard in shards:
         for frame in read_shard(shard):
             if name is not None:
                 if frame.name == name:

@@ -408,8 +408,9 @@ def shard_split(path: str | os.PathLike) -> str | None:
     return _SPLIT_OF.get(m.group(0).lower()) if m else None
 
 
-def _list_shards(p: Path) -> list[Path]:
-    return sorted(x for x in p.glob("*.tfrecord*")
+def list_shards(p: Path) -> list[Path]:
+    """Every shard file in directory ``p`` (no index, temp or frame-table files), whatever its split."""
+    return sorted(x for x in Path(p).glob("*.tfrecord*")
                   if x.is_file() and not any(t in x.name for t in (".idx", ".tmp", ".frames.npz")))
 
 
@@ -443,7 +444,7 @@ def split_shards(root: str | os.PathLike, split: str | None = None) -> list[Path
     for alias in SPLIT_ALIASES[split]:
         if (root / alias).is_dir():
             return shard_paths(root / alias)
-    flat = _list_shards(root)
+    flat = list_shards(root)
     paths = [x for x in flat if shard_split(x) == split]
     if not paths:
         subdirs = sorted(d.name for d in root.iterdir() if d.is_dir())
@@ -463,7 +464,7 @@ def shard_paths(data: str | os.PathLike | Sequence[str | os.PathLike]) -> list[P
     if isinstance(data, (str, os.PathLike)):
         p = Path(data)
         if p.is_dir():
-            paths = _list_shards(p)
+            paths = list_shards(p)
             if not paths:
                 raise FileNotFoundError(f"{p}: no *.tfrecord* shards found")
             splits = {shard_split(x) for x in paths} - {None}
