@@ -62,18 +62,18 @@ def test_flat_release_layout_is_read_in_full_and_stitched_through_a_stop(flat_ro
         streams.WindowIndex(root)
 
 
-def test_sequence_poses_through_a_stop_with_noise():
+@pytest.mark.parametrize("hz, n, noise, bound", [(10.0, 180, 1e-3, (0.1, 0.01)), (2.0, 40, 1e-3, (0.1, 0.01)),
+                                                  (2.0, 40, 0.0, (0.01, 1e-3))])
+def test_sequence_poses_through_a_stop_with_noise(hz, n, noise, bound):
     """The 6 s stop with 1 mm of noise, at 10 Hz and at 2 Hz; without noise nearly exact."""
-    for hz, n, noise, bound in ((10.0, 180, 1e-3, (0.1, 0.01)), (2.0, 40, 1e-3, (0.1, 0.01)),
-                                (2.0, 40, 0.0, (0.01, 1e-3))):
-        drive = StopDrive(6.0, 6.0)
-        t = np.arange(n) / hz
-        frames = [make_frame("s", i, ti, drive=drive, noise=noise) for i, ti in enumerate(t)]
-        pose, residual, _, info = streams.sequence_poses(t, np.stack([f.past_states for f in frames]),
-                                                         [f.future_states for f in frames], details=True)
-        dxy, dyaw = _errors(pose, G.relative_transform(drive.pose(t[:1]), drive.pose(t)))
-        assert dxy <= bound[0] and dyaw <= bound[1], (hz, noise, dxy, dyaw)
-        assert info["yaw_sigma"].max() < streams.MAX_YAW_SIGMA
+    drive = StopDrive(6.0, 6.0)
+    t = np.arange(n) / hz
+    frames = [make_frame("s", i, ti, drive=drive, noise=noise) for i, ti in enumerate(t)]
+    pose, residual, _, info = streams.sequence_poses(t, np.stack([f.past_states for f in frames]),
+                                                     [f.future_states for f in frames], details=True)
+    dxy, dyaw = _errors(pose, G.relative_transform(drive.pose(t[:1]), drive.pose(t)))
+    assert dxy <= bound[0] and dyaw <= bound[1], (hz, noise, dxy, dyaw)
+    assert info["yaw_sigma"].max() < streams.MAX_YAW_SIGMA
 
 
 def test_frame_pose_is_checked_against_the_stitching(tmp_path):
@@ -157,9 +157,18 @@ def test_data_stats_command(flat_root, tmp_path, capsys):
     assert st["join_residual_m"]["n"] == N_STOP - 1 and st["join_residual_m"]["max"] < 0.02
     assert st["standstill_joins"] >= 10 and st["gaps"] == 0 and st["split"] == "train"
     assert "rated frames" in table and "join residual" in table
-    # The normalisation is the one training computes (train.state), over every frame with a future.
+    # The flat folder with no split is refused, naming the prefixes; so is a split it does not have.
+    assert cli.cli(["stats", str(root)]) == 2
+    assert "training" in capsys.readouterr().err
+    assert cli.cli(["stats", str(tmp_path), "--split", "test"]) == 2
+
+
+def test_data_stats_action_normalisation_is_trainings(flat_root, tmp_path, capsys):
+    """The normalisation is the one training computes (train.state), over every frame with a future."""
     from mindvla_jax.train import state as S
 
+    root, _ = flat_root
+    out = tmp_path / "stats.json"
     assert cli.cli(["stats", str(root), "--split", "validation", "--json", str(out)]) == 0
     assert "action normalisation" in capsys.readouterr().out
     st = json.loads(out.read_text())
@@ -170,10 +179,6 @@ def test_data_stats_command(flat_root, tmp_path, capsys):
     np.testing.assert_allclose(st["action_normalisation"]["mean"], want["mean"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(st["action_normalisation"]["std"], want["std"], rtol=1e-5, atol=1e-6)
     assert st["action_normalisation"]["frames"] == 6 and st["cameras"]["FRONT_LEFT"] == 6
-    # The flat folder with no split is refused, naming the prefixes; so is a split it does not have.
-    assert cli.cli(["stats", str(root)]) == 2
-    assert "training" in capsys.readouterr().err
-    assert cli.cli(["stats", str(tmp_path), "--split", "test"]) == 2
 
 
 def test_inspect_finds_frames_in_the_flat_layout(flat_root):
