@@ -4,9 +4,10 @@
 all shards and ordered by frame index; timestamps must increase with the index.
 
 **Poses.** Each frame gets a global pose ``(x, y, yaw)`` in the ego frame of its sequence's first frame, and a
-time in seconds since that frame. If every frame of a sequence carries ``Frame.pose`` (a vehicle -> world 4x4),
-the poses are read from it. Otherwise they are recovered by stitching the frames' own state trajectories (paper
-appendix "Full-Sequence Pose Recovery") with :func:`mindvla_jax.geometry.recover_pose_chain`:
+time in seconds since that frame. The poses are recovered by stitching the frames' own state trajectories
+(paper appendix "Full-Sequence Pose Recovery") with :func:`mindvla_jax.geometry.recover_pose_chain`. If every
+frame of a sequence carries ``Frame.pose`` (a vehicle -> world 4x4), the poses are read from it, after each join
+of the stitching has been checked against it (:class:`PoseMismatchError` beyond ``POSE_TOL``):
 
 * A join links frame j to an earlier *partner* frame p. The shared points are frame j's 16 past states
   (observed on every frame, test frames included) at absolute times ``t_j + tau``, ``tau = -3.75 .. 0``, that
@@ -21,14 +22,23 @@ appendix "Full-Sequence Pose Recovery") with :func:`mindvla_jax.geometry.recover
   off-grid offset, then the most recent. At 10 Hz, frame j joins frame j-5 (0.5 s earlier): the frames of one
   residue class form an exact chain, so the relative pose between any two window frames that are a multiple
   of 0.25 s apart (frame step 5, 10, ...) is exact, and only the links between classes are interpolated.
-* Each join is solved as a two-clip chain by ``recover_pose_chain`` (rigid least squares) and composed along
-  the partner tree. The join's alignment residual is kept; a residual above ``max_residual`` metres means the
-  frames are inconsistent (wrong order, mixed sequences) and raises :class:`PoseRecoveryError`.
+* Each join is solved as a two-clip chain by ``recover_pose_chain`` and composed along the partner tree. The
+  join's alignment residual is kept; a residual above ``max_residual`` metres means the frames are
+  inconsistent (wrong order, mixed sequences) and raises :class:`PoseRecoveryError`.
+* At a standstill the shared points coincide and do not fix the rotation, whatever the residual says. Each
+  join therefore weighs three pieces of evidence by their variances (:func:`mindvla_jax.geometry.solve_join`):
+  the points, the logged velocities both frames have at the shared times, and the heading carried across the
+  join (a car does not turn in place: :func:`mindvla_jax.geometry.carried_heading`); a stopped car's join is
+  a translation-only fit. The yaw's standard error of every join is kept (``SequenceInfo.yaw_sigma``); the
+  partner tree prefers, among exact candidates, the smallest accumulated yaw variance when the preferred
+  partner's path is loose, and a join still undetermined beyond ``MAX_YAW_SIGMA`` raises.
 
 **Windows.** A window is ``W`` frames ``s, s + k, ..., s + (W - 1) k`` of one sequence (``k`` = frame step, in
 positions of the sorted sequence, or ``frame_step_s`` seconds converted with the data's frame period), starting
-every ``stride`` positions. A sequence shorter than one window gives
-one window padded with invalid frames when ``pad_short`` is set (otherwise none).
+every ``stride`` positions, within one gap-free run of the sequence (:func:`contiguous_runs`: a frame-index
+jump or a time step over ``GAP_FACTOR`` median steps ends a run), so a window never bridges missing frames. A
+run shorter than one window gives one window padded with invalid frames when ``pad_short`` is set (otherwise
+none).
 """
 
 from __future__ import annotations
