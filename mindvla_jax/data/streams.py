@@ -325,31 +325,32 @@ def _stitch(times, past, future, min_overlap, max_residual, max_candidates, max_
     trajectories = [_trajectory(past[i], future[i]) for i in range(n)]
     span_end = np.asarray([tr[0][-1] for tr in trajectories])  # every trajectory starts at PAST_TAU[0]
     for j in range(1, n):
-        cands = []
         ps = np.arange(j - 1, max(-1, j - 1 - max_candidates), -1)
         dts = times[j] - times[ps]
         tqs = dts[:, None] + PAST_TAU[None, :]                                  # [P, 16]
-        shared_all = (tqs >= PAST_TAU[0] - 1e-9) & (tqs <= span_end[ps, None] + 1e-9)
+        shared = (tqs >= PAST_TAU[0] - 1e-9) & (tqs <= span_end[ps, None] + 1e-9)
         offs = np.round(np.abs(dts - np.round(dts / PERIOD) * PERIOD), 6)
-        for p, dt, tq, shared, off in zip(ps, dts, tqs, shared_all, offs):
-            if shared.sum() < min_overlap:
-                continue
-            if off > GRID_TOL and (shared & (tq <= 0)).sum() >= min_overlap:
-                shared = shared & (tq <= 0)  # off the grid: interpolate only where logged velocities exist
-            cands.append(((bool(off > GRID_TOL), float(off) if off > GRID_TOL else 0.0, float(dt)), int(p), shared,
-                          tq))
-        if not cands:
+        off_grid = offs > GRID_TOL
+        # Off the grid: interpolate only where logged velocities exist (frame p's past), while enough remain.
+        past_only = shared & (tqs <= 0)
+        narrow = off_grid & (past_only.sum(1) >= min_overlap)
+        shared = np.where(narrow[:, None], past_only, shared)
+        ok = np.flatnonzero(shared.sum(1) >= min_overlap)
+        if not len(ok):
             raise PoseRecoveryError(
                 f"{name}: {label(j)} (t = {times[j] - times[0]:.3f} s) shares fewer than {min_overlap} state "
                 f"points with every earlier frame; the sequence has a gap that cannot be stitched")
-        cands.sort(key=lambda c: c[0])
-        # After the preferred partner, the exact candidates with the smallest accumulated yaw variance.
-        exact = sorted((c for c in cands[1:] if not c[0][0]), key=lambda c: yaw_var[c[1]])
+        # Preferred: on the grid, then the smallest offset, then the most recent. After it, the exact
+        # candidates with the smallest accumulated yaw variance.
+        first = ok[np.lexsort((dts[ok], np.where(off_grid[ok], offs[ok], 0.0), off_grid[ok]))[0]]
+        exact = [c for c in ok[~off_grid[ok]] if c != first]
+        exact = sorted(exact, key=lambda c: yaw_var[ps[c]])[:8]
         best = None
-        for rank, (key, p, shared, tq) in enumerate([cands[0]] + exact[:8]):
+        for rank, c in enumerate([first] + exact):
+            p = int(ps[c])
             if rank and yaw_var[best[0]] + best[2].yaw_sigma ** 2 <= yaw_var[p] + _LOOSE_YAW ** 2:
                 break  # no candidate left can beat the best so far by more than a tight join's variance
-            rel, jn = _join(j, p, tq, shared, past, trajectories)
+            rel, jn = _join(j, p, tqs[c], shared[c], past, trajectories)
             if jn.residual > max_residual:
                 if rank == 0:
                     raise PoseRecoveryError(
