@@ -256,7 +256,9 @@ class DataConfig:
     num_epochs: int | None = None  # None = repeat forever
     qa_mode: str = "driving"       # "driving" (driving question) | "random" (any sidecar QA pair, seeded)
     on_corrupt: str = "raise"      # "raise" | "skip" (drop and count corrupt records)
-    worker_count: int = 0
+    # Decode worker processes (grain ``mp_prefetch``); 0 = decode on a prefetch thread of the reading process;
+    # None = auto (``data.pipeline.resolve_workers``): none for small JPEGs (synthetic), half the cores for real shards.
+    worker_count: int | None = None
 
     def __post_init__(self):
         self.validate()
@@ -265,7 +267,8 @@ class DataConfig:
         for f in ("window", "stride", "frame_step", "batch_size"):
             _check(getattr(self, f) >= 1, f"data.{f}", f"must be >= 1, got {getattr(self, f)}")
         _check(self.frame_step_s >= 0, "data.frame_step_s", f"must be >= 0 seconds, got {self.frame_step_s}")
-        _check(self.worker_count >= 0, "data.worker_count", f"must be >= 0, got {self.worker_count}")
+        _check(self.worker_count is None or self.worker_count >= 0, "data.worker_count",
+               f"must be None (auto) or >= 0, got {self.worker_count}")
         _check(self.num_epochs is None or self.num_epochs >= 1, "data.num_epochs",
                f"must be None or >= 1, got {self.num_epochs}")
         _check(self.qa_mode in ("driving", "random"), "data.qa_mode",

@@ -5,6 +5,16 @@
       -> EncodePrompt (RandomMap: pick a QA pair with the per-record seeded RNG, tokenise)
       -> grain Batch
 
+Under ``on_corrupt="skip"`` a frame whose JPEG (or proto) does not decode becomes an invalid padding frame and the
+sample's ``skipped`` [W] str field holds its :class:`~mindvla_jax.data.skips.Skip` as JSON ("" for every other
+frame): a plain array, so it survives grain's batching and its worker processes, where a Python list kept on
+the transform would be lost (:func:`batch_skips` reads it back). Under ``"raise"`` the same failure raises the
+:class:`~mindvla_jax.data.wod.FrameFormatError` naming ``shard:offset`` and the camera.
+
+Decoding runs in grain worker processes when ``DataConfig.worker_count`` (or its ``None`` = auto,
+:func:`resolve_workers`) says so: a 1920 x 1280 JPEG takes about 14 ms to decode and resize, so a 2B step
+(64 rows x 4 frames x 8 views) is about 28 s of decoding, which must not run on the training thread.
+
 ``make_loader`` wires these into a ``grain.DataLoader`` with a seeded ``IndexSampler`` (shuffling is a function of
 the seed and epoch only), sharded by JAX process, so every host reads a disjoint slice of the windows and a
 restored iterator (``it.set_state(saved)``) yields exactly the batches the saved one would have. Every array of a
@@ -15,6 +25,9 @@ string metadata (``META_FIELDS``: frame names, questions, ...) rides along as nu
 
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
 import os
 from typing import Sequence
 
@@ -24,8 +37,9 @@ import numpy as np
 from mindvla_jax.data.labels import FrameLabels, find_labels, probe_names, read_labels
 from mindvla_jax.data.prompt import DRIVING_QUESTION, PromptEncoder, driving_answer
 from mindvla_jax.data.schema import CAMERA_NAMES, NUM_FUTURE, NUM_PAST, NUM_RATERS
+from mindvla_jax.data.skips import BAD_JPEG, INVALID_FRAME, Skip
 from mindvla_jax.data.streams import WindowIndex, frames_dir
-from mindvla_jax.data.wod import camera_ids, decode_frame, frame_to_sample
+from mindvla_jax.data.wod import FrameFormatError, camera_ids, decode_frame, frame_to_sample
 
 QA_MODES = ("driving", "random")
 
@@ -89,23 +103,46 @@ def _empty_frame(num_views: int, image_size: tuple[int, int]) -> dict[str, np.nd
 
 
 class DecodeWindow(grain.transforms.Map):
-    """Raw window -> per-frame arrays stacked on a leading W axis, plus metadata and the QA candidates."""
+    """Raw window -> per-frame arrays stacked on a leading W axis, plus metadata and the QA candidates.
 
-    def __init__(self, cameras: Sequence[str | int], image_size: tuple[int, int], probe_names: Sequence[str] = ()):
+    ``on_corrupt="skip"``: a frame that fails to decode (a bad JPEG, a proto that parses badly) is replaced by
+    an invalid padding frame (``valid`` False, so it carries no loss) and recorded in ``skipped``; training goes
+    on. ``"raise"``: the :class:`FrameFormatError` propagates, naming ``shard:offset`` and the field (the
+    camera, for an image)."""
+
+    def __init__(self, cameras: Sequence[str | int], image_size: tuple[int, int], probe_names: Sequence[str] = (),
+                 on_corrupt: str = "raise"):
+        if on_corrupt not in ("raise", "skip"):
+            raise ValueError(f"on_corrupt must be 'raise' or 'skip', got {on_corrupt!r}")
         self.cameras = camera_ids(cameras)
         self.image_size = tuple(image_size)
         self.probe_names = tuple(probe_names)
+        self.on_corrupt = on_corrupt
+
+    def _frame(self, data: bytes, src: str):
+        """(decoded frame, sample) of one record, or (None, Skip) under the skip policy."""
+        try:
+            f = decode_frame(data, src)
+            return f, frame_to_sample(f, self.cameras, self.image_size, src)
+        except FrameFormatError as e:
+            if self.on_corrupt == "raise":
+                raise
+            reason = BAD_JPEG if e.field.startswith("frame.images[") else INVALID_FRAME
+            return None, Skip(shard=src.rsplit(":", 1)[0], reason=reason, source=src, message=str(e))
 
     def map(self, w: dict) -> dict:
         frames, meta = [], {k: [] for k in ("frame_name", "cluster", "probes", "probe_known", "intent20", "qa")}
-        for data, src, labels in zip(w["records"], w["sources"], w["labels"]):
-            if not data:
+        valid, skipped = np.array(w["valid"], bool), []
+        for i, (data, src, labels) in enumerate(zip(w["records"], w["sources"], w["labels"])):
+            f, out = self._frame(data, src) if data else (None, None)
+            skipped.append(json.dumps(dataclasses.asdict(out)) if isinstance(out, Skip) else "")
+            if f is None:
                 frames.append(_empty_frame(len(self.cameras), self.image_size))
                 meta["frame_name"].append("")
-                intent, qa = 0, ()
+                intent, qa, labels = 0, (), None
+                valid[i] = False
             else:
-                f = decode_frame(data, src)
-                frames.append(frame_to_sample(f, self.cameras, self.image_size, src))
+                frames.append(out)
                 meta["frame_name"].append(f.name)
                 intent, qa = f.intent, (labels.qa if labels else ())
             labels = labels or FrameLabels()
@@ -113,18 +150,58 @@ class DecodeWindow(grain.transforms.Map):
             meta["probes"].append([bool(labels.probes.get(p, False)) for p in self.probe_names])
             meta["probe_known"].append([p in labels.probes for p in self.probe_names])
             meta["intent20"].append(-1 if labels.intent20 is None else labels.intent20)
-            meta["qa"].append((tuple(qa), intent, bool(data)))
+            meta["qa"].append((tuple(qa), intent, f is not None))
         out = {k: np.stack([fr[k] for fr in frames]) for k in frames[0]}
         n = len(frames)
         out.update(
-            pose=np.asarray(w["pose"], np.float32), time=np.asarray(w["time"], np.float32),
-            valid=np.asarray(w["valid"], bool), intent20=np.asarray(meta["intent20"], np.int32),
+            # A skipped frame keeps its pose and time (they come from the index and are right); only its
+            # content is gone, so it is invalid like padding.
+            pose=np.asarray(w["pose"], np.float32), time=np.asarray(w["time"], np.float32), valid=valid, intent20=np.asarray(meta["intent20"], np.int32),
             frame_name=np.asarray(meta["frame_name"], dtype=str), sequence_id=np.asarray([w["sequence_id"]] * n),
             cluster=np.asarray(meta["cluster"], dtype=str),
             probes=np.asarray(meta["probes"], bool).reshape(n, len(self.probe_names)),
             probe_known=np.asarray(meta["probe_known"], bool).reshape(n, len(self.probe_names)),
-            qa_candidates=meta["qa"])
+            skipped=np.asarray(skipped, dtype=str), qa_candidates=meta["qa"])
         return out
+
+
+def batch_skips(skipped) -> list[Skip]:
+    """The :class:`Skip` records of a ``skipped`` field (any shape; "" = nothing skipped)."""
+    return [Skip(**json.loads(s)) for s in np.asarray(skipped).ravel() if s]
+
+
+# Below this many source pixels per JPEG, decoding costs less than shipping the decoded batch from a worker
+# process (measured: `mindvla bench data --config synth-tiny`), so "auto" decodes on a thread of the main process.
+AUTO_WORKER_MIN_PIXELS = 320 * 240
+AUTO_MAX_WORKERS = 32
+
+
+def source_image_pixels(source: "WindowSource") -> int:
+    """Pixels of the first camera JPEG of the first frame of ``source`` (read from its header, not decoded)."""
+    from PIL import Image
+
+    index = source.index
+    if not index.sequences:
+        return 0
+    data, src = index.frame_bytes(0, 0)
+    images = decode_frame(data, src).images
+    if not images:
+        return 0
+    w, h = Image.open(io.BytesIO(next(iter(images.values())))).size
+    return int(w * h)
+
+
+def resolve_workers(worker_count: int | None, source: "WindowSource", cpus: int | None = None) -> int:
+    """The decode worker processes for ``source``: ``worker_count`` if given (0 = decode in the reading
+    process), else *auto*: none when the shards' JPEGs are small (the synthetic world's 48 x 64: workers only add
+    inter-process copies there), else half the machine's cores (the other half runs the training process: XLA's
+    host threads, checkpointing), at least 1 and at most ``AUTO_MAX_WORKERS``."""
+    if worker_count is not None:
+        return int(worker_count)
+    if source_image_pixels(source) <= AUTO_WORKER_MIN_PIXELS:
+        return 0
+    cpus = cpus or os.cpu_count() or 2
+    return max(1, min(AUTO_MAX_WORKERS, cpus // 2))
 
 
 def choose_qa(candidates: Sequence[tuple[str, str]], intent: int, mode: str,
@@ -205,11 +282,11 @@ def make_loader(source: WindowSource, tokens, data_cfg, prompt_encoder: PromptEn
     sampler = grain.samplers.IndexSampler(num_records=len(source), shard_options=shard_options,
                                           shuffle=data_cfg.shuffle, num_epochs=data_cfg.num_epochs,
                                           seed=data_cfg.seed)
-    ops = [DecodeWindow(cameras, tokens.image_size, source.probe_names),
+    ops = [DecodeWindow(cameras, tokens.image_size, source.probe_names, data_cfg.on_corrupt),
            EncodePrompt(prompt_encoder, data_cfg.qa_mode),
            grain.transforms.Batch(data_cfg.batch_size, drop_remainder=data_cfg.drop_remainder, batch_fn=_stack)]
     return grain.DataLoader(data_source=source, sampler=sampler, operations=ops,
-                            worker_count=data_cfg.worker_count)
+                            worker_count=resolve_workers(data_cfg.worker_count, source))
 
 
 def make_source(data, data_cfg, labels=None) -> WindowSource:

@@ -41,7 +41,7 @@ class TrainConfig:
     eval_split: str = "val"
     frame_step_s: float = 0.5         # seconds between the frames a stream reads (training and evaluation)
     qa_mode: str = "driving"
-    data_workers: int = 0
+    data_workers: int | None = None   # decode worker processes; None = auto (DataConfig.worker_count)
     # Batch geometry: batch_size rows, each streaming one sequence; per optimizer step every row reads its
     # next `chain_windows` windows of `window` frames (frame_step_s apart), split into `microbatches`
     # gradient-accumulation slices. The memory channel is carried from window to window of a row's sequence

@@ -87,7 +87,6 @@ def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int =
     data_cfg = tcfg.data_config(split, tcfg.batch_size // pc)
     data_cfg = dataclasses.replace(data_cfg, seed=data_cfg.seed + seed_offset)
     return StreamSource(split_dir(data_root(tcfg), split), cfg, data_cfg, prompt_encoder(tokenizer_dir(tcfg), cfg),
-                        global_batch=tcfg.batch_size, process_index=pi, process_count=pc,
-                        threads=max(1, tcfg.data_workers))
+                        global_batch=tcfg.batch_size, process_index=pi, process_count=pc)
 
 

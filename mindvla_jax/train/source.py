@@ -135,22 +135,59 @@ class RandomSource(Iterator[dict]):
         self.index = int(state["index"])
 
 
+class StepLoader:
+    """Step index -> this process's rows of that step, decoded: what a grain worker process runs.
+
+    A plain picklable object (the window source, the schedule and the two transforms; grain's worker
+    processes are spawned and receive it by pickle), so that decoding never needs the iterator that owns it.
+    Beside the train fields the batch carries ``skipped`` [B_local, W] str (the decode skips, see
+    :func:`mindvla_jax.data.pipeline.batch_skips`) and ``decoded_by`` (the pid that decoded it): small fields
+    that bring a worker's bookkeeping back to the training process; :class:`StreamSource` pops them."""
+
+    def __init__(self, windows, schedule, decode, prompt, seed: int):
+        self.windows, self.schedule, self.decode, self.prompt, self.seed = windows, schedule, decode, prompt, seed
+
+    def __call__(self, step: int) -> dict:
+        import os
+
+        rows = []
+        plan = self.schedule.plan(int(step))
+        for entry in plan:
+            sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
+            # The prompt's randomness is keyed by (seed, step, row): the same in whichever process decodes it.
+            sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, int(step), entry["row"]]))
+            rows.append(sample)
+        batch = {k: np.stack([r[k] for r in rows]) for k in (*TRAIN_KEYS, "skipped") if k != "reset"}
+        batch["reset"] = np.asarray([e["start"] for e in plan], bool)
+        batch["decoded_by"] = np.int64(os.getpid())
+        return batch
+
+
 class StreamSource(Iterator[dict]):
     """Stateful streaming windows from the data pipeline: row ``r`` of step ``i`` is the window that
     :class:`mindvla_jax.data.streams.StreamSchedule` assigns it, decoded by the pipeline's own transforms
     (:class:`~mindvla_jax.data.pipeline.DecodeWindow`, :class:`~mindvla_jax.data.pipeline.EncodePrompt`).
 
     Each batch carries ``reset`` [B_local] bool (the row starts a new sequence) beside the frame fields. The
-    pipeline is a grain ``MapDataset`` over step indices (``plan -> decode``) read with prefetch threads, so
-    the iterator state is the next step index; :meth:`get_state` adds each row's position (sequence id,
-    visit, window), which :meth:`set_state` checks against the plan so a checkpoint taken on other data is
-    refused rather than silently resumed. This process owns rows ``[p * B_local, (p + 1) * B_local)``.
+    pipeline is a grain ``MapDataset`` over step indices (:class:`StepLoader`), read ahead by
+    ``workers`` spawned processes (``mp_prefetch``, each a ``prefetch``-deep buffer of whole step batches;
+    worker k decodes steps k, k + N, ... and grain interleaves them back in order), or with ``workers=0`` by
+    ``threads`` prefetch threads of this process. A step's batch is a pure function of (seed, step), so it is
+    the same with any number of workers, and the iterator state is just the next step index: restoring it
+    rebuilds the pipeline from that step. :meth:`get_state` adds each row's position (sequence id, visit,
+    window), which :meth:`set_state` checks against the plan so a checkpoint taken on other data is refused
+    rather than silently resumed, and the decode skips so far. This process owns rows
+    ``[p * B_local, (p + 1) * B_local)``.
+
+    ``workers=None`` takes ``data_cfg.worker_count`` (``None`` there = auto,
+    :func:`mindvla_jax.data.pipeline.resolve_workers`). :attr:`skips` holds what the skip policy dropped: the
+    index's records and sequences, and the frames whose decoding failed in training so far (each once, however
+    often it was read).
     """
 
     def __init__(self, data_dir, cfg: ModelConfig, data_cfg, prompt_encoder, *, global_batch: int,
-                 process_index: int = 0, process_count: int = 1, threads: int = 2):
-        import grain
-
+                 process_index: int = 0, process_count: int = 1, threads: int = 2, workers: int | None = None,
+                 prefetch: int = 2):
         from mindvla_jax.data import pipeline
         from mindvla_jax.data.streams import StreamSchedule
 
@@ -167,29 +204,59 @@ class StreamSource(Iterator[dict]):
                                        shuffle=data_cfg.shuffle)
         self.seed = data_cfg.seed
         cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
-        self.decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, self.windows.probe_names)
-        self.prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+        self.loader = StepLoader(self.windows, self.schedule,
+                                 pipeline.DecodeWindow(cameras, cfg.tokens.image_size, self.windows.probe_names,
+                                                       data_cfg.on_corrupt),
+                                 pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode), self.seed)
+        self.workers = pipeline.resolve_workers(data_cfg.worker_count if workers is None else workers, self.windows)
+        self.threads, self.prefetch = max(1, threads), max(1, prefetch)
         self.sequence_ids = [q.sequence_id for q in index.sequences]
-        ds = grain.MapDataset.range(0, 2 ** 40).map(self._load)
-        self._ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, threads), prefetch_buffer_size=2))
-        self.it = iter(self._ds)
+        self.index_skips = list(getattr(index, "skips", []))
+        self.decode_skips: dict[tuple[str, str, str], object] = {}
+        self.decoded_by: set[int] = set()  # pids that decoded the batches read so far (tests, benchmarks)
+        self.it = None  # built on the first read, so a restore does not start workers twice
         self.next_step = 0
 
-    def _load(self, step: int) -> dict:
-        rows = []
-        plan = self.schedule.plan(int(step))
-        for entry in plan:
-            sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
-            sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, int(step), entry["row"]]))
-            rows.append(sample)
-        batch = {k: np.stack([r[k] for r in rows]) for k in TRAIN_KEYS if k != "reset"}
-        batch["reset"] = np.asarray([e["start"] for e in plan], bool)
-        return batch
+    def _iterator(self, start: int):
+        import grain
+
+        ds = grain.MapDataset.range(start, 2 ** 40).map(self.loader)
+        if self.workers == 0:
+            return iter(ds.to_iter_dataset(grain.ReadOptions(num_threads=self.threads,
+                                                             prefetch_buffer_size=self.prefetch)))
+        # In each worker one step is decoded while the previous waits in its buffer.
+        ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=1, prefetch_buffer_size=1))
+        return iter(ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self.workers,
+                                                                per_worker_buffer_size=self.prefetch)))
 
     def __next__(self) -> dict[str, np.ndarray]:
-        batch = next(self.it)
+        from mindvla_jax.data.pipeline import batch_skips
+
+        if self.it is None:
+            self.it = self._iterator(self.next_step)
+        batch = dict(next(self.it))
+        self.decoded_by.add(int(batch.pop("decoded_by")))
+        for s in batch_skips(batch.pop("skipped")):
+            self.decode_skips.setdefault((s.shard, s.source, s.reason), s)
         self.next_step += 1
         return batch
+
+    @property
+    def skips(self) -> list:
+        """Every :class:`~mindvla_jax.data.skips.Skip` so far: the index's, then the decoding's."""
+        return self.index_skips + list(self.decode_skips.values())
+
+    def skip_counts(self) -> dict:
+        """:func:`~mindvla_jax.data.skips.count_skips` of :attr:`skips` (what the log and the summary print)."""
+        from mindvla_jax.data.skips import count_skips
+
+        return count_skips(self.skips)
+
+    def close(self) -> None:
+        """Stop the worker processes (they also stop when the source is garbage collected)."""
+        if self.it is not None and hasattr(self.it, "close"):
+            self.it.close()
+        self.it = None
 
     def rows_at(self, step: int) -> list[dict]:
         """Each owned row's position at ``step``: row, sequence id, visit, window."""
@@ -197,9 +264,14 @@ class StreamSource(Iterator[dict]):
                  "window": e["window"]} for e in self.schedule.plan(step)]
 
     def get_state(self) -> dict:
-        return {"next_step": self.next_step, "seed": self.seed, "rows": self.rows_at(self.next_step)}
+        import dataclasses
+
+        return {"next_step": self.next_step, "seed": self.seed, "rows": self.rows_at(self.next_step),
+                "decode_skips": [dataclasses.asdict(s) for s in self.decode_skips.values()]}
 
     def set_state(self, state: dict) -> None:
+        from mindvla_jax.data.skips import Skip
+
         if state.get("seed", self.seed) != self.seed:
             raise ValueError(f"data state was saved with seed {state['seed']}, this run uses {self.seed}")
         step = int(state["next_step"])
@@ -207,8 +279,10 @@ class StreamSource(Iterator[dict]):
             raise ValueError(f"the checkpoint's stream positions at step {step} ({state['rows'][:2]} ...) do not "
                              f"match this data's schedule ({self.rows_at(step)[:2]} ...): the data changed since "
                              "the checkpoint was written")
-        self.it.set_state({"next_index": step})
+        self.close()
         self.next_step = step
+        skips = [Skip(**d) for d in state.get("decode_skips", [])]
+        self.decode_skips = {(s.shard, s.source, s.reason): s for s in skips}
 
 
 def window_spec(cfg: ModelConfig, batch: int, window: int) -> dict[str, tuple[tuple[int, ...], str]]:
