@@ -1,4 +1,8 @@
 import dataclasses
+import io
+import json
+import os
+import types
 
 import grain
 import numpy as np
@@ -11,6 +15,7 @@ from mindvla_jax.data import pipeline, streams, wod
 from mindvla_jax.data.labels import FrameLabels, LabelError, read_labels, write_labels
 from mindvla_jax.data.prompt import DRIVING_QUESTION, PromptEncoder
 from mindvla_jax.data.schema import META_FIELDS, SAMPLE_FIELDS
+from mindvla_jax.data.skips import BAD_JPEG, count_skips
 from mindvla_jax.data.submission import SubmissionError, SubmissionInfo, read_submission, write_submission
 
 TOKENS = TokenConfig(num_views=2, image_size=(8, 8), question_len=8, answer_len=6, vision_start_id=1,
@@ -207,6 +212,120 @@ def test_skip_policy_in_pipeline(tmp_path, tokenizer):
         pipeline.make_source(tmp_path, _cfg())
     src = pipeline.make_source(tmp_path, _cfg(on_corrupt="skip", window=2, stride=1))
     assert [list(src.index.sequences[0].frame_index)] == [[1, 2, 3]] and len(src) == 2
+
+
+# ------------------------------------------------------- decoding: corrupt JPEGs, worker processes, resume
+BAD = 4  # seqJ's frame with an undecodable FRONT_LEFT image
+STREAM_CFG = dict(window=2, stride=2, frame_step_s=0.2, batch_size=2, seed=3, cameras=("FRONT", "FRONT_LEFT"),
+                  on_corrupt="skip", worker_count=0)
+
+
+@pytest.fixture(scope="module")
+def jpeg_shard(tmp_path_factory):
+    """Two 10 Hz sequences in one shard; frame 4 of seqJ has a FRONT_LEFT JPEG that starts like one (so the
+    index accepts it) but does not decode."""
+    d = tmp_path_factory.mktemp("bad_jpeg")
+    frames = make_sequence("seqJ", 12, 0.1, start=3.0)
+    frames[BAD] = dataclasses.replace(frames[BAD], images={**frames[BAD].images, 2: b"\xff\xd8" + b"\x07" * 64})
+    wod.write_shard(d / "train.tfrecord-00000-of-00001", frames + make_sequence("seqK", 8, 0.1, start=9.0))
+    return d
+
+
+def _stream(d, tokenizer, **kw):
+    from mindvla_jax.train.source import StreamSource
+
+    cfg = DataConfig(**{**STREAM_CFG, **kw})
+    return StreamSource(d, types.SimpleNamespace(tokens=TOKENS), cfg, PromptEncoder(tokenizer, TOKENS),
+                        global_batch=cfg.batch_size)
+
+
+def test_a_corrupt_jpeg_is_an_invalid_frame_under_skip_and_an_error_naming_the_camera(jpeg_shard, tokenizer):
+    src = pipeline.make_source(jpeg_shard, _cfg(on_corrupt="skip"))
+    w = src.window_at(0, np.arange(12))
+    where = w["sources"][BAD]
+    assert where.startswith(str(jpeg_shard / "train.tfrecord-00000-of-00001") + ":")
+    cams = ("FRONT", "FRONT_LEFT")
+    with pytest.raises(wod.FrameFormatError, match=rf"^{where}: field `frame.images\[FRONT_LEFT\]`: cannot decode"):
+        pipeline.DecodeWindow(cams, (8, 8)).map(w)
+    out = pipeline.DecodeWindow(cams, (8, 8), on_corrupt="skip").map(w)
+    assert out["valid"].tolist() == [i != BAD for i in range(12)]
+    assert out["frame_name"][BAD] == "" and not out["images"][BAD].any() and not out["has_future"][BAD]
+    assert out["time"][BAD] == pytest.approx(0.4)  # pose and time stay: only the content is gone
+    [skip] = pipeline.batch_skips(out["skipped"])
+    assert (skip.reason, skip.source, skip.shard, skip.frames) == (BAD_JPEG, where, where.rsplit(":", 1)[0], 1)
+    assert "FRONT_LEFT" in skip.message and out["images"][BAD - 1].std() > 0
+
+    # Training reads on past it: the frame is padding in its batch, counted once however often it is read,
+    # logged and summarised, and carried through a checkpoint of the data state.
+    from mindvla_jax.train import trainer
+    from mindvla_jax.train.logging import RunLogger, read_jsonl
+
+    stream = _stream(jpeg_shard, tokenizer)
+    batches = [next(stream) for _ in range(8)]
+    hit = [(i, r) for i, b in enumerate(batches) for r in range(2) if not b["valid"][r].all()
+           and b["time"][r][~b["valid"][r]].min() > 0]
+    assert hit, "the schedule never read the bad frame"
+    counts = trainer.skip_counts(stream)
+    assert counts == count_skips([skip]) and counts["by_reason"] == {BAD_JPEG: 1}
+    assert "skipped" not in batches[0] and "decoded_by" not in batches[0]
+    assert stream.decoded_by == {os.getpid()}
+    logger = RunLogger(tmp := jpeg_shard / "run", 8, 0, 1, progress=False)
+    logger.step(8, {"loss": 1.0}, 0.5, skips=counts)
+    logger.close()
+    assert read_jsonl(tmp / "metrics.jsonl")[-1]["skips"]["by_shard"] == counts["by_shard"]
+    state = json.loads(json.dumps(stream.get_state()))
+    resumed = _stream(jpeg_shard, tokenizer)
+    resumed.set_state(state)
+    assert trainer.skip_counts(resumed) == counts
+    want = [next(stream) for _ in range(2)]
+    for a in want:
+        _same(a, next(resumed))
+
+
+def test_decoding_in_worker_processes_gives_the_same_batches_and_brings_skips_back(jpeg_shard, tokenizer):
+    """The one multiprocessing test (one round of 2 spawned workers, restored at step 2 before its first read):
+    step for step the batches of in-process decoding, decoded in other processes, and the bad frame's Skip
+    comes back from the worker that met it."""
+    ref = _stream(jpeg_shard, tokenizer)
+    want = [next(ref) for _ in range(6)]
+    first_skip = ref.skip_counts()
+    ref.set_state(ref.get_state() | {"next_step": 2, "rows": ref.rows_at(2), "decode_skips": []})
+    [next(ref) for _ in range(4)]
+    assert ref.skip_counts() == first_skip and first_skip["total"] == 1  # steps 2..5 read the bad frame
+    mp = _stream(jpeg_shard, tokenizer, worker_count=2)
+    assert mp.workers == 2
+    try:
+        mp.set_state(mp.get_state() | {"next_step": 2, "rows": mp.rows_at(2)})
+        for a in want[2:]:
+            _same(a, next(mp))
+        assert len(mp.decoded_by) == 2 and os.getpid() not in mp.decoded_by
+        assert mp.skip_counts() == first_skip
+    finally:
+        mp.close()
+
+
+def test_auto_workers_decode_real_size_jpegs_off_the_main_process(tmp_path):
+    from PIL import Image
+
+    small = pipeline.make_source(_write_one(tmp_path / "small", None), _cfg())
+    assert pipeline.resolve_workers(None, small, cpus=16) == 0  # 16 x 16 JPEGs: the synthetic case
+    assert pipeline.resolve_workers(3, small) == 3 and pipeline.resolve_workers(0, small) == 0
+    buf = io.BytesIO()
+    Image.new("RGB", (1920, 1280), (90, 120, 30)).save(buf, format="JPEG")
+    big = pipeline.make_source(_write_one(tmp_path / "big", buf.getvalue()), _cfg())
+    assert pipeline.source_image_pixels(big) == 1920 * 1280
+    assert pipeline.resolve_workers(None, big, cpus=16) == 8
+    assert pipeline.resolve_workers(None, big, cpus=2) == 1
+    assert pipeline.resolve_workers(None, big, cpus=256) == pipeline.AUTO_MAX_WORKERS
+
+
+def _write_one(d, jpeg):
+    d.mkdir()
+    f = make_frame("seqO", 0, 1.0)
+    if jpeg is not None:
+        f = dataclasses.replace(f, images={c: jpeg for c in f.images})
+    wod.write_shard(d / "o.tfrecord", [f])
+    return d
 
 
 # ------------------------------------------------------------------------------------------- prompt encoding

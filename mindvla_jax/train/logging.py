@@ -2,7 +2,10 @@
 
 Only process 0 writes. ``metrics.jsonl`` holds one JSON object per logged step (``step`` = optimizer steps
 completed, ``loss`` and every other scalar of the step's metrics, plus ``step_time_s`` and ``tokens_per_s``)
-and evaluation records (``{"step", "eval": {...}}``). On resume the lines of steps after the restored
+and evaluation records (``{"step", "eval": {...}}``). When the data source skips corrupt data
+(``on_corrupt="skip"``), every logged step also carries ``skips``: the counts so far by reason and by shard
+(:func:`mindvla_jax.data.skips.count_skips`), also written to TensorBoard (``skips/<reason>``), shown on the
+bar, and printed as a line whenever they grow, so nothing is dropped without the run saying so. On resume the lines of steps after the restored
 checkpoint are dropped first, so the file reads as one uninterrupted run.
 """
 
@@ -40,6 +43,15 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
+def skip_line(step: int, skips: dict) -> str:
+    """One line for the log: ``step 20: skipped 3 (bad_jpeg 2, corrupt_record 1; 4 frames) in 2 shards: a (2), b (1)``."""
+    reasons = ", ".join(f"{r} {n}" for r, n in skips["by_reason"].items())
+    shards = ", ".join(f"{Path(k).name} ({sum(v.values())})" for k, v in list(skips["by_shard"].items())[:5])
+    more = f", ... {len(skips['by_shard']) - 5} more" if len(skips["by_shard"]) > 5 else ""
+    return (f"step {step}: skipped so far {skips['total']} ({reasons}; {skips['frames']} frames) in "
+            f"{len(skips['by_shard'])} shard(s): {shards}{more}")
+
+
 class RunLogger:
     def __init__(self, workdir: str | Path, total_steps: int, start_step: int, tokens_per_step: int,
                  progress: bool = True):
@@ -47,6 +59,7 @@ class RunLogger:
         self.workdir = Path(workdir)
         self.tokens_per_step = tokens_per_step
         self.bar = self.tb = self.jsonl = None
+        self._skips_seen = 0
         if not self.primary:
             return
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -59,20 +72,29 @@ class RunLogger:
             from tqdm import tqdm
             self.bar = tqdm(total=total_steps, initial=start_step, desc="train", dynamic_ncols=True)
 
-    def step(self, step: int, metrics: dict, step_time: float | None) -> dict:
-        """Record a logged step; returns the record."""
+    def step(self, step: int, metrics: dict, step_time: float | None, skips: dict | None = None) -> dict:
+        """Record a logged step; returns the record. ``skips``: the source's skip counts so far, if any."""
         rec = {"step": int(step)}
         rec.update({k: _scalar(v) for k, v in sorted(metrics.items())})
         if step_time:
             rec["step_time_s"] = step_time
             rec["tokens_per_s"] = self.tokens_per_step / step_time
+        if skips is not None:
+            rec["skips"] = skips
         if not self.primary:
             return rec
         self.jsonl.write(json.dumps(rec) + "\n")
         self.jsonl.flush()
         for k, v in rec.items():
-            if k != "step" and v is not None:
+            if k not in ("step", "skips") and v is not None:
                 self.tb.add_scalar(f"train/{k}", v, step)
+        if skips is not None:
+            self.tb.add_scalar("skips/total", skips["total"], step)
+            for reason, n in skips["by_reason"].items():
+                self.tb.add_scalar(f"skips/{reason}", n, step)
+            if skips["total"] > self._skips_seen:
+                self._skips_seen = skips["total"]
+                self.message(skip_line(step, skips))
         if self.bar is not None:
             post = {"loss": f"{rec['loss']:.4f}" if rec.get("loss") is not None else "nan"}
             if rec.get("lr") is not None:
@@ -80,6 +102,8 @@ class RunLogger:
             if step_time:
                 post["step"] = f"{step_time:.3f}s"
                 post["tok/s"] = f"{rec['tokens_per_s']:.0f}"
+            if skips and skips["total"]:
+                post["skipped"] = skips["total"]
             self.bar.set_postfix(post, refresh=False)
         return rec
 

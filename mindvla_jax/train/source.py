@@ -138,14 +138,27 @@ class RandomSource(Iterator[dict]):
 class StepLoader:
     """Step index -> this process's rows of that step, decoded: what a grain worker process runs.
 
-    A plain picklable object (the window source, the schedule and the two transforms; grain's worker
-    processes are spawned and receive it by pickle), so that decoding never needs the iterator that owns it.
+    A plain picklable object (the window source, the schedule's constructor and the two transforms; grain's
+    worker processes are spawned and receive it by pickle), so that decoding never needs the iterator that
+    owns it. The schedule itself (it caches visits behind a thread lock, which does not pickle) is rebuilt in
+    each process on first use; it is a pure function of its arguments, so every copy plans the same.
     Beside the train fields the batch carries ``skipped`` [B_local, W] str (the decode skips, see
     :func:`mindvla_jax.data.pipeline.batch_skips`) and ``decoded_by`` (the pid that decoded it): small fields
     that bring a worker's bookkeeping back to the training process; :class:`StreamSource` pops them."""
 
-    def __init__(self, windows, schedule, decode, prompt, seed: int):
-        self.windows, self.schedule, self.decode, self.prompt, self.seed = windows, schedule, decode, prompt, seed
+    def __init__(self, windows, make_schedule, decode, prompt, seed: int):
+        self.windows, self.make_schedule, self.decode, self.prompt, self.seed = (windows, make_schedule, decode,
+                                                                                prompt, seed)
+        self._schedule = None
+
+    @property
+    def schedule(self):
+        if self._schedule is None:
+            self._schedule = self.make_schedule()
+        return self._schedule
+
+    def __getstate__(self):
+        return dict(self.__dict__, _schedule=None)
 
     def __call__(self, step: int) -> dict:
         import os
@@ -188,6 +201,8 @@ class StreamSource(Iterator[dict]):
     def __init__(self, data_dir, cfg: ModelConfig, data_cfg, prompt_encoder, *, global_batch: int,
                  process_index: int = 0, process_count: int = 1, threads: int = 2, workers: int | None = None,
                  prefetch: int = 2):
+        import functools
+
         from mindvla_jax.data import pipeline
         from mindvla_jax.data.streams import StreamSchedule
 
@@ -198,13 +213,14 @@ class StreamSource(Iterator[dict]):
         if not index.sequences:
             raise ValueError(f"no sequences in {data_dir}")
         local = global_batch // process_count
-        self.schedule = StreamSchedule([len(q.names) for q in index.sequences], global_batch, data_cfg.window,
-                                       index.frame_step, seed=data_cfg.seed,
-                                       rows=range(process_index * local, (process_index + 1) * local),
-                                       shuffle=data_cfg.shuffle)
+        make_schedule = functools.partial(StreamSchedule, [len(q.names) for q in index.sequences], global_batch,
+                                          data_cfg.window, index.frame_step, seed=data_cfg.seed,
+                                          rows=range(process_index * local, (process_index + 1) * local),
+                                          shuffle=data_cfg.shuffle)
+        self.schedule = make_schedule()
         self.seed = data_cfg.seed
         cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
-        self.loader = StepLoader(self.windows, self.schedule,
+        self.loader = StepLoader(self.windows, make_schedule,
                                  pipeline.DecodeWindow(cameras, cfg.tokens.image_size, self.windows.probe_names,
                                                        data_cfg.on_corrupt),
                                  pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode), self.seed)

@@ -118,11 +118,21 @@ def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
     src = make_source(tcfg, cfg, "train", seed_offset=104729)
     per_proc = max(1, math.ceil(tcfg.stats_windows / tcfg.batch_size))
     moments = S.action_moments(next(src) for _ in range(per_proc))
+    if hasattr(src, "close"):
+        src.close()  # its decode workers
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
         moments = np.asarray(multihost_utils.process_allgather(moments)).sum(0)
     return S.action_statistics(moments)
+
+
+def skip_counts(source) -> dict | None:
+    """What the source's skip policy dropped so far (index and decoding), by reason and shard, or None for a
+    source that skips nothing (the random source). In a multi-process run each process counts its own
+    decoding (the rows it reads); the index part is the same everywhere."""
+    counts = getattr(source, "skip_counts", None)
+    return counts() if callable(counts) else None
 
 
 def to_global(batch: dict, sharding):
@@ -226,7 +236,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     mesh = resolve_mesh(tcfg.mesh if mesh_spec is None else mesh_spec, devices)
     cfg, abstract, shardings, step_fn, init_fn = _setup(tcfg, mesh)
     ckpt = Checkpointer(workdir / "checkpoints", keep=tcfg.keep_checkpoints, async_save=tcfg.async_checkpointing)
-    source = make_source(tcfg, cfg, "train") if source is None else source
+    own_source = source is None
+    source = make_source(tcfg, cfg, "train") if own_source else source
     tok_dir = tokenizer_dir(tcfg)
     notes: list[str] = []  # a damaged newest step, and the fallback (printed once the logger exists)
     restored = ckpt.restore_latest(S.with_shardings(abstract, shardings), source, report=notes.append)
@@ -286,7 +297,7 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
                 now = time.perf_counter()
                 dt = (now - last_log_t) / max(step - last_log_step, 1)
                 last_log_t, last_log_step = now, step
-                logger.step(step, host, dt)
+                logger.step(step, host, dt, skips=skip_counts(source))
             if log_now or ckpt_now:
                 check_finite(metrics)
             if ckpt_now:
@@ -313,6 +324,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         summary = {"step": step, "stopped": reason, "checkpoint": str(ckpt.directory / str(step)),
                    "workdir": str(workdir), "mesh": dict(mesh.shape), "sharding": tcfg.sharding,
                    "nonfinite_steps": int(_host(state["nonfinite"]["count"])), **param_bytes(state["params"])}
+        if (skips := skip_counts(source)) is not None:
+            summary["skips"] = skips
         if reason == "done" and evaluate_fn is not None:
             results = evaluate_fn(state, step)
             logger.eval(step, results)
@@ -322,6 +335,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
     finally:
         logger.close()
         ckpt.close()
+        if own_source and hasattr(source, "close"):
+            source.close()  # its decode worker processes
         if prev_handler is not None:
             signal.signal(signal.SIGTERM, prev_handler)
     return summary
