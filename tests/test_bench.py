@@ -93,3 +93,22 @@ def test_bench_gpu_refuses_without_a_gpu_and_unknown_phases(tmp_path, capsys):
     assert "not a GPU" in capsys.readouterr().err
     assert gpu.cli(["--quick", "--phases", "latency,bogus", "--workdir", str(tmp_path)]) == 2
     assert "bogus" in capsys.readouterr().err
+
+
+def test_bench_data_prints_decode_rate_next_to_the_step_consumption(tmp_path, capsys):
+    """--quick on synthesised JPEGs, in-process decoding only (the worker column is tested by
+    test_pipeline.py's one multiprocessing test): the table, the consumption and a verdict, also as JSON."""
+    import json
+
+    from mindvla_jax.bench import data
+
+    assert data.cli(["--config", "tiny", "--quick", "--workers", "0", "--step-time", "0.5",
+                     "--json", str(tmp_path / "d.json")]) == 0
+    out = capsys.readouterr().out
+    res = json.loads((tmp_path / "d.json").read_text())
+    [row] = res["rows"]
+    assert row["workers"] == 0 and row["images_per_s"] > 0 and not row["decoded_in_workers"]
+    c = res["consumption"]
+    assert c["images_per_step"] == 8 * 2 * 2 and c["images_per_s"] == 32 / 0.5  # tiny: 8 rows x 2 frames x 2 views
+    assert "images/s" in out and "VERDICT" in out and "consumes 64.0 images/s" in out
+    assert res["bottleneck"] == (row["images_per_s"] < 64.0)

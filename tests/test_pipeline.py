@@ -282,6 +282,7 @@ def test_a_corrupt_jpeg_is_an_invalid_frame_under_skip_and_an_error_naming_the_c
         _same(a, next(resumed))
 
 
+@pytest.mark.slow
 def test_decoding_in_worker_processes_gives_the_same_batches_and_brings_skips_back(jpeg_shard, tokenizer):
     """The one multiprocessing test (one round of 2 spawned workers, restored at step 2 before its first read):
     step for step the batches of in-process decoding, decoded in other processes, and the bad frame's Skip

@@ -9,6 +9,7 @@ BENCHMARKS = {
     "sample": ("mindvla_jax.bench.sample", "naive vs cached vs cached+batched-CFG sampling latency, per ordering"),
     "stream": ("mindvla_jax.bench.stream", "per-frame time and peak memory of streaming over 4/16/64 frames"),
     "train": ("mindvla_jax.bench.train", "train-step MFU vs the matmul peak; backbone fwd+bwd vs HF transformers"),
+    "data": ("mindvla_jax.bench.data", "decoded frames/s with 0 and N decode workers vs the train step's consumption"),
     "gpu": ("mindvla_jax.bench.gpu", "the lent-GPU check: 2B latency, ms/token decoding, MFU, fused attention"),
 }
 

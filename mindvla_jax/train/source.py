@@ -170,7 +170,8 @@ class StepLoader:
             # The prompt's randomness is keyed by (seed, step, row): the same in whichever process decodes it.
             sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, int(step), entry["row"]]))
             rows.append(sample)
-        batch = {k: np.stack([r[k] for r in rows]) for k in (*TRAIN_KEYS, "skipped") if k != "reset"}
+        # (without a prompt encoder the text ids are absent: ``mindvla bench data`` on data with no tokenizer)
+        batch = {k: np.stack([r[k] for r in rows]) for k in (*TRAIN_KEYS, "skipped") if k in rows[0]}
         batch["reset"] = np.asarray([e["start"] for e in plan], bool)
         batch["decoded_by"] = np.int64(os.getpid())
         return batch
