@@ -187,22 +187,26 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
         step_s, step_src = reference_step(tcfg)
     images_per_step = tcfg.batch_size * tcfg.frames_per_step * tk.num_views
     need = images_per_step / step_s
-    per_worker = rows[0]["images_per_s"]
+    # The rate of one decoding process: the worker column's per worker (column 0 prefetches on 2 threads of
+    # one process, and PIL decodes without the GIL, so it is not one core either).
+    last = rows[-1]
+    per_worker = last["images_per_s"] / max(1, last["workers"]) if last["workers"] else rows[0]["images_per_s"]
     best = max(r["images_per_s"] for r in rows)
-    return {"config": preset, "cpus": os.cpu_count(), **info, "text_encoding": encoder is not None,
+    return {"config": preset, "cpus": os.cpu_count(), "load_average": os.getloadavg()[0], **info, "text_encoding": encoder is not None,
             "image_size": list(tk.image_size), "views": tk.num_views, "bench_batch": batch,
             "rows": rows, "step_s": step_s, "step_time_source": step_src,
             "consumption": {"rows": tcfg.batch_size, "frames_per_row": tcfg.frames_per_step,
                             "images_per_step": images_per_step, "images_per_s": need,
                             "frames_per_s": need / tk.num_views},
             "bottleneck": best < need, "headroom": best / need,
+            "images_per_s_per_worker": per_worker,
             "workers_needed": math.ceil(need / per_worker) if per_worker > 0 else None}
 
 
 def print_result(res: dict) -> None:
     c = res["consumption"]
     print(f"mindvla bench data --config {res['config']}: {res['data']}; model images {res['image_size'][0]} x "
-          f"{res['image_size'][1]}, {res['views']} views; {res['cpus']} CPU cores; bench batch {res['bench_batch']} "
+          f"{res['image_size'][1]}, {res['views']} views; {res['cpus']} CPU cores (load {res['load_average']:.1f}); bench batch {res['bench_batch']} "
           f"rows; text encoding {'on' if res['text_encoding'] else 'off (no tokenizer)'}")
     print("| decode workers | first batch s | images/s | frames/s (all views) | decoded in workers |")
     print("|---|---|---|---|---|")
@@ -217,7 +221,7 @@ def print_result(res: dict) -> None:
           f"consumes {c['images_per_s']:.1f} images/s ({c['frames_per_s']:.1f} frames/s)")
     if res["bottleneck"]:
         print(f"VERDICT: the pipeline WOULD be the bottleneck: it decodes {res['headroom']:.2f}x what the step "
-              f"consumes. At {res['rows'][0]['images_per_s']:.1f} images/s per decoding process, the step needs "
+              f"consumes. At {res['images_per_s_per_worker']:.1f} images/s per decoding process, the step needs "
               f"about {res['workers_needed']} decode workers (data_workers / DataConfig.worker_count) on cores "
               f"free of other work.")
     else:

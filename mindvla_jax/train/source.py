@@ -136,20 +136,26 @@ class RandomSource(Iterator[dict]):
 
 
 class StepLoader:
-    """Step index -> this process's rows of that step, decoded: what a grain worker process runs.
+    """Element ``k = step * B_local + j`` -> row ``j`` of this process's rows at ``step``, decoded: what a grain
+    worker process runs. :meth:`collate` stacks ``B_local`` consecutive elements into the step's batch.
+
+    The unit is a row, not a step, so that N workers share every step (worker i decodes elements i, i + N,
+    ...): a 2B step (64 rows of 4 x 8 images of 1920 x 1280) is ready after 1/N of its decode time, and what a
+    worker holds in flight is a few rows (~6 MB each), not a few whole batches (~350 MB each, in shared memory).
 
     A plain picklable object (the window source, the schedule's constructor and the two transforms; grain's
     worker processes are spawned and receive it by pickle), so that decoding never needs the iterator that
     owns it. The schedule itself (it caches visits behind a thread lock, which does not pickle) is rebuilt in
     each process on first use; it is a pure function of its arguments, so every copy plans the same.
-    Beside the train fields the batch carries ``skipped`` [B_local, W] str (the decode skips, see
+    Beside the train fields a row carries ``skipped`` [W] str (its decode skips, see
     :func:`mindvla_jax.data.pipeline.batch_skips`) and ``decoded_by`` (the pid that decoded it): small fields
     that bring a worker's bookkeeping back to the training process; :class:`StreamSource` pops them."""
 
-    def __init__(self, windows, make_schedule, decode, prompt, seed: int):
+    def __init__(self, windows, make_schedule, decode, prompt, seed: int, rows: int):
         self.windows, self.make_schedule, self.decode, self.prompt, self.seed = (windows, make_schedule, decode,
                                                                                 prompt, seed)
-        self._schedule = None
+        self.rows = rows
+        self._schedule = self._plan = None
 
     @property
     def schedule(self):
@@ -158,23 +164,35 @@ class StepLoader:
         return self._schedule
 
     def __getstate__(self):
-        return dict(self.__dict__, _schedule=None)
+        return dict(self.__dict__, _schedule=None, _plan=None)
 
-    def __call__(self, step: int) -> dict:
+    def _plan_of(self, step: int) -> list[dict]:
+        if self._plan is None or self._plan[0] != step:  # a worker meets the rows of one step one after another
+            self._plan = (step, self.schedule.plan(step))
+        return self._plan[1]
+
+    def __call__(self, k: int) -> dict:
         import os
 
-        rows = []
-        plan = self.schedule.plan(int(step))
-        for entry in plan:
-            sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
-            # The prompt's randomness is keyed by (seed, step, row): the same in whichever process decodes it.
-            sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, int(step), entry["row"]]))
-            rows.append(sample)
+        step, j = divmod(int(k), self.rows)
+        entry = self._plan_of(step)[j]
+        sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
+        # The prompt's randomness is keyed by (seed, step, row): the same in whichever process decodes it.
+        sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, step, entry["row"]]))
         # (without a prompt encoder the text ids are absent: ``mindvla bench data`` on data with no tokenizer)
-        batch = {k: np.stack([r[k] for r in rows]) for k in (*TRAIN_KEYS, "skipped") if k in rows[0]}
-        batch["reset"] = np.asarray([e["start"] for e in plan], bool)
-        batch["decoded_by"] = np.int64(os.getpid())
-        return batch
+        row = {f: sample[f] for f in (*TRAIN_KEYS, "skipped") if f in sample}
+        row["reset"] = np.bool_(entry["start"])
+        row["decoded_by"] = np.int64(os.getpid())
+        row["element"] = np.int64(k)
+        return row
+
+    @staticmethod
+    def collate(rows) -> dict:
+        """The step's batch from its rows, in order (``decoded_by`` becomes [B_local] pids)."""
+        elements = [int(r["element"]) for r in rows]
+        if elements != list(range(elements[0], elements[0] + len(rows))):
+            raise RuntimeError(f"stream source: rows {elements} do not form one step (a pipeline ordering bug)")
+        return {f: np.stack([r[f] for r in rows]) for f in rows[0] if f != "element"}
 
 
 class StreamSource(Iterator[dict]):
@@ -183,12 +201,12 @@ class StreamSource(Iterator[dict]):
     (:class:`~mindvla_jax.data.pipeline.DecodeWindow`, :class:`~mindvla_jax.data.pipeline.EncodePrompt`).
 
     Each batch carries ``reset`` [B_local] bool (the row starts a new sequence) beside the frame fields. The
-    pipeline is a grain ``MapDataset`` over step indices (:class:`StepLoader`), read ahead by
-    ``workers`` spawned processes (``mp_prefetch``, each a ``prefetch``-deep buffer of whole step batches;
-    worker k decodes steps k, k + N, ... and grain interleaves them back in order), or with ``workers=0`` by
-    ``threads`` prefetch threads of this process. A step's batch is a pure function of (seed, step), so it is
-    the same with any number of workers, and the iterator state is just the next step index: restoring it
-    rebuilds the pipeline from that step. :meth:`get_state` adds each row's position (sequence id, visit,
+    pipeline is a grain ``MapDataset`` over (step, row) elements (:class:`StepLoader`), decoded ahead by
+    ``workers`` spawned processes (``mp_prefetch``: worker i decodes elements i, i + N, ... and grain
+    interleaves them back in order; a thread of this process stacks each step and keeps ``prefetch`` steps
+    ready), or with ``workers=0`` by ``threads`` prefetch threads of this process. A step's batch is a pure
+    function of (seed, step), so it is the same with any number of workers, and the iterator state is just
+    the next step index: restoring it rebuilds the pipeline from that step. :meth:`get_state` adds each row's position (sequence id, visit,
     window), which :meth:`set_state` checks against the plan so a checkpoint taken on other data is refused
     rather than silently resumed, and the decode skips so far. This process owns rows
     ``[p * B_local, (p + 1) * B_local)``.
@@ -221,10 +239,11 @@ class StreamSource(Iterator[dict]):
         self.schedule = make_schedule()
         self.seed = data_cfg.seed
         cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
+        self.local = local
         self.loader = StepLoader(self.windows, make_schedule,
                                  pipeline.DecodeWindow(cameras, cfg.tokens.image_size, self.windows.probe_names,
                                                        data_cfg.on_corrupt),
-                                 pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode), self.seed)
+                                 pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode), self.seed, local)
         self.workers = pipeline.resolve_workers(data_cfg.worker_count if workers is None else workers, self.windows)
         self.threads, self.prefetch = max(1, threads), max(1, prefetch)
         self.sequence_ids = [q.sequence_id for q in index.sequences]
@@ -237,14 +256,20 @@ class StreamSource(Iterator[dict]):
     def _iterator(self, start: int):
         import grain
 
-        ds = grain.MapDataset.range(start, 2 ** 40).map(self.loader)
+        b = self.local
+        ds = grain.MapDataset.range(start * b, 2 ** 40).map(self.loader)
         if self.workers == 0:
-            return iter(ds.to_iter_dataset(grain.ReadOptions(num_threads=self.threads,
-                                                             prefetch_buffer_size=self.prefetch)))
-        # In each worker one step is decoded while the previous waits in its buffer.
+            ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=self.threads,
+                                                      prefetch_buffer_size=self.prefetch * b))
+            return iter(ds.batch(b, drop_remainder=True, batch_fn=StepLoader.collate))
+        # Each worker decodes one row while the next waits; the interleave brings the rows back in order, a
+        # thread of this process stacks them (numpy copies release the GIL) and keeps `prefetch` steps ready.
         ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=1, prefetch_buffer_size=1))
-        return iter(ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self.workers,
-                                                                per_worker_buffer_size=self.prefetch)))
+        per_worker = max(1, -(-self.prefetch * b // self.workers))
+        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self.workers,
+                                                         per_worker_buffer_size=per_worker))
+        ds = ds.batch(b, drop_remainder=True, batch_fn=StepLoader.collate)
+        return iter(grain.experimental.ThreadPrefetchIterDataset(ds, prefetch_buffer_size=self.prefetch))
 
     def __next__(self) -> dict[str, np.ndarray]:
         from mindvla_jax.data.pipeline import batch_skips
@@ -252,7 +277,7 @@ class StreamSource(Iterator[dict]):
         if self.it is None:
             self.it = self._iterator(self.next_step)
         batch = dict(next(self.it))
-        self.decoded_by.add(int(batch.pop("decoded_by")))
+        self.decoded_by.update(int(p) for p in batch.pop("decoded_by"))
         for s in batch_skips(batch.pop("skipped")):
             self.decode_skips.setdefault((s.shard, s.source, s.reason), s)
         self.next_step += 1
