@@ -280,6 +280,13 @@ def test_a_corrupt_jpeg_is_an_invalid_frame_under_skip_and_an_error_naming_the_c
     want = [next(stream) for _ in range(2)]
     for a in want:
         _same(a, next(resumed))
+    # Under "raise" training stops at the step that reads it, with the reader's error (carried from the row as
+    # data, the way it crosses from a worker process, and raised again as the same class).
+    strict = _stream(jpeg_shard, tokenizer, on_corrupt="raise")
+    with pytest.raises(wod.FrameFormatError, match=rf"^{where}: field `frame.images\[FRONT_LEFT\]`") as err:
+        for _ in range(8):
+            next(strict)
+    assert err.value.source == where and err.value.field == "frame.images[FRONT_LEFT]"
 
 
 @pytest.mark.slow

@@ -141,6 +141,25 @@ def measure(data_dir, cfg, data_cfg, prompt_encoder, workers: int, steps: int) -
             "decoded_in_workers": os.getpid() not in src.decoded_by}
 
 
+def jpeg_cost(data_dir, data_cfg, image_size, repeats: int = 10) -> dict:
+    """Seconds to decode + resize one JPEG of the data on one core: the best of ``repeats`` (the least
+    disturbed by other work on a shared machine), over the first frame's cameras."""
+    from mindvla_jax.data import pipeline
+    from mindvla_jax.data.wod import decode_frame, decode_jpeg
+
+    index = pipeline.make_source(data_dir, data_cfg).index
+    frame = decode_frame(*index.frame_bytes(0, 0))
+    best = []
+    for jpeg in frame.images.values():
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            decode_jpeg(jpeg, tuple(image_size))
+            times.append(time.perf_counter() - t)
+        best.append(min(times))
+    return {"jpeg_s": float(np.mean(best)), "jpeg_kib_read": float(np.mean([len(j) for j in frame.images.values()])) / 1024}
+
+
 def run(preset: str, data: str | None = None, workers: int | None = None, steps: int = 6, batch: int = 4,
         step_time: float | None = None, workdir: str | None = None, source_size: tuple[int, int] | None = None,
         quick: bool = False) -> dict:
@@ -175,6 +194,7 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
     if workers is None:  # the auto count, or (small images: auto is 0) 2, to show what workers would do
         workers = pipeline.resolve_workers(None, pipeline.make_source(data_dir, data_cfg)) or 2
     try:
+        cost = jpeg_cost(data_dir, data_cfg, tk.image_size, 3 if quick else 10)
         rows = [measure(data_dir, cfg, data_cfg, encoder, w, steps) for w in ((0, workers) if workers else (0,))]
     finally:
         if tmp is not None:
@@ -187,10 +207,9 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
         step_s, step_src = reference_step(tcfg)
     images_per_step = tcfg.batch_size * tcfg.frames_per_step * tk.num_views
     need = images_per_step / step_s
-    # The rate of one decoding process: the worker column's per worker (column 0 prefetches on 2 threads of
-    # one process, and PIL decodes without the GIL, so it is not one core either).
-    last = rows[-1]
-    per_worker = last["images_per_s"] / max(1, last["workers"]) if last["workers"] else rows[0]["images_per_s"]
+    # Cores the step needs: at the best single-core JPEG cost (the pipeline's own rates on a machine whose
+    # cores are shared say less: column 0 prefetches on 2 threads, PIL decodes without the GIL).
+    per_worker = 1.0 / cost["jpeg_s"]
     best = max(r["images_per_s"] for r in rows)
     return {"config": preset, "cpus": os.cpu_count(), "load_average": os.getloadavg()[0], **info, "text_encoding": encoder is not None,
             "image_size": list(tk.image_size), "views": tk.num_views, "bench_batch": batch,
@@ -199,7 +218,7 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
                             "images_per_step": images_per_step, "images_per_s": need,
                             "frames_per_s": need / tk.num_views},
             "bottleneck": best < need, "headroom": best / need,
-            "images_per_s_per_worker": per_worker,
+            "jpeg_ms": 1e3 * cost["jpeg_s"], "images_per_s_per_worker": per_worker,
             "workers_needed": math.ceil(need / per_worker) if per_worker > 0 else None}
 
 
@@ -219,14 +238,15 @@ def print_result(res: dict) -> None:
     print(f"train step: {c['rows']} rows x {c['frames_per_row']} frames x {res['views']} views = "
           f"{c['images_per_step']} images per step; step {res['step_s']:.3g} s ({res['step_time_source']}) -> "
           f"consumes {c['images_per_s']:.1f} images/s ({c['frames_per_s']:.1f} frames/s)")
+    print(f"one JPEG: {res['jpeg_ms']:.2f} ms to decode + resize on one core (best of several) -> the step needs "
+          f"at least {res['workers_needed']} core(s) of decoding")
     if res["bottleneck"]:
-        print(f"VERDICT: the pipeline WOULD be the bottleneck: it decodes {res['headroom']:.2f}x what the step "
-              f"consumes. At {res['images_per_s_per_worker']:.1f} images/s per decoding process, the step needs "
-              f"about {res['workers_needed']} decode workers (data_workers / DataConfig.worker_count) on cores "
-              f"free of other work.")
+        print(f"VERDICT: the pipeline WOULD be the bottleneck here: it decodes {res['headroom']:.2f}x what the "
+              f"step consumes. Give it at least {res['workers_needed']} decode workers (data_workers / "
+              f"DataConfig.worker_count) on cores free of other work.")
     else:
         print(f"VERDICT: the pipeline is not the bottleneck: it decodes {res['headroom']:.2f}x what the step "
-              f"consumes (one decoding process alone would need {res['workers_needed']} for the step).")
+              f"consumes.")
 
 
 def cli(argv: list[str]) -> int:

@@ -135,6 +135,36 @@ class RandomSource(Iterator[dict]):
         self.index = int(state["index"])
 
 
+def _error_to_json(e: BaseException) -> str:
+    """An exception as data. Exceptions with their own ``__init__`` signature (``FrameFormatError(source,
+    field, msg)``, ``CorruptRecordError``) do not survive grain's pickling from a worker process (the copy is
+    rebuilt from ``args`` alone and fails with a TypeError that hides the real error), so a row carries its
+    error as JSON and :func:`_error_from_json` raises the same class with the same message and attributes in
+    the training process, at the step that needed the row."""
+    import json
+
+    attrs = {k: v for k, v in vars(e).items() if isinstance(v, (str, int, float, bool, type(None)))}
+    return json.dumps({"module": type(e).__module__, "qualname": type(e).__qualname__, "message": str(e),
+                       "attrs": attrs})
+
+
+def _error_from_json(text) -> BaseException:
+    import importlib
+    import json
+
+    d = json.loads(str(text))
+    try:
+        cls = importlib.import_module(d["module"])
+        for part in d["qualname"].split("."):
+            cls = getattr(cls, part)
+        err = cls.__new__(cls)
+        BaseException.__init__(err, d["message"])
+        err.__dict__.update(d["attrs"])
+    except Exception:  # noqa: BLE001 -- a class that cannot be rebuilt: keep the message
+        err = RuntimeError(f"{d['qualname']}: {d['message']}")
+    return err
+
+
 class StepLoader:
     """Element ``k = step * B_local + j`` -> row ``j`` of this process's rows at ``step``, decoded: what a grain
     worker process runs. :meth:`collate` stacks ``B_local`` consecutive elements into the step's batch.
@@ -172,6 +202,12 @@ class StepLoader:
         return self._plan[1]
 
     def __call__(self, k: int) -> dict:
+        try:
+            return self._row(k)
+        except Exception as e:  # noqa: BLE001 -- carried to the training process and raised there
+            return {"error": np.asarray(_error_to_json(e)), "element": np.int64(k)}
+
+    def _row(self, k: int) -> dict:
         import os
 
         step, j = divmod(int(k), self.rows)
@@ -192,6 +228,9 @@ class StepLoader:
         elements = [int(r["element"]) for r in rows]
         if elements != list(range(elements[0], elements[0] + len(rows))):
             raise RuntimeError(f"stream source: rows {elements} do not form one step (a pipeline ordering bug)")
+        for r in rows:
+            if "error" in r:
+                return {"error": r["error"]}
         return {f: np.stack([r[f] for r in rows]) for f in rows[0] if f != "element"}
 
 
@@ -277,6 +316,8 @@ class StreamSource(Iterator[dict]):
         if self.it is None:
             self.it = self._iterator(self.next_step)
         batch = dict(next(self.it))
+        if "error" in batch:
+            raise _error_from_json(batch["error"])
         self.decoded_by.update(int(p) for p in batch.pop("decoded_by"))
         for s in batch_skips(batch.pop("skipped")):
             self.decode_skips.setdefault((s.shard, s.source, s.reason), s)
