@@ -222,6 +222,11 @@ class StepLoader:
         row["element"] = np.int64(k)
         return row
 
+    def step(self, step: int) -> dict:
+        """The whole batch of ``step``: what in-process decoding maps over (per-row elements only pay where
+        workers share a step; here they would add grain's per-element overhead to the main job's pipeline)."""
+        return self.collate([self(int(step) * self.rows + j) for j in range(self.rows)])
+
     @staticmethod
     def collate(rows) -> dict:
         """The step's batch from its rows, in order (``decoded_by`` becomes [B_local] pids)."""
@@ -243,7 +248,7 @@ class StreamSource(Iterator[dict]):
     pipeline is a grain ``MapDataset`` over (step, row) elements (:class:`StepLoader`), decoded ahead by
     ``workers`` spawned processes (``mp_prefetch``: worker i decodes elements i, i + N, ... and grain
     interleaves them back in order; a thread of this process stacks each step and keeps ``prefetch`` steps
-    ready), or with ``workers=0`` by ``threads`` prefetch threads of this process. A step's batch is a pure
+    ready), or with ``workers=0`` whole steps by ``threads`` prefetch threads of this process. A step's batch is a pure
     function of (seed, step), so it is the same with any number of workers, and the iterator state is just
     the next step index: restoring it rebuilds the pipeline from that step. :meth:`get_state` adds each row's position (sequence id, visit,
     window), which :meth:`set_state` checks against the plan so a checkpoint taken on other data is refused
@@ -296,11 +301,11 @@ class StreamSource(Iterator[dict]):
         import grain
 
         b = self.local
-        ds = grain.MapDataset.range(start * b, 2 ** 40).map(self.loader)
         if self.workers == 0:
-            ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=self.threads,
-                                                      prefetch_buffer_size=self.prefetch * b))
-            return iter(ds.batch(b, drop_remainder=True, batch_fn=StepLoader.collate))
+            ds = grain.MapDataset.range(start, 2 ** 40).map(self.loader.step)
+            return iter(ds.to_iter_dataset(grain.ReadOptions(num_threads=self.threads,
+                                                             prefetch_buffer_size=self.prefetch)))
+        ds = grain.MapDataset.range(start * b, 2 ** 40).map(self.loader)
         # Each worker decodes one row while the next waits; the interleave brings the rows back in order, a
         # thread of this process stacks them (numpy copies release the GIL) and keeps `prefetch` steps ready.
         ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=1, prefetch_buffer_size=1))
