@@ -179,7 +179,11 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
         root = Path(data)
         data_dir = D.split_dir(root, "train")
         tok = root / "tokenizer"
-        encoder = D.prompt_encoder(str(tok), cfg) if (tok / "tokenizer.json").is_file() else None
+        try:  # the tokenizer beside the data, if the preset's special tokens agree with it
+            encoder = D.prompt_encoder(str(tok), cfg) if (tok / "tokenizer.json").is_file() else None
+        except ValueError as e:
+            print(f"bench data: text encoding off ({e})", file=sys.stderr)
+            encoder = None
         info["data"] = str(data_dir)
     else:
         size = source_size or ((1280, 1920) if tcfg.data == "wod" else tuple(tk.image_size))
@@ -207,8 +211,8 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
         step_s, step_src = reference_step(tcfg)
     images_per_step = tcfg.batch_size * tcfg.frames_per_step * tk.num_views
     need = images_per_step / step_s
-    # Cores the step needs: at the best single-core JPEG cost (the pipeline's own rates on a machine whose
-    # cores are shared say less: column 0 prefetches on 2 threads, PIL decodes without the GIL).
+    # Cores the step needs: at the best single-core JPEG cost (the pipeline's own rates say less on a machine
+    # whose cores are shared with other work).
     per_worker = 1.0 / cost["jpeg_s"]
     best = max(r["images_per_s"] for r in rows)
     return {"config": preset, "cpus": os.cpu_count(), "load_average": os.getloadavg()[0], **info, "text_encoding": encoder is not None,

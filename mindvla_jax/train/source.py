@@ -262,7 +262,7 @@ class StreamSource(Iterator[dict]):
     """
 
     def __init__(self, data_dir, cfg: ModelConfig, data_cfg, prompt_encoder, *, global_batch: int,
-                 process_index: int = 0, process_count: int = 1, threads: int = 2, workers: int | None = None,
+                 process_index: int = 0, process_count: int = 1, threads: int = 1, workers: int | None = None,
                  prefetch: int = 2):
         import functools
 
