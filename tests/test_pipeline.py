@@ -268,6 +268,10 @@ def test_a_corrupt_jpeg_is_an_invalid_frame_under_skip_and_an_error_naming_the_c
     counts = trainer.skip_counts(stream)
     assert counts == count_skips([skip]) and counts["by_reason"] == {BAD_JPEG: 1}
     assert "skipped" not in batches[0] and "decoded_by" not in batches[0]
+    from mindvla_jax.train.source import check_windows
+
+    for b in batches:  # what the trainer checks of the first batch: the train step's fields, shapes, dtypes
+        check_windows(types.SimpleNamespace(tokens=TOKENS), b, 2)
     assert stream.decoded_by == {os.getpid()}
     logger = RunLogger(tmp := jpeg_shard / "run", 8, 0, 1, progress=False)
     logger.step(8, {"loss": 1.0}, 0.5, skips=counts)

@@ -42,6 +42,7 @@ class TrainConfig:
     frame_step_s: float = 0.5         # seconds between the frames a stream reads (training and evaluation)
     qa_mode: str = "driving"
     data_workers: int | None = None   # decode worker processes; None = auto (DataConfig.worker_count)
+    on_corrupt: str = "raise"         # "skip": a corrupt record, frame, JPEG or sequence is dropped, counted, logged
     # Batch geometry: batch_size rows, each streaming one sequence; per optimizer step every row reads its
     # next `chain_windows` windows of `window` frames (frame_step_s apart), split into `microbatches`
     # gradient-accumulation slices. The memory channel is carried from window to window of a row's sequence
@@ -116,6 +117,7 @@ class TrainConfig:
                f"'stop' or 'skip', got {self.on_nonfinite!r}")
         _check(self.sharding in SHARDING_MODES, "sharding", f"one of {SHARDING_MODES}, got {self.sharding!r}")
         _check(self.frame_step_s > 0, "frame_step_s", f"must be positive seconds, got {self.frame_step_s}")
+        _check(self.on_corrupt in ("raise", "skip"), "on_corrupt", f"'raise' or 'skip', got {self.on_corrupt!r}")
 
     @property
     def frames_per_step(self) -> int:
@@ -139,7 +141,7 @@ class TrainConfig:
         return DataConfig(window=f, stride=f, frame_step_s=self.frame_step_s,
                           batch_size=batch_size or self.batch_size, drop_remainder=train, shuffle=train,
                           seed=self.seed, num_epochs=None if train else 1, qa_mode=self.qa_mode,
-                          worker_count=self.data_workers)
+                          worker_count=self.data_workers, on_corrupt=self.on_corrupt)
 
     def model_config(self) -> ModelConfig:
         """The model preset with ``model_overrides`` applied: ``(field, value)`` replaces a top-level field,

@@ -286,7 +286,12 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
 
     try:
         while step < tcfg.steps:
-            batch = to_global(next(source), bsh)
+            local = next(source)
+            if step == start:  # a missing or misshapen field is named here, not deep inside the step
+                from mindvla_jax.train.source import check_windows
+
+                check_windows(cfg, local, tcfg.frames_per_step)
+            batch = to_global(local, bsh)
             state, metrics = compiled(state, batch, ST.step_rng(base_rng, step))
             step += 1
             logger.advance()
