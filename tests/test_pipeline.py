@@ -334,8 +334,8 @@ def test_auto_workers_decode_real_size_jpegs_off_the_main_process(tmp_path):
 def _write_one(d, jpeg):
     d.mkdir()
     f = make_frame("seqO", 0, 1.0)
-    if jpeg is not None:
-        f = dataclasses.replace(f, images={c: jpeg for c in f.images})
+    if jpeg is not None:  # the first camera's JPEG is corrupt: the size comes from the next one
+        f = dataclasses.replace(f, images={c: jpeg if c > 1 else b"\xff\xd8" + b"\x07" * 64 for c in f.images})
     wod.write_shard(d / "o.tfrecord", [f])
     return d
 

@@ -176,19 +176,30 @@ AUTO_WORKER_MIN_PIXELS = 320 * 240
 AUTO_MAX_WORKERS = 32
 
 
-def source_image_pixels(source: "WindowSource") -> int:
-    """Pixels of the first camera JPEG of the first frame of ``source`` (read from its header, not decoded)."""
+def source_image_pixels(source: "WindowSource", frames: int = 8) -> int:
+    """Pixels of the shards' camera images: the first JPEG header that reads, among the first ``frames``
+    frames (a corrupt one is passed over, so the skip policy never fails here), else their calibrations'
+    width x height; 0 if there is none. Nothing is decoded."""
     from PIL import Image
 
     index = source.index
-    if not index.sequences:
-        return 0
-    data, src = index.frame_bytes(0, 0)
-    images = decode_frame(data, src).images
-    if not images:
-        return 0
-    w, h = Image.open(io.BytesIO(next(iter(images.values())))).size
-    return int(w * h)
+    sizes = []
+    for seq in range(len(index.sequences)):
+        for pos in range(min(frames, len(index.sequences[seq].names))):
+            try:
+                f = decode_frame(*index.frame_bytes(seq, pos))
+            except (FrameFormatError, OSError):
+                continue
+            for jpeg in f.images.values():
+                try:
+                    w, h = Image.open(io.BytesIO(jpeg)).size
+                    return int(w * h)
+                except (OSError, ValueError, SyntaxError):
+                    continue
+            sizes += [c.width * c.height for c in f.calibrations]
+        if sizes:
+            break
+    return int(max(sizes, default=0))
 
 
 def resolve_workers(worker_count: int | None, source: "WindowSource", cpus: int | None = None) -> int:
