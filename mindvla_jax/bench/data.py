@@ -157,7 +157,8 @@ def jpeg_cost(data_dir, data_cfg, image_size, repeats: int = 10) -> dict:
             decode_jpeg(jpeg, tuple(image_size))
             times.append(time.perf_counter() - t)
         best.append(min(times))
-    return {"jpeg_s": float(np.mean(best)), "jpeg_kib_read": float(np.mean([len(j) for j in frame.images.values()])) / 1024}
+    kib = float(np.mean([len(j) for j in frame.images.values()])) / 1024
+    return {"jpeg_s": float(np.mean(best)), "jpeg_kib_read": kib}
 
 
 def run(preset: str, data: str | None = None, workers: int | None = None, steps: int = 6, batch: int = 4,
@@ -215,7 +216,8 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
     # whose cores are shared with other work).
     per_worker = 1.0 / cost["jpeg_s"]
     best = max(r["images_per_s"] for r in rows)
-    return {"config": preset, "cpus": os.cpu_count(), "load_average": os.getloadavg()[0], **info, "text_encoding": encoder is not None,
+    return {"config": preset, "cpus": os.cpu_count(), "load_average": os.getloadavg()[0], **info,
+            "text_encoding": encoder is not None,
             "image_size": list(tk.image_size), "views": tk.num_views, "bench_batch": batch,
             "rows": rows, "step_s": step_s, "step_time_source": step_src,
             "consumption": {"rows": tcfg.batch_size, "frames_per_row": tcfg.frames_per_step,
@@ -229,7 +231,8 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
 def print_result(res: dict) -> None:
     c = res["consumption"]
     print(f"mindvla bench data --config {res['config']}: {res['data']}; model images {res['image_size'][0]} x "
-          f"{res['image_size'][1]}, {res['views']} views; {res['cpus']} CPU cores (load {res['load_average']:.1f}); bench batch {res['bench_batch']} "
+          f"{res['image_size'][1]}, {res['views']} views; {res['cpus']} CPU cores (load {res['load_average']:.1f}); "
+          f"bench batch {res['bench_batch']} "
           f"rows; text encoding {'on' if res['text_encoding'] else 'off (no tokenizer)'}")
     print("| decode workers | first batch s | images/s | frames/s (all views) | decoded in workers |")
     print("|---|---|---|---|---|")

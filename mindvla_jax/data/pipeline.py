@@ -156,7 +156,8 @@ class DecodeWindow(grain.transforms.Map):
         out.update(
             # A skipped frame keeps its pose and time (they come from the index and are right); only its
             # content is gone, so it is invalid like padding.
-            pose=np.asarray(w["pose"], np.float32), time=np.asarray(w["time"], np.float32), valid=valid, intent20=np.asarray(meta["intent20"], np.int32),
+            pose=np.asarray(w["pose"], np.float32), time=np.asarray(w["time"], np.float32), valid=valid,
+            intent20=np.asarray(meta["intent20"], np.int32),
             frame_name=np.asarray(meta["frame_name"], dtype=str), sequence_id=np.asarray([w["sequence_id"]] * n),
             cluster=np.asarray(meta["cluster"], dtype=str),
             probes=np.asarray(meta["probes"], bool).reshape(n, len(self.probe_names)),

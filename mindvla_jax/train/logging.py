@@ -5,8 +5,9 @@ completed, ``loss`` and every other scalar of the step's metrics, plus ``step_ti
 and evaluation records (``{"step", "eval": {...}}``). When the data source skips corrupt data
 (``on_corrupt="skip"``), every logged step also carries ``skips``: the counts so far by reason and by shard
 (:func:`mindvla_jax.data.skips.count_skips`), also written to TensorBoard (``skips/<reason>``), shown on the
-bar, and printed as a line whenever they grow, so nothing is dropped without the run saying so. On resume the lines of steps after the restored
-checkpoint are dropped first, so the file reads as one uninterrupted run.
+bar, and printed as a line whenever they grow, so nothing is dropped without the run saying so. On resume
+the lines of steps after the restored checkpoint are dropped first, so the file reads as one uninterrupted
+run.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ def read_jsonl(path: str | Path) -> list[dict]:
 
 
 def skip_line(step: int, skips: dict) -> str:
-    """One line for the log: ``step 20: skipped 3 (bad_jpeg 2, corrupt_record 1; 4 frames) in 2 shards: a (2), b (1)``."""
+    """One line for the log, e.g. ``step 20: skipped so far 3 (bad_jpeg 2, corrupt_record 1; 4 frames) in 2
+    shard(s): a (2), b (1)``."""
     reasons = ", ".join(f"{r} {n}" for r, n in skips["by_reason"].items())
     shards = ", ".join(f"{Path(k).name} ({sum(v.values())})" for k, v in list(skips["by_shard"].items())[:5])
     more = f", ... {len(skips['by_shard']) - 5} more" if len(skips["by_shard"]) > 5 else ""

@@ -248,12 +248,12 @@ class StreamSource(Iterator[dict]):
     pipeline is a grain ``MapDataset`` over (step, row) elements (:class:`StepLoader`), decoded ahead by
     ``workers`` spawned processes (``mp_prefetch``: worker i decodes elements i, i + N, ... and grain
     interleaves them back in order; a thread of this process stacks each step and keeps ``prefetch`` steps
-    ready), or with ``workers=0`` whole steps by ``threads`` prefetch threads of this process. A step's batch is a pure
-    function of (seed, step), so it is the same with any number of workers, and the iterator state is just
-    the next step index: restoring it rebuilds the pipeline from that step. :meth:`get_state` adds each row's position (sequence id, visit,
-    window), which :meth:`set_state` checks against the plan so a checkpoint taken on other data is refused
-    rather than silently resumed, and the decode skips so far. This process owns rows
-    ``[p * B_local, (p + 1) * B_local)``.
+    ready), or with ``workers=0`` whole steps by ``threads`` prefetch threads of this process. A step's batch
+    is a pure function of (seed, step), so it is the same with any number of workers, and the iterator state
+    is just the next step index: restoring it rebuilds the pipeline from that step. :meth:`get_state` adds
+    each row's position (sequence id, visit, window), which :meth:`set_state` checks against the plan so a
+    checkpoint taken on other data is refused rather than silently resumed, and the decode skips so far. This
+    process owns rows ``[p * B_local, (p + 1) * B_local)``.
 
     ``workers=None`` takes ``data_cfg.worker_count`` (``None`` there = auto,
     :func:`mindvla_jax.data.pipeline.resolve_workers`). :attr:`skips` holds what the skip policy dropped: the
