@@ -135,21 +135,136 @@ class RandomSource(Iterator[dict]):
         self.index = int(state["index"])
 
 
+def _error_to_json(e: BaseException) -> str:
+    """An exception as data. Exceptions with their own ``__init__`` signature (``FrameFormatError(source,
+    field, msg)``, ``CorruptRecordError``) do not survive grain's pickling from a worker process (the copy is
+    rebuilt from ``args`` alone and fails with a TypeError that hides the real error), so a row carries its
+    error as JSON and :func:`_error_from_json` raises the same class with the same message and attributes in
+    the training process, at the step that needed the row."""
+    import json
+
+    attrs = {k: v for k, v in vars(e).items() if isinstance(v, (str, int, float, bool, type(None)))}
+    return json.dumps({"module": type(e).__module__, "qualname": type(e).__qualname__, "message": str(e),
+                       "attrs": attrs})
+
+
+def _error_from_json(text) -> BaseException:
+    import importlib
+    import json
+
+    d = json.loads(str(text))
+    try:
+        cls = importlib.import_module(d["module"])
+        for part in d["qualname"].split("."):
+            cls = getattr(cls, part)
+        err = cls.__new__(cls)
+        BaseException.__init__(err, d["message"])
+        err.__dict__.update(d["attrs"])
+    except Exception:  # noqa: BLE001 -- a class that cannot be rebuilt: keep the message
+        err = RuntimeError(f"{d['qualname']}: {d['message']}")
+    return err
+
+
+class StepLoader:
+    """Element ``k = step * B_local + j`` -> row ``j`` of this process's rows at ``step``, decoded: what a grain
+    worker process runs. :meth:`collate` stacks ``B_local`` consecutive elements into the step's batch.
+
+    The unit is a row, not a step, so that N workers share every step (worker i decodes elements i, i + N,
+    ...): a 2B step (64 rows of 4 x 8 images of 1920 x 1280) is ready after 1/N of its decode time, and what a
+    worker holds in flight is a few rows (~6 MB each), not a few whole batches (~350 MB each, in shared memory).
+
+    A plain picklable object (the window source, the schedule's constructor and the two transforms; grain's
+    worker processes are spawned and receive it by pickle), so that decoding never needs the iterator that
+    owns it. The schedule itself (it caches visits behind a thread lock, which does not pickle) is rebuilt in
+    each process on first use; it is a pure function of its arguments, so every copy plans the same.
+    Beside the train fields a row carries ``skipped`` [W] str (its decode skips, see
+    :func:`mindvla_jax.data.pipeline.batch_skips`) and ``decoded_by`` (the pid that decoded it): small fields
+    that bring a worker's bookkeeping back to the training process; :class:`StreamSource` pops them."""
+
+    def __init__(self, windows, make_schedule, decode, prompt, seed: int, rows: int):
+        self.windows, self.make_schedule, self.decode, self.prompt, self.seed = (windows, make_schedule, decode,
+                                                                                prompt, seed)
+        self.rows = rows
+        self._schedule = self._plan = None
+
+    @property
+    def schedule(self):
+        if self._schedule is None:
+            self._schedule = self.make_schedule()
+        return self._schedule
+
+    def __getstate__(self):
+        return dict(self.__dict__, _schedule=None, _plan=None)
+
+    def _plan_of(self, step: int) -> list[dict]:
+        if self._plan is None or self._plan[0] != step:  # a worker meets the rows of one step one after another
+            self._plan = (step, self.schedule.plan(step))
+        return self._plan[1]
+
+    def __call__(self, k: int) -> dict:
+        try:
+            return self._row(k)
+        except Exception as e:  # noqa: BLE001 -- carried to the training process and raised there
+            return {"error": np.asarray(_error_to_json(e)), "element": np.int64(k)}
+
+    def _row(self, k: int) -> dict:
+        import os
+
+        step, j = divmod(int(k), self.rows)
+        entry = self._plan_of(step)[j]
+        sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
+        # The prompt's randomness is keyed by (seed, step, row): the same in whichever process decodes it.
+        sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, step, entry["row"]]))
+        # (without a prompt encoder the text ids are absent: ``mindvla bench data`` on data with no tokenizer)
+        row = {f: sample[f] for f in (*TRAIN_KEYS, "skipped") if f in sample}
+        row["reset"] = np.bool_(entry["start"])
+        row["decoded_by"] = np.int64(os.getpid())
+        row["element"] = np.int64(k)
+        return row
+
+    def step(self, step: int) -> dict:
+        """The whole batch of ``step``: what in-process decoding maps over (per-row elements only pay where
+        workers share a step; here they would add grain's per-element overhead to the main job's pipeline)."""
+        return self.collate([self(int(step) * self.rows + j) for j in range(self.rows)])
+
+    @staticmethod
+    def collate(rows) -> dict:
+        """The step's batch from its rows, in order (``decoded_by`` becomes [B_local] pids)."""
+        elements = [int(r["element"]) for r in rows]
+        if elements != list(range(elements[0], elements[0] + len(rows))):
+            raise RuntimeError(f"stream source: rows {elements} do not form one step (a pipeline ordering bug)")
+        for r in rows:
+            if "error" in r:
+                return {"error": r["error"]}
+        return {f: np.stack([r[f] for r in rows]) for f in rows[0] if f != "element"}
+
+
 class StreamSource(Iterator[dict]):
     """Stateful streaming windows from the data pipeline: row ``r`` of step ``i`` is the window that
     :class:`mindvla_jax.data.streams.StreamSchedule` assigns it, decoded by the pipeline's own transforms
     (:class:`~mindvla_jax.data.pipeline.DecodeWindow`, :class:`~mindvla_jax.data.pipeline.EncodePrompt`).
 
     Each batch carries ``reset`` [B_local] bool (the row starts a new sequence) beside the frame fields. The
-    pipeline is a grain ``MapDataset`` over step indices (``plan -> decode``) read with prefetch threads, so
-    the iterator state is the next step index; :meth:`get_state` adds each row's position (sequence id,
-    visit, window), which :meth:`set_state` checks against the plan so a checkpoint taken on other data is
-    refused rather than silently resumed. This process owns rows ``[p * B_local, (p + 1) * B_local)``.
+    pipeline is a grain ``MapDataset`` over (step, row) elements (:class:`StepLoader`), decoded ahead by
+    ``workers`` spawned processes (``mp_prefetch``: worker i decodes elements i, i + N, ... and grain
+    interleaves them back in order; a thread of this process stacks each step and keeps ``prefetch`` steps
+    ready), or with ``workers=0`` whole steps by ``threads`` prefetch threads of this process. A step's batch
+    is a pure function of (seed, step), so it is the same with any number of workers, and the iterator state
+    is just the next step index: restoring it rebuilds the pipeline from that step. :meth:`get_state` adds
+    each row's position (sequence id, visit, window), which :meth:`set_state` checks against the plan so a
+    checkpoint taken on other data is refused rather than silently resumed, and the decode skips so far. This
+    process owns rows ``[p * B_local, (p + 1) * B_local)``.
+
+    ``workers=None`` takes ``data_cfg.worker_count`` (``None`` there = auto,
+    :func:`mindvla_jax.data.pipeline.resolve_workers`). :attr:`skips` holds what the skip policy dropped: the
+    index's records and sequences, and the frames whose decoding failed in training so far (each once, however
+    often it was read).
     """
 
     def __init__(self, data_dir, cfg: ModelConfig, data_cfg, prompt_encoder, *, global_batch: int,
-                 process_index: int = 0, process_count: int = 1, threads: int = 2):
-        import grain
+                 process_index: int = 0, process_count: int = 1, threads: int = 1, workers: int | None = None,
+                 prefetch: int = 2):
+        import functools
 
         from mindvla_jax.data import pipeline
         from mindvla_jax.data.streams import StreamSchedule
@@ -161,35 +276,75 @@ class StreamSource(Iterator[dict]):
         if not index.sequences:
             raise ValueError(f"no sequences in {data_dir}")
         local = global_batch // process_count
-        self.schedule = StreamSchedule([len(q.names) for q in index.sequences], global_batch, data_cfg.window,
-                                       index.frame_step, seed=data_cfg.seed,
-                                       rows=range(process_index * local, (process_index + 1) * local),
-                                       shuffle=data_cfg.shuffle)
+        make_schedule = functools.partial(StreamSchedule, [len(q.names) for q in index.sequences], global_batch,
+                                          data_cfg.window, index.frame_step, seed=data_cfg.seed,
+                                          rows=range(process_index * local, (process_index + 1) * local),
+                                          shuffle=data_cfg.shuffle)
+        self.schedule = make_schedule()
         self.seed = data_cfg.seed
         cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
-        self.decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, self.windows.probe_names)
-        self.prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+        self.local = local
+        self.loader = StepLoader(self.windows, make_schedule,
+                                 pipeline.DecodeWindow(cameras, cfg.tokens.image_size, self.windows.probe_names,
+                                                       data_cfg.on_corrupt),
+                                 pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode), self.seed, local)
+        self.workers = pipeline.resolve_workers(data_cfg.worker_count if workers is None else workers, self.windows)
+        self.threads, self.prefetch = max(1, threads), max(1, prefetch)
         self.sequence_ids = [q.sequence_id for q in index.sequences]
-        ds = grain.MapDataset.range(0, 2 ** 40).map(self._load)
-        self._ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, threads), prefetch_buffer_size=2))
-        self.it = iter(self._ds)
+        self.index_skips = list(getattr(index, "skips", []))
+        self.decode_skips: dict[tuple[str, str, str], object] = {}
+        self.decoded_by: set[int] = set()  # pids that decoded the batches read so far (tests, benchmarks)
+        self.it = None  # built on the first read, so a restore does not start workers twice
         self.next_step = 0
 
-    def _load(self, step: int) -> dict:
-        rows = []
-        plan = self.schedule.plan(int(step))
-        for entry in plan:
-            sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
-            sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, int(step), entry["row"]]))
-            rows.append(sample)
-        batch = {k: np.stack([r[k] for r in rows]) for k in TRAIN_KEYS if k != "reset"}
-        batch["reset"] = np.asarray([e["start"] for e in plan], bool)
-        return batch
+    def _iterator(self, start: int):
+        import grain
+
+        b = self.local
+        if self.workers == 0:
+            ds = grain.MapDataset.range(start, 2 ** 40).map(self.loader.step)
+            return iter(ds.to_iter_dataset(grain.ReadOptions(num_threads=self.threads,
+                                                             prefetch_buffer_size=self.prefetch)))
+        ds = grain.MapDataset.range(start * b, 2 ** 40).map(self.loader)
+        # Each worker decodes one row while the next waits; the interleave brings the rows back in order, a
+        # thread of this process stacks them (numpy copies release the GIL) and keeps `prefetch` steps ready.
+        ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=1, prefetch_buffer_size=1))
+        per_worker = max(1, -(-self.prefetch * b // self.workers))
+        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self.workers,
+                                                         per_worker_buffer_size=per_worker))
+        ds = ds.batch(b, drop_remainder=True, batch_fn=StepLoader.collate)
+        return iter(grain.experimental.ThreadPrefetchIterDataset(ds, prefetch_buffer_size=self.prefetch))
 
     def __next__(self) -> dict[str, np.ndarray]:
-        batch = next(self.it)
+        from mindvla_jax.data.pipeline import batch_skips
+
+        if self.it is None:
+            self.it = self._iterator(self.next_step)
+        batch = dict(next(self.it))
+        if "error" in batch:
+            raise _error_from_json(batch["error"])
+        self.decoded_by.update(int(p) for p in batch.pop("decoded_by"))
+        for s in batch_skips(batch.pop("skipped")):
+            self.decode_skips.setdefault((s.shard, s.source, s.reason), s)
         self.next_step += 1
         return batch
+
+    @property
+    def skips(self) -> list:
+        """Every :class:`~mindvla_jax.data.skips.Skip` so far: the index's, then the decoding's."""
+        return self.index_skips + list(self.decode_skips.values())
+
+    def skip_counts(self) -> dict:
+        """:func:`~mindvla_jax.data.skips.count_skips` of :attr:`skips` (what the log and the summary print)."""
+        from mindvla_jax.data.skips import count_skips
+
+        return count_skips(self.skips)
+
+    def close(self) -> None:
+        """Stop the worker processes (they also stop when the source is garbage collected)."""
+        if self.it is not None and hasattr(self.it, "close"):
+            self.it.close()
+        self.it = None
 
     def rows_at(self, step: int) -> list[dict]:
         """Each owned row's position at ``step``: row, sequence id, visit, window."""
@@ -197,9 +352,14 @@ class StreamSource(Iterator[dict]):
                  "window": e["window"]} for e in self.schedule.plan(step)]
 
     def get_state(self) -> dict:
-        return {"next_step": self.next_step, "seed": self.seed, "rows": self.rows_at(self.next_step)}
+        import dataclasses
+
+        return {"next_step": self.next_step, "seed": self.seed, "rows": self.rows_at(self.next_step),
+                "decode_skips": [dataclasses.asdict(s) for s in self.decode_skips.values()]}
 
     def set_state(self, state: dict) -> None:
+        from mindvla_jax.data.skips import Skip
+
         if state.get("seed", self.seed) != self.seed:
             raise ValueError(f"data state was saved with seed {state['seed']}, this run uses {self.seed}")
         step = int(state["next_step"])
@@ -207,8 +367,10 @@ class StreamSource(Iterator[dict]):
             raise ValueError(f"the checkpoint's stream positions at step {step} ({state['rows'][:2]} ...) do not "
                              f"match this data's schedule ({self.rows_at(step)[:2]} ...): the data changed since "
                              "the checkpoint was written")
-        self.it.set_state({"next_index": step})
+        self.close()
         self.next_step = step
+        skips = [Skip(**d) for d in state.get("decode_skips", [])]
+        self.decode_skips = {(s.shard, s.source, s.reason): s for s in skips}
 
 
 def window_spec(cfg: ModelConfig, batch: int, window: int) -> dict[str, tuple[tuple[int, ...], str]]:
