@@ -12,7 +12,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("mindvla_jax.commands.train", "train a preset (synth-tiny trains on the embedded synthetic data)"),
     "eval": ("mindvla_jax.commands.eval", "evaluate a trained work directory: RFS, ADE, language, intent"),
-    "data": ("mindvla_jax.data.cli", "synthetic data (`data synth`) and frame inspection (`data inspect`)"),
+    "data": ("mindvla_jax.commands.data",
+             "synthetic data (`data synth`), frame inspection (`data inspect`), statistics (`data stats`)"),
     "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`"),
     "config": ("mindvla_jax.commands.config", "print a model or training preset"),
 }

@@ -77,14 +77,20 @@ def compile_cache() -> str:
     return tempfile.mkdtemp(prefix="mindvla-test-xla-cache-")
 
 
+# The tests compile many small programs and run each a few times, so compile time dominates: LLVM's
+# optimisation level 0 compiles the tiny train step in 51 s of CPU instead of 87 s (measured on this
+# machine) and leaves the HLO -- and so cost and memory analysis, and every numerical result -- as it is.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+
+
 def subprocess_env(devices: int | None = None) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env["MINDVLA_COMPILATION_CACHE"] = compile_cache()
     env["JAX_PLATFORMS"] = "cpu"
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS
     if devices:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
     for k in ("MINDVLA_COORDINATOR", "MINDVLA_NUM_PROCESSES", "MINDVLA_PROCESS_ID"):
         env.pop(k, None)
     return env

@@ -9,7 +9,8 @@ import pytest
 
 from _wod_fixtures import StopDrive, drive_pose, make_frame, make_sequence
 from mindvla_jax import geometry as G
-from mindvla_jax.data import cli, skips, streams, wod
+from mindvla_jax.commands import data as cli
+from mindvla_jax.data import skips, streams, wod
 from mindvla_jax.data import tfrecord as tfr
 
 HZ = 10.0

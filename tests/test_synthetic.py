@@ -342,7 +342,7 @@ def test_tokenizer(data):
 
 
 def test_report_and_cli(data, tmp_path):
-    from mindvla_jax.data.cli import cli
+    from mindvla_jax.commands.data import cli
     from mindvla_jax.data.synthetic.report import reference_report
 
     assert cli(["synth", "--out", str(tmp_path), "--sequences", "1", "--frames", "12", "--cameras", "FRONT",
