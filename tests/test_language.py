@@ -97,3 +97,44 @@ def test_intent_accuracy_ignores_labels_and_masks():
     assert L.intent_accuracy(names, np.array(["u_turn", "waiting", "starting"])) == pytest.approx(2 / 3)
     assert math.isnan(L.intent_accuracy(pred, np.zeros(4, int), ignore=(0,)))
     np.testing.assert_array_equal(L.intent_confusion(pred, gt, 4).sum(0), [0, 2, 1, 1])
+
+
+# ------------------------------------------------------------------------ PTB periods, answer words, N
+def test_periods_inside_an_answer_split_like_ptblexer():
+    # nltk alone keeps "down." (it splits only the string's last period); PTBLexer splits every word's period
+    assert L.tokenize("Slow down. The light is red.") == ["slow", "down", "the", "light", "is", "red"]
+    assert L.tokenize("Keep left.Then stop.") == ["keep", "left.then", "stop"]     # no space: one PTB word
+    # abbreviations keep their period (single letters, acronyms, the lexer's lists); numbers keep theirs
+    assert L.tokenize("Mr. Smith parks on St. James at 3.5 m. e.g. in lane b.") == [
+        "mr.", "smith", "parks", "on", "st.", "james", "at", "3.5", "m.", "e.g.", "in", "lane", "b."]
+    assert L.tokenize("Yield to the u.s. mail truck, then go.") == ["yield", "to", "the", "u.s.", "mail", "truck",
+                                                                   "then", "go"]
+    # so a two-sentence answer matches its reference word for word
+    assert L.bleu4(["slow down. the light is red."], ["slow down the light is red"]) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_language_metrics_score_answer_words_not_the_intent_token():
+    hyp, ref = ["<|intent_right|> turn right"], ["<|intent_left|> turn left"]
+    out = L.language_metrics(hyp, ref)
+    # p1 = 1/2, p2..p4 = pycocoevalcap's epsilons: (1/2 * 1e-15 / 1 * 1e-15 / 1e-9 * 1e-15 / 1e-9) ** (1/4)
+    assert out["bleu4"] == pytest.approx((0.5 * 1e-15 * 1e-6 * 1e-6) ** 0.25, rel=1e-6)
+    assert out["bleu4"] < 1e-6 and out["rouge_l"] == pytest.approx(0.5)
+    assert L.bleu4(hyp, ref) != pytest.approx(out["bleu4"], rel=0.5)              # the token pieces count
+    # the same words under different intents score 1: the intent is intent accuracy's business
+    same = L.language_metrics(["<|intent_left|> slow down for the cyclist"],
+                              ["<|intent_straight|> slow down for the cyclist"])
+    assert same["bleu4"] == pytest.approx(1.0, abs=1e-9) and same["rouge_l"] == pytest.approx(1.0)
+    assert L.answer_words("<|intent_left|>turn left <|im_end|>") == "turn left"
+
+
+def test_frames_without_a_reference_are_left_out_and_counted():
+    hyps = ["<|intent_left|> turn left at the light", "<|intent_straight|> anything at all", "a b c", "x y z w"]
+    refs = ["<|intent_left|> turn left at the light", "", "<|intent_straight|>", ["", "x y z w"]]
+    out = L.language_metrics(hyps, refs)
+    assert out["num_language"] == 2 and out["num_no_reference"] == 2
+    assert out["bleu4"] == pytest.approx(1.0, abs=1e-9) and out["rouge_l"] == pytest.approx(1.0)
+    # scoring the empty references would have dragged ROUGE-L down to 1/2
+    none = L.language_metrics(["a"], [""])
+    assert math.isnan(none["bleu4"]) and math.isnan(none["rouge_l"]) and none["num_no_reference"] == 1
+    with pytest.raises(ValueError, match="2 hypotheses but 1"):
+        L.language_metrics(["a", "b"], ["a"])

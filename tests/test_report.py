@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -91,3 +92,55 @@ def test_draw_bev_writes_a_png_with_every_layer(tmp_path):
     for c in (bev.PRED, bev.FUTURE, bev.PAST, bev.score_colour(10.0), bev.score_colour(5.0)):
         assert tuple(c) in colours, c
     assert bev.score_colour(0.0)[0] > bev.score_colour(0.0)[1] and bev.score_colour(10.0)[1] > 150
+
+
+def _cell(table: str, row: str, column: str) -> str:
+    """The text under ``column`` in the line that starts with ``row`` (cells are right-aligned under their
+    header, headers are separated by two spaces)."""
+    lines = table.splitlines()
+    spans = {m.group(): m.span() for m in re.finditer(r"\S+(?: \S+)*", lines[0])}
+    ends = sorted(e for _, e in spans.values())
+    end = spans[column][1]
+    start = max([e for e in ends if e < end], default=0)
+    return next(l for l in lines if l.startswith(row))[start:end].strip()
+
+
+def test_unclustered_frames_are_reported_apart_and_every_column_has_its_n():
+    frames = _frames()
+    frames["cluster"] = np.array(["cruise", "turn", "", "turn", "cruise", "", "turn", "turn"])
+    frames["rater_scores"][1, 0] = -1.0                  # frames 0 and 1 unrated
+    frames["has_future"][5] = False                      # one frame without a logged future
+    frames["answer_ref"] = ["the road ahead is clear"] * 6 + ["<|intent_straight|>", ""]
+    per_frame = np.linspace(1.0, 8.0, 8)                 # a prediction whose frame RFS differs per frame
+    frames["pred_xy"] = frames["future_xy"] + per_frame[:, None, None] * [0.0, 0.4]
+    m = report.compute_metrics(frames)
+    from mindvla_jax.metrics.rfs import rater_feedback_score
+    r = rater_feedback_score(frames["pred_xy"][:, None], np.ones((8, 1)), frames["rater_xy"],
+                             frames["rater_scores"], np.full(8, np.hypot(8.0, 0.2)))["rfs"]
+    rated = np.arange(2, 8)
+    assert m["num_rated"] == 6 and m["rfs_frame_mean"] == pytest.approx(r[rated].mean())
+    # cluster mean over named clusters only: cruise {4}, turn {3, 6, 7}; frames 2 and 5 are unclustered
+    assert m["num_unclustered"] == 2 and m["num_clustered"] == 4 and m["num_clusters"] == 2
+    assert m["rfs"] == pytest.approx((r[4] + r[[3, 6, 7]].mean()) / 2)
+    assert set(m["per_cluster"]) == {"cruise", "turn"}
+    assert m["no_cluster"]["num_frames"] == 2 and m["no_cluster"]["rfs"] == pytest.approx(r[[2, 5]].mean())
+    assert m["num_gt"] == 7 and m["num_language"] == 6 and m["num_no_reference"] == 2 and m["num_intent"] == 6
+    for key, n_key in report.FRAME_SETS.items():
+        assert key in m and n_key in m, key
+    table = report.format_table({"model": m})
+    assert _cell(table, "model", "RFS frame") == f"{m['rfs_frame_mean']:.2f}"
+    assert _cell(table, "model", "RFS") == f"{m['rfs']:.2f}" and m["rfs"] != pytest.approx(m["rfs_frame_mean"])
+    assert [_cell(table, "model", c) for c in ("N_L", "N_GT", "N_cl", "N_rated", "N_int", "N")] == \
+        ["6", "7", "4", "6", "6", "8"]
+    assert any(l.startswith("  no cluster") for l in table.splitlines())
+    assert not any(l.startswith("  cluster  ") or l.rstrip() == "  cluster" for l in table.splitlines())
+
+
+def test_a_row_without_trajectories_reports_language_only():
+    frames = _frames()
+    row = {k: frames[k] for k in ("answer_pred", "answer_ref", "intent_pred", "intent_gt", "cluster")}
+    m = report.compute_metrics(row)
+    assert m["num_frames"] == 8 and m["num_language"] == 8 and "rfs" not in m and "num_rated" not in m
+    assert m["bleu4"] == pytest.approx(1.0, abs=1e-9) and m["intent_acc"] == pytest.approx(4 / 6)
+    line = next(l for l in report.format_table({"vqa": m}).splitlines() if l.startswith("vqa"))
+    assert "1.00/1.00" in line and line.count("--") >= 4

@@ -299,3 +299,14 @@ def test_dataset_rfs_averages_clusters_then_frames():
     assert out["rfs"] == pytest.approx(6.0) and out["rfs_frame_mean"] == pytest.approx(20 / 3)
     assert out["trust_region_rate"] == pytest.approx(2 / 3) and out["num_frames"] == 3
     assert dataset_rfs(rfs)["rfs"] == pytest.approx(rfs.mean())
+
+
+def test_frames_without_a_cluster_are_not_pooled_into_one():
+    rfs = np.array([10.0, 6.0, 4.0, 0.0, 2.0])
+    clusters = np.array(["turn", "turn", "stop", "", None], dtype=object)
+    out = dataset_rfs(rfs, clusters)
+    # pooled, "" and None would be a third cluster (mean 1) and the cluster mean would read (8 + 4 + 1) / 3
+    assert out["per_cluster"] == {"stop": 4.0, "turn": 8.0} and out["rfs"] == pytest.approx(6.0)
+    assert out["rfs_frame_mean"] == pytest.approx(22 / 5) and out["num_unclustered"] == 2
+    assert math.isnan(dataset_rfs(rfs, np.array([""] * 5))["rfs"])
+    assert dataset_rfs(rfs, np.array([""] * 5))["rfs_frame_mean"] == pytest.approx(22 / 5)

@@ -6,8 +6,20 @@ benchmarks (DriveLM and others) report:
 - Tokenisation. pycocoevalcap runs the Stanford PTBTokenizer (Java) with ``-lowerCase`` and drops the
   punctuation tokens ``'' ' `` ` -LRB- -RRB- -LCB- -RCB- . ? ! , : - -- ... ;``. We run nltk's
   ``TreebankWordTokenizer`` (a Python port of the same PTB rules, no data download), lowercase, and drop the
-  same tokens plus the raw brackets (the Java tokenizer spells them -LRB- etc. before dropping them). Rare
-  differences remain on exotic input (URLs, unicode quotes, some abbreviations).
+  same tokens plus the raw brackets (the Java tokenizer spells them -LRB- etc. before dropping them).
+  Periods follow the Java lexer, not nltk: nltk's port assumes one sentence per string and splits only the
+  *final* period, so "slow down. the light is red." would keep a token "down." that never matches "down".
+  Stanford's PTBLexer splits a period off every word it ends (a period *inside* a token, as in "3.5" or
+  "e.g", stays) except after an abbreviation: a single letter ("b."), an acronym ("u.s.", "a.m."), or one
+  of its listed abbreviations ("mr.", "st.", "etc.", ...), which keep their period. :func:`tokenize` does
+  the same (:data:`ABBREVIATIONS` holds the caseless part of the lexer's lists). Rare differences remain on
+  exotic input (URLs, unicode quotes, "word.," before in-sentence punctuation).
+- Answer words only (:func:`answer_words`, :func:`language_metrics`). A model answer begins with its intent
+  token (``<|intent_left|> turn left``); that token is scored as intent accuracy, not as words: left in, it
+  tokenises to several matching pieces ("<", "|intent_left|", ">", ...) that inflate BLEU ("turn right"
+  against "turn left" scores BLEU-4 0.67 with the tokens, 1.5e-7 without). Special tokens ``<|...|>`` are
+  removed before tokenisation. A frame whose reference has no answer words is not scored (a hypothesis
+  scored against nothing measures nothing) and is counted as ``num_no_reference``.
 - BLEU-4 (:func:`corpus_bleu`) is *corpus*-level: clipped n-gram matches and hypothesis n-gram counts are
   summed over the corpus, the brevity penalty uses the sum of the per-sentence "closest" reference lengths
   (ties -> the shorter), and there is no smoothing; precisions are ``(matches + 1e-15) / (count + 1e-9)``
@@ -26,6 +38,7 @@ benchmarks (DriveLM and others) report:
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from typing import Sequence
 
@@ -38,14 +51,52 @@ _TINY, _SMALL = 1e-15, 1e-9    # pycocoevalcap's guards against empty counts
 
 _tokenizer = None
 
+# Abbreviations that keep their period in Stanford's PTBLexer (its ABBREV1 / ABBREV2 lists, lowercased; the
+# entries it matches case-sensitively because they are also common words -- "Ill.", "Mass.", "Miss.",
+# "Ore.", "Wash.", "Ark." -- are left out, as a lowercased answer would not match them either).
+ABBREVIATIONS = frozenset("""
+    jan feb mar apr jun jul aug sep sept oct nov dec mon tue tues wed thu thurs fri
+    ala ariz calif colo conn dak del fla ga ind kan kans ky la md mich minn mo mont neb nev okla pa penn tenn tex
+    va vt wis wisc wyo
+    inc co cos corp pty ptys pte ptes ltd plc rt bancorp dept bhd assn univ intl sys tel est ext sq
+    jr sr bros ed.d ph.d blvd rd esq etc al seq
+    mr mrs ms drs dr prof profs sen sens rep reps atty attys lt col gen messrs gov govs adm rev maj sgt cpl pvt
+    capt st ste ave pres lieut hon brig cmdr comdr pfc spc supt supts det mt ft adj adv asst assoc ens insp mlle
+    mme msgr sfc vs alex wm jos cie a.k.a cf treas ph invt elec natl mfg mtg""".split())
+_ACRONYM = re.compile(r"[a-z](\.[a-z])+")
+# Special tokens of the answer format (the intent token ``<|intent_left|>``, any ``<|...|>``).
+_SPECIAL_TOKEN = re.compile(r"<\|[^|<>\s]*\|>")
+
+
+def _keeps_period(word: str) -> bool:
+    """Whether PTBLexer keeps the trailing period of ``word`` + "." (an abbreviation) instead of splitting it."""
+    return len(word) == 1 and word.isalpha() or bool(_ACRONYM.fullmatch(word)) or word in ABBREVIATIONS
+
 
 def tokenize(text: str) -> list[str]:
-    """PTB-style tokens, lowercased, punctuation dropped (pycocoevalcap's preprocessing)."""
+    """PTB-style tokens, lowercased, punctuation dropped (pycocoevalcap's preprocessing).
+
+    "Slow down. The light is red." -> [slow, down, the, light, is, red]; "mr. smith at 3.5 m." -> [mr., smith,
+    at, 3.5, m.] (abbreviations keep their period, as in PTBLexer; see the module doc)."""
     global _tokenizer
     if _tokenizer is None:
         from nltk.tokenize import TreebankWordTokenizer
         _tokenizer = TreebankWordTokenizer()
-    return [w for w in _tokenizer.tokenize(text.replace("\n", " ").lower()) if w not in _PUNCTUATION]
+    # nltk splits only the last period of the string; a trailing " ." makes every word's period internal
+    # (the sentinel itself is dropped as punctuation), so one rule below decides them all.
+    out = []
+    for w in _tokenizer.tokenize(text.replace("\n", " ").lower() + " ."):
+        if len(w) > 1 and w.endswith(".") and not w.endswith("..") and not _keeps_period(w[:-1]):
+            w = w[:-1]
+        if w not in _PUNCTUATION:
+            out.append(w)
+    return out
+
+
+def answer_words(text: str) -> str:
+    """The answer without its special tokens (the leading intent token, any ``<|...|>``): the words that the
+    language metrics score (module doc)."""
+    return " ".join(_SPECIAL_TOKEN.sub(" ", text).split())
 
 
 def _as_refs(refs) -> list[list[str]]:
@@ -145,6 +196,27 @@ def mean_rouge_l(hypotheses: Sequence[str], references: Sequence[str | Sequence[
         return float("nan")
     refs = _as_refs(references)
     return float(np.mean([rouge_l(h, r, beta=beta) for h, r in zip(hypotheses, refs)]))
+
+
+def language_metrics(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]]) -> dict:
+    """BLEU-4 and ROUGE-L of answers on their words only, over the frames that have a reference.
+
+    Special tokens (the intent token) are removed from hypotheses and references (:func:`answer_words`); a
+    frame whose references are all empty after that is left out. Returns ``bleu4``, ``rouge_l`` (NaN when no
+    frame is left), ``num_language`` (frames scored) and ``num_no_reference`` (frames left out)."""
+    if len(hypotheses) != len(references):
+        raise ValueError(f"language_metrics: {len(hypotheses)} hypotheses but {len(references)} reference sets")
+    hyps, refs, missing = [], [], 0
+    for h, rs in zip(hypotheses, references):
+        rs = [answer_words(r) for r in ([rs] if isinstance(rs, str) else list(rs))]
+        rs = [r for r in rs if tokenize(r)]
+        if not rs:
+            missing += 1
+            continue
+        hyps.append(answer_words(h or ""))
+        refs.append(rs)
+    return {"bleu4": bleu4(hyps, refs) if hyps else float("nan"),
+            "rouge_l": mean_rouge_l(hyps, refs), "num_language": len(hyps), "num_no_reference": missing}
 
 
 def intent_accuracy(pred, gt, ignore: Sequence = (), mask=None) -> float:

@@ -207,7 +207,10 @@ def dataset_rfs(frame_rfs, clusters=None, valid=None, in_trust_region=None) -> d
 
     The official leaderboard number (``rfs``) is the mean over scenario clusters of each cluster's mean frame
     RFS; ``rfs_frame_mean`` is the plain mean over frames. Only ``valid`` frames count (all if None); a
-    cluster without valid frames is left out. ``clusters``: [B] ids or names (None: one cluster).
+    cluster without valid frames is left out. ``clusters``: [B] ids or names (None: one cluster). A frame
+    whose cluster is ``""`` or None has no cluster: it counts in ``rfs_frame_mean`` but not in ``rfs`` (pooling
+    such frames into one unnamed cluster would weigh them like a real scenario cluster of the leaderboard);
+    ``num_unclustered`` counts the valid ones, and ``rfs`` is NaN when no valid frame has a cluster.
     ``in_trust_region``: optional [B, K] (or [B]) booleans; ``trust_region_rate`` is the share of the valid
     frames' predictions that lie inside some rater's trust region.
     Returns plain Python floats/ints (JSON-serialisable); NaN where there is no valid frame.
@@ -219,13 +222,15 @@ def dataset_rfs(frame_rfs, clusters=None, valid=None, in_trust_region=None) -> d
     if valid.shape[0] != n or clusters.shape[0] != n:
         raise ValueError(f"dataset_rfs: frame_rfs has {n} frames, valid {valid.shape[0]}, clusters "
                          f"{clusters.shape[0]}")
+    named = np.asarray([c is not None and c != "" for c in clusters.tolist()], bool)
     per_cluster = {}
-    for c in sorted(set(clusters[valid].tolist()), key=str):
-        m = valid & (clusters == c)
+    for c in sorted(set(clusters[valid & named].tolist()), key=str):
+        m = valid & named & (clusters == c)
         per_cluster[str(c)] = float(frame_rfs[m].mean())
     out = {"rfs": float(np.mean(list(per_cluster.values()))) if per_cluster else float("nan"),
            "rfs_frame_mean": float(frame_rfs[valid].mean()) if valid.any() else float("nan"),
-           "per_cluster": per_cluster, "num_frames": int(valid.sum()), "num_clusters": len(per_cluster)}
+           "per_cluster": per_cluster, "num_frames": int(valid.sum()), "num_clusters": len(per_cluster),
+           "num_unclustered": int((valid & ~named).sum())}
     if in_trust_region is not None:
         tr = np.asarray(in_trust_region, bool).reshape(n, -1)
         out["trust_region_rate"] = float(tr[valid].mean()) if valid.any() else float("nan")
