@@ -12,6 +12,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("mindvla_jax.commands.train", "train a preset (synth-tiny trains on the embedded synthetic data)"),
     "eval": ("mindvla_jax.commands.eval", "evaluate a trained work directory: RFS, ADE, language, intent"),
+    "submit": ("mindvla_jax.commands.submit", "predict every frame of a split, write and verify a WOD-E2E submission"),
     "data": ("mindvla_jax.data.cli", "synthetic data (`data synth`) and frame inspection (`data inspect`)"),
     "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`"),
     "config": ("mindvla_jax.commands.config", "print a model or training preset"),

@@ -7,6 +7,16 @@ step that training scans (:func:`mindvla_jax.streaming.make_deployed_step`): rea
 prefix, answer decoding where the ordering has one, Euler steps with Intent-CFG), write the context back. The per-frame
 predictions are scored by :func:`mindvla_jax.metrics.report.compute_metrics` next to two reference rows:
 constant-velocity extrapolation and the logged future scored as a prediction.
+
+Every ordering evaluates (:data:`mindvla_jax.config.ORDERINGS`): ``vqa_first`` decodes the answer, then
+denoises the action conditioned on it; ``action_first`` denoises first and decodes the commentary after;
+``vqa_only`` has no action (its row has language and intent columns only, the trajectory columns are
+absent); ``action_only`` has no answer (no language or intent columns). The intent that conditions the
+action (:func:`resolve_settings`) defaults to the predicted one where the ordering decodes it before the
+action (``vqa_first``) and to unconditional elsewhere (nothing is predicted before the action there);
+asking for ``predicted`` in such an ordering is an error before anything is compiled. Guidance scale and
+Euler steps default to the model's own action config (saved with the checkpoint). Every setting that
+shapes the numbers is written into the metrics JSON next to them.
 """
 
 from __future__ import annotations
@@ -30,6 +40,41 @@ from mindvla_jax.model import model as M
 
 MODEL_KEYS = ("images", "past_states", "question_ids", "question_mask", "answer_ids", "answer_mask", "future_xy",
               "future_vel", "has_future_vel", "has_future", "intent", "pose", "time", "valid")
+
+
+def split_shards(root, split: str):
+    """The shards of ``split`` under the data root ``root``: today the directory ``ROOT/<split>/``.
+
+    The one place that maps (root, split) to shards for ``mindvla eval --data`` and ``mindvla submit``; the
+    official flat layout (``training_*``, ``val_*``, ``test_*`` in one folder) plugs in here once the data
+    package can pick a split's shards by prefix. There is no fallback to ``root`` itself: in the flat layout
+    that would read every split as one (a submission predicting training frames, an evaluation on them)."""
+    d = Path(root) / split
+    if not d.is_dir():
+        raise FileNotFoundError(f"no {split!r} split in {root}: expected the shard directory {d}")
+    return d
+
+
+def resolve_settings(cfg: ModelConfig, ordering: str, intent_source: str | None = None,
+                     cfg_scale: float | None = None, steps: int | None = None) -> dict:
+    """The sampling settings an evaluation runs with: None falls back to the model's action config (guidance
+    scale, Euler steps) and to the ordering's default intent source (module doc). Raises ValueError for an
+    unknown ordering/source or ``predicted`` in an ordering that predicts nothing before its action."""
+    if ordering not in ORDERINGS:
+        raise ValueError(f"unknown ordering {ordering!r}; choose one of {ORDERINGS}")
+    has_action = ordering != "vqa_only"
+    if intent_source is None:
+        intent_source = "predicted" if ordering == "vqa_first" else "none"
+    if intent_source not in INTENT_SOURCES:
+        raise ValueError(f"unknown intent source {intent_source!r}; choose one of {INTENT_SOURCES}")
+    if intent_source == "predicted" and ordering in ("action_first", "action_only"):
+        raise ValueError(f"intent source 'predicted' needs the intent decoded before the action; {ordering} "
+                         "decodes " + ("it after the action" if ordering == "action_first" else "no answer") +
+                         "; use --intent-source none, gt or trajectory")
+    return {"ordering": ordering, "intent_source": intent_source if has_action else None,
+            "cfg_scale": float(cfg.action.cfg_scale if cfg_scale is None else cfg_scale) if has_action else None,
+            "euler_steps": int(steps or cfg.action.euler_steps) if has_action else None,
+            "decodes_answer": ordering != "action_only", "predicts_action": has_action}
 
 
 def make_stream_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_scale: float, steps: int):
@@ -60,10 +105,14 @@ def _load_streams(source: pipeline.WindowSource, streams, length: int, decode, p
 
 
 def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, *, ordering="vqa_first",
-            intent_source="predicted", cfg_scale=None, steps=None, seed=0, max_sequences=None):
+            intent_source=None, cfg_scale=None, steps=None, seed=0, max_sequences=None, source=None):
     """Stream the model over every sequence of ``data_dir`` (every offset of the frame step, see
-    :func:`eval_streams`); returns per-frame numpy arrays (valid frames only)."""
-    source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
+    :func:`eval_streams`); returns per-frame numpy arrays (valid frames only), in (sequence, frame index)
+    order. ``pred_xy`` is absent for ``vqa_only``, ``answer_pred`` for ``action_only``. Settings left None
+    are resolved by :func:`resolve_settings`. ``source``: an already built window source of ``data_dir``."""
+    settings = resolve_settings(cfg, ordering, intent_source, cfg_scale, steps)
+    if source is None:
+        source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
     index = source.index
     streams = eval_streams(index, index.frame_step)
     if max_sequences is not None:
@@ -74,9 +123,8 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
     decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
     prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
-    cfg_scale = cfg.action.cfg_scale if cfg_scale is None else cfg_scale
-    steps = steps or cfg.action.euler_steps
-    step = make_stream_step(cfg, ordering, intent_source, cfg_scale, steps)
+    step = make_stream_step(cfg, ordering, settings["intent_source"] or "none",
+                            settings["cfg_scale"] or cfg.action.cfg_scale, settings["euler_steps"] or 1)
     rng = jax.random.PRNGKey(seed)
     rows: dict[str, list] = {}
     bs = max(1, min(data_cfg.batch_size, 8))
@@ -97,8 +145,9 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
             if not keep.any():
                 continue
             rec = {k: np.asarray(batch[k][:, i])[keep] for k in batch if k != "images"}
-            rec["pred_xy"] = np.asarray(out["trajectory"])[keep]
-            rec["intent_used"] = np.asarray(out["intent"])[keep]
+            if "trajectory" in out:          # every ordering but vqa_only
+                rec["pred_xy"] = np.asarray(out["trajectory"])[keep]
+                rec["intent_used"] = np.asarray(out["intent"])[keep]
             if "answer_ids" in out:
                 ids, am = np.asarray(out["answer_ids"])[keep], np.asarray(out["answer_mask"])[keep]
                 rec["answer_pred"] = np.asarray([prompt_encoder.decode(r[m]) if prompt_encoder else ""
@@ -120,7 +169,7 @@ def score(frames: dict, cfg: ModelConfig, probe_names=()) -> dict:
     if "probes" in frames and len(probe_names):
         base["probes"] = {name: frames["probes"][:, j] for j, name in enumerate(probe_names)}
     inv = {tid: cls for cls, tid in enumerate(cfg.tokens.intent_token_ids)}
-    model_row = dict(base, pred_xy=frames["pred_xy"])
+    model_row = dict(base, pred_xy=frames.get("pred_xy"))    # None for vqa_only: language columns only
     if "answer_pred" in frames:
         model_row.update(answer_pred=list(frames["answer_pred"]), answer_ref=list(frames["answer"]))
         pred_cls = np.asarray([inv.get(int(t), -1) for t in frames["intent_pred_token"]])
@@ -136,20 +185,32 @@ def score(frames: dict, cfg: ModelConfig, probe_names=()) -> dict:
     return rows
 
 
-def evaluate(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, out_dir=None, **kw):
-    """Predict, score, print the table; write ``out_dir/metrics_<ordering>_<intent>.json`` and BEV PNGs."""
-    frames = predict(params, cfg, data_dir, data_cfg, prompt_encoder, **kw)
+def evaluate(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, out_dir=None, *,
+             meta: dict | None = None, **kw):
+    """Predict, score, print the table; write ``out_dir/metrics_<ordering>_<intent>.json`` (the rows, the
+    resolved settings and ``meta`` -- split, step, ... -- under ``"eval"``, and the frame set of every column
+    under ``"frame_sets"``), the table, and BEV PNGs. Returns (rows, table)."""
     source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
+    settings = resolve_settings(cfg, kw.get("ordering", "vqa_first"), kw.get("intent_source"),
+                                kw.get("cfg_scale"), kw.get("steps"))
+    frames = predict(params, cfg, data_dir, data_cfg, prompt_encoder, source=source, **kw)
     rows = score(frames, cfg, source.probe_names)
     table = report.format_table(rows)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        tag = f"{kw.get('ordering', 'vqa_first')}_{kw.get('intent_source', 'predicted')}"
-        (out / f"metrics_{tag}.json").write_text(json.dumps(rows, indent=2))
+        tag = f"{settings['ordering']}_{settings['intent_source'] or 'noaction'}"
+        n_seq = len(source.index.sequences)
+        info = {**(meta or {}), **settings, "data": str(data_dir), "frame_step_s": data_cfg.frame_step_s,
+                "sequences": n_seq if kw.get("max_sequences") is None else min(n_seq, kw["max_sequences"]),
+                "sequences_in_split": n_seq, "frames": int(len(frames["frame_name"]))}
+        doc = {"eval": info, "frame_sets": dict(report.FRAME_SETS), "rows": rows}
+        (out / f"metrics_{tag}.json").write_text(json.dumps(doc, indent=2))
         (out / f"table_{tag}.txt").write_text(table + "\n")
-        from mindvla_jax.metrics.bev import draw_bev
-        for j in np.linspace(0, len(frames["pred_xy"]) - 1, num=min(4, len(frames["pred_xy"])), dtype=int):
-            frame = {k: frames[k][j] for k in ("past_states", "future_xy", "rater_xy", "rater_scores") if k in frames}
-            draw_bev(out / f"bev_{tag}_{str(frames['frame_name'][j])}.png", frame, frames["pred_xy"][j])
+        if "pred_xy" in frames:
+            from mindvla_jax.metrics.bev import draw_bev
+            for j in np.linspace(0, len(frames["pred_xy"]) - 1, num=min(4, len(frames["pred_xy"])), dtype=int):
+                frame = {k: frames[k][j] for k in ("past_states", "future_xy", "rater_xy", "rater_scores")
+                         if k in frames}
+                draw_bev(out / f"bev_{tag}_{str(frames['frame_name'][j])}.png", frame, frames["pred_xy"][j])
     return rows, table

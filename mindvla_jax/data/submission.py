@@ -3,6 +3,19 @@
 Each shard ``<name>.binproto-XXXXX-of-YYYYY`` is one serialized ``waymo.open_dataset.E2EDChallengeSubmission``
 holding a slice of the predictions and the full submission metadata (DESIGN.md section 4). A prediction is the
 frame's ``context.name`` and 20 (x, y) waypoints from t + 0.25 s to t + 5 s in the frame's ego frame.
+
+The leaderboard scores a submission against every frame of the test split; a frame missing or predicted
+twice is a broken submission that is only discovered after the upload. :func:`check_coverage` therefore runs
+*before* anything is written (``mindvla submit``), and :func:`verify_submission` reads the written archive
+back with the protos and compares it with what was meant to be written.
+
+``num_model_parameters`` (:func:`parse_num_model_parameters`): the proto asks for "an integer followed by a
+multiplier suffix, e.g. 2B"; the official tutorial and past entries also write decimals ("1.5M"). Accepted:
+a plain integer (``"2130000000"`` or an int), or a number with an optional decimal part followed by K, M, B
+or T, case-insensitive, spaces ignored (``"2B"``, ``"1.5M"``, ``"300k"``, ``"2 B"``). It is stored with an
+upper-case suffix and no spaces. Rejected: words ("2 billion"), exponents ("2e9"), signs, a decimal without a
+suffix ("1.5"). :func:`format_num_parameters` turns a parameter count into that form (``mindvla submit``'s
+default, counted from the checkpoint).
 """
 
 from __future__ import annotations
@@ -13,15 +26,17 @@ import math
 import os
 import re
 import tarfile
+from collections import Counter
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
 from mindvla_jax.data.protos import end_to_end_driving_submission_pb2 as sub_pb2
 from mindvla_jax.data.schema import NUM_FUTURE
 
-_PARAMS = re.compile(r"^\d+[KMBT]$")
+_PARAMS = re.compile(r"^(\d+(\.\d+)?[KMBT]|\d+)$")
+_SUFFIXES = (("T", 10 ** 12), ("B", 10 ** 9), ("M", 10 ** 6), ("K", 10 ** 3))
 
 
 class SubmissionError(ValueError):
@@ -35,7 +50,7 @@ class SubmissionInfo:
     account_name: str
     unique_method_name: str
     uses_public_model_pretraining: bool
-    num_model_parameters: str               # integer + K/M/B/T, e.g. "2B"
+    num_model_parameters: str               # e.g. "2B", "1.5M", "300K", "2130000000" (module doc)
     authors: tuple[str, ...] = ()
     affiliation: str = ""
     description: str = ""
@@ -46,8 +61,63 @@ class SubmissionInfo:
         if not self.account_name or not self.unique_method_name:
             raise SubmissionError("account_name and unique_method_name must be set")
         if not _PARAMS.match(self.num_model_parameters):
-            raise SubmissionError(f"num_model_parameters={self.num_model_parameters!r} must be an integer followed "
-                                  "by K, M, B or T (e.g. '2B')")
+            raise SubmissionError(f"num_model_parameters={self.num_model_parameters!r} must be an integer or a "
+                                  "number followed by K, M, B or T (e.g. '2B', '1.5M', '300K')")
+
+
+def parse_num_model_parameters(value: str | int) -> str:
+    """The canonical ``num_model_parameters`` string of ``value`` (formats: module doc); SubmissionError
+    naming the accepted forms otherwise."""
+    if isinstance(value, bool):
+        raise SubmissionError(f"num_model_parameters={value!r} is not a number")
+    if isinstance(value, int):
+        if value < 0:
+            raise SubmissionError(f"num_model_parameters={value} is negative")
+        return str(value)
+    text = "".join(str(value).split()).upper()
+    if not _PARAMS.match(text):
+        raise SubmissionError(f"num_model_parameters={value!r} must be an integer (e.g. '2130000000') or a number "
+                              "followed by K, M, B or T (e.g. '2B', '1.5M', '300K')")
+    return text
+
+
+def format_num_parameters(count: int) -> str:
+    """A parameter count in the submission's form, three significant digits: 2_127_532_032 -> "2.13B",
+    150_000 -> "150K", 999 -> "999"."""
+    count = int(count)
+    for suffix, scale in _SUFFIXES:
+        if count >= scale:
+            text = f"{count / scale:.3g}"
+            if "e" in text:          # >= 1000 T: write the integer
+                return str(count)
+            return f"{text}{suffix}"
+    return str(count)
+
+
+def check_coverage(expected: Sequence[str], predicted: Sequence[str]) -> None:
+    """Every frame of ``expected`` (the split's frame names) predicted exactly once, and nothing else.
+
+    Raises SubmissionError naming the first few duplicate, missing and unexpected frames and their counts; run
+    it before writing, so that a broken submission is never written."""
+    seen: Counter = Counter(predicted)
+    dup = sorted(n for n, c in seen.items() if c > 1)
+    exp = set(expected)
+    dup_expected = sorted(n for n, c in Counter(expected).items() if c > 1)
+    missing = sorted(exp - set(seen))
+    extra = sorted(set(seen) - exp)
+    problems = []
+    show = lambda names: ", ".join(repr(n) for n in names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5
+                                                                  else "")
+    if dup_expected:
+        problems.append(f"{len(dup_expected)} frame name(s) occur twice in the split itself: {show(dup_expected)}")
+    if dup:
+        problems.append(f"{len(dup)} frame(s) predicted more than once: {show(dup)}")
+    if missing:
+        problems.append(f"{len(missing)} of {len(exp)} frame(s) not predicted: {show(missing)}")
+    if extra:
+        problems.append(f"{len(extra)} predicted frame(s) not in the split: {show(extra)}")
+    if problems:
+        raise SubmissionError("submission does not cover the split exactly once: " + "; ".join(problems))
 
 
 def _check_prediction(name: str, xy) -> np.ndarray:
@@ -130,3 +200,21 @@ def read_submission(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], Sub
     if info is None:
         raise SubmissionError(f"{path}: no submission shards in the archive")
     return preds, info
+
+
+def verify_submission(path: str | os.PathLike, predictions: Mapping[str, np.ndarray], info: SubmissionInfo) -> dict:
+    """Read the written archive back (:func:`read_submission`, the project's protos) and check it against what
+    was meant to be written: the same metadata, the same frame set, [20, 2] finite trajectories equal to
+    ``predictions`` as float32 (the proto's precision). Returns a summary (frames, shards, bytes)."""
+    got, got_info = read_submission(path)
+    if got_info != info:
+        raise SubmissionError(f"{path}: the metadata read back differs from the one written ({got_info} != {info})")
+    check_coverage(list(predictions), list(got))
+    for name, xy in predictions.items():
+        want = np.asarray(xy, np.float64).astype(np.float32)
+        if not np.array_equal(got[name], want):
+            raise SubmissionError(f"{path}: frame {name!r} reads back as a different trajectory (max |diff| "
+                                  f"{float(np.max(np.abs(got[name] - want))):.3g} m)")
+    with tarfile.open(path, "r:gz") as tar:
+        shards = sum(1 for m in tar.getmembers() if m.isfile())
+    return {"frames": len(got), "shards": shards, "bytes": os.path.getsize(path)}
