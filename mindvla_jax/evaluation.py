@@ -22,6 +22,7 @@ shapes the numbers is written into the metrics JSON next to them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -77,8 +78,10 @@ def resolve_settings(cfg: ModelConfig, ordering: str, intent_source: str | None 
             "decodes_answer": ordering != "action_only", "predicts_action": has_action}
 
 
+@functools.lru_cache(maxsize=16)
 def make_stream_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_scale: float, steps: int):
-    """The deployed read-sample-write step (:func:`mindvla_jax.streaming.make_deployed_step`)."""
+    """The deployed read-sample-write step (:func:`mindvla_jax.streaming.make_deployed_step`), one jitted
+    function per setting in a process (an evaluation and a submission of the same run compile it once)."""
     return streaming.make_deployed_step(cfg, ordering, intent_source, cfg_scale, steps)
 
 

@@ -99,6 +99,7 @@ def check_coverage(expected: Sequence[str], predicted: Sequence[str]) -> None:
 
     Raises SubmissionError naming the first few duplicate, missing and unexpected frames and their counts; run
     it before writing, so that a broken submission is never written."""
+    expected, predicted = [str(n) for n in expected], [str(n) for n in predicted]
     seen: Counter = Counter(predicted)
     dup = sorted(n for n, c in seen.items() if c > 1)
     exp = set(expected)

@@ -1,0 +1,188 @@
+"""``mindvla eval`` and ``mindvla submit``: the settings logic and stream coverage as pure functions, and one
+end-to-end run (a tiny model trained for two steps on tiny WOD-format shards, evaluated under every ordering,
+then submitted and read back).
+
+The end-to-end test trains the ``tiny`` preset unchanged except for its data (same model config, same batch
+shapes), so its train step is the one other training tests compile, and the persistent compilation cache of
+the session (conftest.py) serves it when they ran first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+
+import numpy as np
+import pytest
+
+from _wod_fixtures import WORDS, make_sequence
+from mindvla_jax import evaluation
+from mindvla_jax.config import ORDERINGS, get_model_config
+
+CFG = get_model_config("tiny")
+
+
+# ------------------------------------------------------------------------------------------ pure functions
+def test_settings_default_to_the_checkpoints_action_config_and_the_orderings_intent():
+    cfg = dataclasses.replace(CFG, action=dataclasses.replace(CFG.action, cfg_scale=2.5, euler_steps=7))
+    s = evaluation.resolve_settings(cfg, "vqa_first")
+    assert (s["intent_source"], s["cfg_scale"], s["euler_steps"]) == ("predicted", 2.5, 7)
+    s = evaluation.resolve_settings(cfg, "action_only", cfg_scale=1.0, steps=3)
+    assert (s["intent_source"], s["cfg_scale"], s["euler_steps"], s["decodes_answer"]) == ("none", 1.0, 3, False)
+    assert evaluation.resolve_settings(cfg, "action_first", "gt")["intent_source"] == "gt"
+    s = evaluation.resolve_settings(cfg, "vqa_only")            # no action: no intent, guidance or steps apply
+    assert (s["predicts_action"], s["intent_source"], s["cfg_scale"], s["euler_steps"]) == (False, None, None, None)
+    for ordering in ("action_first", "action_only"):
+        with pytest.raises(ValueError, match=f"'predicted' needs the intent decoded before the action; {ordering}"):
+            evaluation.resolve_settings(cfg, ordering, "predicted")
+    with pytest.raises(ValueError, match="unknown ordering"):
+        evaluation.resolve_settings(cfg, "sideways")
+
+
+def test_every_frame_is_in_exactly_one_stream():
+    seqs = [types.SimpleNamespace(names=[f"s{q}-{i}" for i in range(n)]) for q, n in enumerate((7, 1, 4))]
+    streams = evaluation.eval_streams(types.SimpleNamespace(sequences=seqs), frame_step=3)
+    seen = [seqs[q].names[i] for q, pos in streams for i in pos]
+    assert sorted(seen) == sorted(n for s in seqs for n in s.names) and len(seen) == len(set(seen))
+    assert all(np.all(np.diff(pos) == 3) for _, pos in streams)
+
+
+def test_split_shards_never_falls_back_to_the_root(tmp_path):
+    (tmp_path / "val").mkdir()
+    assert evaluation.split_shards(tmp_path, "val") == tmp_path / "val"
+    with pytest.raises(FileNotFoundError, match="no 'test' split"):
+        evaluation.split_shards(tmp_path, "test")
+
+
+# -------------------------------------------------------------------------------------------- end to end
+def _tokenizer_for(tokens, out_dir):
+    """A word-level tokenizer whose special ids are the ``tiny`` model's own (so the preset runs unchanged)."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    from mindvla_jax.data.prompt import SPECIAL_TOKENS
+
+    fixed = dict(zip(SPECIAL_TOKENS, (tokens.pad_id, tokens.vision_start_id, tokens.vision_end_id,
+                                      tokens.image_pad_id, tokens.answer_start_id, tokens.eos_id,
+                                      *tokens.intent_token_ids)))
+    free = iter(i for i in range(CFG.text.vocab_size) if i not in fixed.values())
+    vocab = {**fixed, "<|unk|>": next(free), **{w: next(free) for w in dict.fromkeys(WORDS)}}
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<|unk|>"))
+    tok.pre_tokenizer = pre_tokenizers.Whitespace()
+    tok.decoder = decoders.WordPiece(prefix="##")
+    PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<|unk|>", pad_token="<|pad|>", eos_token="<|eos|>",
+                            additional_special_tokens=[t for t in SPECIAL_TOKENS if t not in ("<|pad|>", "<|eos|>")]
+                            ).save_pretrained(str(out_dir))
+
+
+def _write_data(root):
+    """train: two sequences; val: two sequences (one frame with UNKNOWN intent: no reference answer), a label
+    sidecar with a cluster on some frames only; test: frames 0.25 s apart (two streams per sequence at the
+    0.5 s frame step), no future, no raters."""
+    from mindvla_jax.data import wod
+    from mindvla_jax.data.labels import FrameLabels, write_labels
+
+    for split in ("train", "val", "test"):
+        (root / split).mkdir(parents=True)
+    wod.write_shard(root / "train" / "train.tfrecord-00000-of-00001",
+                    make_sequence("trA", 6, 0.5, start=1.0) + make_sequence("trB", 5, 0.5, start=30.0))
+    val = make_sequence("valA", 5, 0.5, start=3.0) + make_sequence("valB", 4, 0.5, start=50.0)
+    val[2] = dataclasses.replace(val[2], intent=0)
+    wod.write_shard(root / "val" / "val.tfrecord-00000-of-00001", val)
+    write_labels(root / "val" / "labels.jsonl", {"valA-000": FrameLabels(cluster="cruise"),
+                                                  "valA-001": FrameLabels(cluster="cruise"),
+                                                  "valB-001": FrameLabels(cluster="merge")})
+    test = make_sequence("teA", 5, 0.25, start=5.0, with_future=False) + \
+        make_sequence("teB", 3, 0.25, start=70.0, with_future=False)
+    wod.write_shard(root / "test" / "test.tfrecord-00000-of-00002", test[:4])
+    wod.write_shard(root / "test" / "test.tfrecord-00001-of-00002", test[4:])
+    _tokenizer_for(CFG.tokens, root / "tokenizer")
+    return val, test
+
+
+@pytest.mark.slow
+def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
+    import jax
+
+    from _train_helpers import compile_cache
+    from mindvla_jax.commands import eval as eval_cmd
+    from mindvla_jax.commands import submit as submit_cmd
+    from mindvla_jax.data.submission import read_submission
+    from mindvla_jax.train import trainer
+    from mindvla_jax.train.config import get_train_config
+
+    import time
+    t0 = time.time()
+    tick = lambda what: print(f"TIMING {what} {time.time() - t0:.1f}s", file=__import__("sys").__stderr__)
+    root, work = tmp_path / "wod", tmp_path / "run"
+    val, test = _write_data(root)
+    tcfg = get_train_config("tiny", data="wod", data_dir=str(root), steps=2, checkpoint_every=2, stats_windows=4)
+    trainer.train(tcfg, work, mesh_spec="fsdp=1", devices=jax.devices()[:1], progress=False,
+                  compilation_cache=compile_cache())
+    capsys.readouterr()
+    tick("train")
+
+    # every ordering, the checkpoint's action config unless a flag overrides it
+    docs = {}
+    for ordering in ORDERINGS:
+        extra = ["--euler-steps", "1"] if ordering == "action_only" else []
+        assert eval_cmd.cli(["--workdir", str(work), "--step", "2", "--ordering", ordering] + extra) == 0, ordering
+        out = work / "eval" / "val" / "step_2"
+        tag = {"vqa_first": "predicted", "vqa_only": "noaction"}.get(ordering, "none")
+        docs[ordering] = json.loads((out / f"metrics_{ordering}_{tag}.json").read_text())
+        tick(ordering)
+    printed = capsys.readouterr().out
+    assert "RFS frame" in printed and "N_L" in printed and "  cluster merge" in printed and "  no cluster" in printed
+    for ordering, doc in docs.items():
+        e, ours = doc["eval"], doc["rows"]["MindVLA-U1 (ours)"]
+        assert (e["split"], e["step"], e["ordering"], e["frames"]) == ("val", 2, ordering, len(val))
+        assert ours["num_frames"] == len(val) and doc["frame_sets"]["bleu4"] == "num_language"
+        if ordering == "vqa_only":
+            assert e["euler_steps"] is None and "rfs" not in ours
+        else:
+            assert e["cfg_scale"] == CFG.action.cfg_scale
+            assert e["euler_steps"] == (1 if ordering == "action_only" else CFG.action.euler_steps)
+            assert ours["num_rated"] == len(val) and ours["num_clustered"] == 3 and ours["num_unclustered"] == 6
+            assert np.isfinite(ours["rfs_frame_mean"]) and set(ours["per_cluster"]) == {"cruise", "merge"}
+        if ordering == "action_only":
+            assert "bleu4" not in ours and "intent_acc" not in ours
+        else:   # the UNKNOWN-intent frame has no reference: left out of the language metrics and counted
+            assert ours["num_language"] == len(val) - 1 and ours["num_no_reference"] == 1
+            assert ours["num_intent"] == len(val) - 1
+    assert eval_cmd.cli(["--workdir", str(work), "--ordering", "action_first", "--intent-source", "predicted"]) == 2
+    assert "decodes it after the action" in capsys.readouterr().err
+
+    # submission: every test frame exactly once, read back with the protos
+    meta = ["--account-name", "me@example.com", "--method-name", "mindvla-jax-tiny", "--authors", "A. One, B. Two",
+            "--no-uses-public-model-pretraining", "--num-shards", "2"]
+    archive = tmp_path / "sub" / "tiny.tar.gz"
+    args = ["--workdir", str(work), "--data", str(root), "--split", "test", "--out", str(archive)] + meta
+    real, recorded = evaluation.predict, []
+    monkeypatch.setattr(evaluation, "predict", lambda *a, **kw: recorded.append(real(*a, **kw)) or recorded[-1])
+    assert submit_cmd.cli(args) == 0
+    tick("submit")
+    preds, info = read_submission(archive)
+    assert set(preds) == {f.name for f in test} and len(preds) == len(test)
+    assert all(p.shape == (20, 2) and np.all(np.isfinite(p)) for p in preds.values())
+    assert info.authors == ("A. One", "B. Two") and not info.uses_public_model_pretraining
+    n_params = submit_cmd.parameter_count(
+        __import__("mindvla_jax.train.checkpoint", fromlist=["x"]).load_for_eval(work).params)
+    assert info.num_model_parameters == submit_cmd.S.format_num_parameters(n_params)
+    summary = json.loads((work / "submission_test.json").read_text())
+    assert summary["frames"] == len(test) and summary["shards"] == 2 and summary["step"] == 2
+
+    # a prediction that misses a frame and repeats another is refused before anything is written
+    def broken(*a, **kw):            # the recorded prediction with frame 0's name replaced by frame 1's
+        names = np.asarray(recorded[0]["frame_name"]).copy()
+        names[0] = names[1]
+        return {**recorded[0], "frame_name": names}
+
+    monkeypatch.setattr(evaluation, "predict", broken)
+    bad = tmp_path / "sub" / "bad.tar.gz"
+    capsys.readouterr()
+    assert submit_cmd.cli(["--workdir", str(work), "--data", str(root), "--split", "test", "--out", str(bad)] +
+                          meta) == 2
+    err = capsys.readouterr().err
+    assert f"predicted more than once: '{test[1].name}'" in err and f"not predicted: '{test[0].name}'" in err
+    assert not bad.exists() and not list((tmp_path / "sub").glob(".submit-*"))
