@@ -126,10 +126,15 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
     decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
     prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
-    step = make_stream_step(cfg, ordering, settings["intent_source"] or "none",
-                            settings["cfg_scale"] or cfg.action.cfg_scale, settings["euler_steps"] or 1)
+    if settings["predicts_action"]:
+        step = make_stream_step(cfg, ordering, settings["intent_source"], settings["cfg_scale"],
+                                settings["euler_steps"])
+    else:                               # vqa_only: the sampler returns before any action setting is read
+        step = make_stream_step(cfg, ordering, "none", cfg.action.cfg_scale, cfg.action.euler_steps)
     rng = jax.random.PRNGKey(seed)
     rows: dict[str, list] = {}
+    # One batch shape whatever the split (8 rows, padded): an evaluation and a submission then share one
+    # compiled step (make_stream_step's cache).
     bs = max(1, min(data_cfg.batch_size, 8))
     for n_batch, lo in enumerate(range(0, len(streams), bs)):
         chunk = streams[lo:lo + bs]

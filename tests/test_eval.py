@@ -1,6 +1,6 @@
 """``mindvla eval`` and ``mindvla submit``: the settings logic and stream coverage as pure functions, and one
-end-to-end run (a tiny model trained for two steps on tiny WOD-format shards, evaluated under every ordering,
-then submitted and read back).
+end-to-end run (the tiny preset trained on tiny WOD-format shards, evaluated under every ordering, then
+submitted and read back).
 
 The end-to-end test trains the ``tiny`` preset unchanged except for its data (same model config, same batch
 shapes), so its train step is the one other training tests compile, and the persistent compilation cache of
@@ -105,38 +105,38 @@ def _write_data(root):
 def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     import jax
 
-    from _train_helpers import compile_cache
+    from _train_helpers import compile_cache, straight_run
     from mindvla_jax.commands import eval as eval_cmd
     from mindvla_jax.commands import submit as submit_cmd
     from mindvla_jax.data.submission import read_submission
     from mindvla_jax.train import trainer
     from mindvla_jax.train.config import get_train_config
 
-    import time
-    t0 = time.time()
-    tick = lambda what: print(f"TIMING {what} {time.time() - t0:.1f}s", file=__import__("sys").__stderr__)
+    # The tiny preset unchanged but for its data: its train step (and parameter init) are then the programs
+    # that straight_run compiles once per session for the training tests, and load from the persistent cache.
+    straight_run()
     root, work = tmp_path / "wod", tmp_path / "run"
     val, test = _write_data(root)
-    tcfg = get_train_config("tiny", data="wod", data_dir=str(root), steps=2, checkpoint_every=2, stats_windows=4)
+    tcfg = get_train_config("tiny", data="wod", data_dir=str(root))
     trainer.train(tcfg, work, mesh_spec="fsdp=1", devices=jax.devices()[:1], progress=False,
                   compilation_cache=compile_cache())
     capsys.readouterr()
-    tick("train")
+    step = tcfg.checkpoint_every        # an earlier checkpoint than the latest, to exercise --step
+    assert step < tcfg.steps
 
     # every ordering, the checkpoint's action config unless a flag overrides it
     docs = {}
     for ordering in ORDERINGS:
         extra = ["--euler-steps", "1"] if ordering == "action_only" else []
-        assert eval_cmd.cli(["--workdir", str(work), "--step", "2", "--ordering", ordering] + extra) == 0, ordering
-        out = work / "eval" / "val" / "step_2"
+        assert eval_cmd.cli(["--workdir", str(work), "--step", str(step), "--ordering", ordering] + extra) == 0
+        out = work / "eval" / "val" / f"step_{step}"
         tag = {"vqa_first": "predicted", "vqa_only": "noaction"}.get(ordering, "none")
         docs[ordering] = json.loads((out / f"metrics_{ordering}_{tag}.json").read_text())
-        tick(ordering)
     printed = capsys.readouterr().out
     assert "RFS frame" in printed and "N_L" in printed and "  cluster merge" in printed and "  no cluster" in printed
     for ordering, doc in docs.items():
         e, ours = doc["eval"], doc["rows"]["MindVLA-U1 (ours)"]
-        assert (e["split"], e["step"], e["ordering"], e["frames"]) == ("val", 2, ordering, len(val))
+        assert (e["split"], e["step"], e["ordering"], e["frames"]) == ("val", step, ordering, len(val))
         assert ours["num_frames"] == len(val) and doc["frame_sets"]["bleu4"] == "num_language"
         if ordering == "vqa_only":
             assert e["euler_steps"] is None and "rfs" not in ours
@@ -161,7 +161,6 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     real, recorded = evaluation.predict, []
     monkeypatch.setattr(evaluation, "predict", lambda *a, **kw: recorded.append(real(*a, **kw)) or recorded[-1])
     assert submit_cmd.cli(args) == 0
-    tick("submit")
     preds, info = read_submission(archive)
     assert set(preds) == {f.name for f in test} and len(preds) == len(test)
     assert all(p.shape == (20, 2) and np.all(np.isfinite(p)) for p in preds.values())
@@ -170,7 +169,7 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
         __import__("mindvla_jax.train.checkpoint", fromlist=["x"]).load_for_eval(work).params)
     assert info.num_model_parameters == submit_cmd.S.format_num_parameters(n_params)
     summary = json.loads((work / "submission_test.json").read_text())
-    assert summary["frames"] == len(test) and summary["shards"] == 2 and summary["step"] == 2
+    assert summary["frames"] == len(test) and summary["shards"] == 2 and summary["step"] == tcfg.steps
 
     # a prediction that misses a frame and repeats another is refused before anything is written
     def broken(*a, **kw):            # the recorded prediction with frame 0's name replaced by frame 1's
