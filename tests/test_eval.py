@@ -108,7 +108,8 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     from _train_helpers import compile_cache, straight_run
     from mindvla_jax.commands import eval as eval_cmd
     from mindvla_jax.commands import submit as submit_cmd
-    from mindvla_jax.data.submission import read_submission
+    from mindvla_jax.data.submission import format_num_parameters, read_submission
+    from mindvla_jax.train.checkpoint import load_for_eval
     from mindvla_jax.train import trainer
     from mindvla_jax.train.config import get_train_config
 
@@ -165,9 +166,8 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     assert set(preds) == {f.name for f in test} and len(preds) == len(test)
     assert all(p.shape == (20, 2) and np.all(np.isfinite(p)) for p in preds.values())
     assert info.authors == ("A. One", "B. Two") and not info.uses_public_model_pretraining
-    n_params = submit_cmd.parameter_count(
-        __import__("mindvla_jax.train.checkpoint", fromlist=["x"]).load_for_eval(work).params)
-    assert info.num_model_parameters == submit_cmd.S.format_num_parameters(n_params)
+    n_params = submit_cmd.parameter_count(load_for_eval(work).params)      # --num-model-parameters auto
+    assert info.num_model_parameters == format_num_parameters(n_params) and n_params > 100_000
     summary = json.loads((work / "submission_test.json").read_text())
     assert summary["frames"] == len(test) and summary["shards"] == 2 and summary["step"] == tcfg.steps
 
