@@ -12,9 +12,10 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("mindvla_jax.commands.train", "train a preset (synth-tiny trains on the embedded synthetic data)"),
     "eval": ("mindvla_jax.commands.eval", "evaluate a trained work directory: RFS, ADE, language, intent"),
+    "submit": ("mindvla_jax.commands.submit", "predict every frame of a split, write and verify a WOD-E2E submission"),
     "data": ("mindvla_jax.commands.data",
              "synthetic data (`data synth`), frame inspection (`data inspect`), statistics (`data stats`)"),
-    "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`"),
+    "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`, `bench data`, `bench gpu`"),
     "config": ("mindvla_jax.commands.config", "print a model or training preset"),
 }
 
