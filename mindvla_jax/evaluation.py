@@ -35,25 +35,13 @@ import numpy as np
 from mindvla_jax import streaming
 from mindvla_jax.config import INTENT_SOURCES, ORDERINGS, DataConfig, ModelConfig
 from mindvla_jax.data import pipeline
+from mindvla_jax.data.wod import describe_data
 from mindvla_jax.memory import empty_channel
 from mindvla_jax.metrics import baselines, report
 from mindvla_jax.model import model as M
 
 MODEL_KEYS = ("images", "past_states", "question_ids", "question_mask", "answer_ids", "answer_mask", "future_xy",
               "future_vel", "has_future_vel", "has_future", "intent", "pose", "time", "valid")
-
-
-def split_shards(root, split: str):
-    """The shards of ``split`` under the data root ``root``: today the directory ``ROOT/<split>/``.
-
-    The one place that maps (root, split) to shards for ``mindvla eval --data`` and ``mindvla submit``; the
-    official flat layout (``training_*``, ``val_*``, ``test_*`` in one folder) plugs in here once the data
-    package can pick a split's shards by prefix. There is no fallback to ``root`` itself: in the flat layout
-    that would read every split as one (a submission predicting training frames, an evaluation on them)."""
-    d = Path(root) / split
-    if not d.is_dir():
-        raise FileNotFoundError(f"no {split!r} split in {root}: expected the shard directory {d}")
-    return d
 
 
 def resolve_settings(cfg: ModelConfig, ordering: str, intent_source: str | None = None,
@@ -209,7 +197,7 @@ def evaluate(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_en
         out.mkdir(parents=True, exist_ok=True)
         tag = f"{settings['ordering']}_{settings['intent_source'] or 'noaction'}"
         n_seq = len(source.index.sequences)
-        info = {**(meta or {}), **settings, "data": str(data_dir), "frame_step_s": data_cfg.frame_step_s,
+        info = {**(meta or {}), **settings, "data": describe_data(data_dir), "frame_step_s": data_cfg.frame_step_s,
                 "sequences": n_seq if kw.get("max_sequences") is None else min(n_seq, kw["max_sequences"]),
                 "sequences_in_split": n_seq, "frames": int(len(frames["frame_name"]))}
         doc = {"eval": info, "frame_sets": dict(report.FRAME_SETS), "rows": rows}

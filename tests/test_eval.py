@@ -48,13 +48,6 @@ def test_every_frame_is_in_exactly_one_stream():
     assert all(np.all(np.diff(pos) == 3) for _, pos in streams)
 
 
-def test_split_shards_never_falls_back_to_the_root(tmp_path):
-    (tmp_path / "val").mkdir()
-    assert evaluation.split_shards(tmp_path, "val") == tmp_path / "val"
-    with pytest.raises(FileNotFoundError, match="no 'test' split"):
-        evaluation.split_shards(tmp_path, "test")
-
-
 # -------------------------------------------------------------------------------------------- end to end
 def _tokenizer_for(tokens, out_dir):
     """A word-level tokenizer whose special ids are the ``tiny`` model's own (so the preset runs unchanged)."""

@@ -384,9 +384,9 @@ def test_pipeline_reads_the_synthetic_data(data):
 
 def test_generate_dataset_writes_the_splits_the_trainer_reads(tmp_path):
     from mindvla_jax.data.synthetic import generate_dataset
-    from mindvla_jax.train.data import split_dir
+    from mindvla_jax.train.data import split_data
 
     out = generate_dataset(tmp_path, seed=2, sequences={"train": 1, "val": 1}, cameras=["FRONT"], image_size=(16, 16),
                            frames_per_sequence=10, workers=1, supersample=1, report=False)
     assert set(out) == {"train", "val"} and all(v["frames"] == 10 for v in out.values())
-    assert any(split_dir(tmp_path, "val").glob("*.tfrecord")) and (tmp_path / "tokenizer" / "tokenizer.json").is_file()
+    assert split_data(tmp_path, "val") and (tmp_path / "tokenizer" / "tokenizer.json").is_file()

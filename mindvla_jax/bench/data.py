@@ -178,7 +178,7 @@ def run(preset: str, data: str | None = None, workers: int | None = None, steps:
     info: dict = {}
     if data:
         root = Path(data)
-        data_dir = D.split_dir(root, "train")
+        data_dir = D.split_data(root, "train")
         tok = root / "tokenizer"
         try:  # the tokenizer beside the data, if the preset's special tokens agree with it
             encoder = D.prompt_encoder(str(tok), cfg) if (tok / "tokenizer.json").is_file() else None

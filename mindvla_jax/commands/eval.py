@@ -20,6 +20,7 @@ import sys
 
 from mindvla_jax import evaluation
 from mindvla_jax.config import INTENT_SOURCES, ORDERINGS
+from mindvla_jax.data.wod import split_shards
 from mindvla_jax.train import checkpoint as ckpt
 
 
@@ -44,7 +45,7 @@ def cli(argv: list[str]) -> int:
         return 2
     try:
         evaluation.resolve_settings(loaded.model_cfg, a.ordering, a.intent_source, a.cfg_scale, a.euler_steps)
-        data_dir = evaluation.split_shards(a.data, a.split) if a.data else loaded.data_dir
+        data_dir = split_shards(a.data, a.split) if a.data else loaded.data_dir
     except (ValueError, FileNotFoundError) as e:
         print(f"mindvla eval: {e}", file=sys.stderr)
         return 2

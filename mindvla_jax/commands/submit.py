@@ -39,6 +39,7 @@ import numpy as np
 from mindvla_jax import evaluation
 from mindvla_jax.config import INTENT_SOURCES, ORDERINGS
 from mindvla_jax.data import pipeline
+from mindvla_jax.data.wod import describe_data, split_shards
 from mindvla_jax.data import submission as S
 from mindvla_jax.train import checkpoint as ckpt
 
@@ -99,7 +100,7 @@ def cli(argv: list[str]) -> int:
         if a.num_model_parameters != "auto":
             info = dataclasses.replace(info, num_model_parameters=S.parse_num_model_parameters(a.num_model_parameters))
         info.validate()
-        data_dir = evaluation.split_shards(a.data, a.split)
+        data_dir = split_shards(a.data, a.split)
     except (S.SubmissionError, FileNotFoundError) as e:
         return fail(e)
     try:
@@ -134,7 +135,7 @@ def cli(argv: list[str]) -> int:
     except S.SubmissionError as e:
         return fail(e)
     summary = {"out": str(out), **checked, "members": members, "split": a.split,
-               "data": str(data_dir), "step": int(loaded.step), "workdir": os.path.abspath(a.workdir),
+               "data": describe_data(data_dir), "step": int(loaded.step), "workdir": os.path.abspath(a.workdir),
                **settings, "metadata": dataclasses.asdict(info)}
     Path(a.workdir, f"submission_{a.split}.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps({k: summary[k] for k in ("out", "frames", "shards", "step", "split")}))

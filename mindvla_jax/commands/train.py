@@ -32,10 +32,10 @@ def make_evaluator(cfg, tcfg: TrainConfig, workdir: Path):
         if jax.process_count() > 1:
             return {}
         from mindvla_jax import evaluation
-        from mindvla_jax.train.data import data_root, prompt_encoder, split_dir, tokenizer_dir
+        from mindvla_jax.train.data import data_root, prompt_encoder, split_data, tokenizer_dir
 
         rows, _ = evaluation.evaluate(
-            state["params"], cfg, split_dir(data_root(tcfg), tcfg.eval_split),
+            state["params"], cfg, split_data(data_root(tcfg), tcfg.eval_split),
             tcfg.data_config(tcfg.eval_split), prompt_encoder(tokenizer_dir(tcfg), cfg),
             out_dir=workdir / "eval" / f"step_{step}", ordering=tcfg.eval_ordering,
             intent_source=tcfg.eval_intent_source, max_sequences=tcfg.eval_sequences)

@@ -455,6 +455,14 @@ def split_shards(root: str | os.PathLike, split: str | None = None) -> list[Path
     return paths
 
 
+def describe_data(data) -> str | list[str]:
+    """A data argument (a directory, a file or a list of shards) as JSON for a results file: the path, or the
+    shard paths themselves, so the exact frames a number came from are on record."""
+    if isinstance(data, (str, os.PathLike)):
+        return str(data)
+    return [str(p) for p in data]
+
+
 def shard_paths(data: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
     """A directory (every ``*.tfrecord*`` file in it that is not an index or temp file), or a list of files.
 

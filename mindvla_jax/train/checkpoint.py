@@ -627,7 +627,7 @@ class EvalBundle:
     model_cfg: Any
     train_cfg: Any
     step: int
-    data_dir: Path | None
+    data_dir: list[Path] | None  # the split's shards
     data_cfg: Any
     prompt_encoder: Any
     assets: dict
@@ -669,7 +669,7 @@ def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = No
         params = ckpt.restore_params(step, target)
     finally:
         ckpt.close()
-    root = None if train_cfg.data == "random" else D.split_dir(D.synthetic_dir(train_cfg) if train_cfg.data ==
+    root = None if train_cfg.data == "random" else D.split_data(D.synthetic_dir(train_cfg) if train_cfg.data ==
                                                                  "synthetic" else Path(train_cfg.data_dir), split)
     tok = assets.get("tokenizer_dir")
     return EvalBundle(params=params, model_cfg=model_cfg, train_cfg=train_cfg, step=step, data_dir=root,

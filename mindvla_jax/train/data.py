@@ -46,9 +46,13 @@ def data_root(tcfg: TrainConfig) -> Path | None:
     return ensure_synthetic_data(tcfg) if tcfg.data == "synthetic" else Path(tcfg.data_dir)
 
 
-def split_dir(root: Path, split: str) -> Path:
-    """``<root>/<split>`` when the data is laid out by split, else ``root`` itself."""
-    return root / split if (root / split).is_dir() else root
+def split_data(root: Path, split: str) -> list[Path]:
+    """The shards of ``split`` under the data root, in either layout (``ROOT/<split>/`` or the official flat
+    one, :func:`mindvla_jax.data.wod.split_shards`). Never the root itself: in the flat layout that would
+    train on the validation frames."""
+    from mindvla_jax.data.wod import split_shards
+
+    return split_shards(root, split)
 
 
 def tokenizer_dir(tcfg: TrainConfig) -> str | None:
@@ -86,7 +90,7 @@ def make_source(tcfg: TrainConfig, cfg, split: str = "train", seed_offset: int =
         raise ValueError(f"batch_size={tcfg.batch_size} is not divisible by {pc} processes")
     data_cfg = tcfg.data_config(split, tcfg.batch_size // pc)
     data_cfg = dataclasses.replace(data_cfg, seed=data_cfg.seed + seed_offset)
-    return StreamSource(split_dir(data_root(tcfg), split), cfg, data_cfg, prompt_encoder(tokenizer_dir(tcfg), cfg),
+    return StreamSource(split_data(data_root(tcfg), split), cfg, data_cfg, prompt_encoder(tokenizer_dir(tcfg), cfg),
                         global_batch=tcfg.batch_size, process_index=pi, process_count=pc)
 
 
