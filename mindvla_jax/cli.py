@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("mindvla_jax.data.cli", "synthetic data (`data synth`) and frame inspection (`data inspect`)"),
     "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`"),
     "config": ("mindvla_jax.commands.config", "print a model or training preset"),
+    "export": ("mindvla_jax.commands.export", "write a work directory's backbone as a Hugging Face Qwen3-VL directory"),
 }
 
 

@@ -361,6 +361,18 @@ def _synth_tiny() -> ModelConfig:
     )
 
 
+# Ids the stock Qwen3-VL tokenizer gives the three intent tokens when they are added to it: its vocabulary
+# ends at 151668 (``</think>``), so ``<|intent_straight|>``, ``<|intent_left|>``, ``<|intent_right|>`` become
+# 151669, 151670, 151671, inside the 151936-row embedding table. ``mindvla train --init-from`` resolves them
+# from the checkpoint's own tokenizer instead (mindvla_jax.hf.init), and the prompt encoder refuses a
+# tokenizer that disagrees, so the ids are never silently wrong.
+QWEN3VL_INTENT_TOKEN_IDS = (151669, 151670, 151671)
+# Answer slots of the 2B preset: the paper's answers average about 81 tokens (its latency table decodes
+# "~81 tok"); 128 slots hold answer start + intent + ~125 words + eos, i.e. 1.5x the mean, so the long tail
+# is rarely cut, and keep the segment a multiple of 128 for the accelerator's tiles.
+QWEN3VL_ANSWER_LEN = 128
+
+
 def _qwen3vl_2b() -> ModelConfig:
     # Qwen3-VL-2B: text 2048 wide, 28 layers, 16 q / 8 kv heads of 128; vision 24 blocks of 1024.
     return ModelConfig(
@@ -369,7 +381,7 @@ def _qwen3vl_2b() -> ModelConfig:
         mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 4), intermediate_size=(None, 1024)),
         action=ActionConfig(),
         memory=MemoryConfig(),
-        tokens=TokenConfig(),
+        tokens=TokenConfig(answer_len=QWEN3VL_ANSWER_LEN, intent_token_ids=QWEN3VL_INTENT_TOKEN_IDS),
         dtype="bfloat16",
         remat="full",
     )
@@ -389,6 +401,24 @@ def get_preset(presets: dict, name: str, kind: str, **overrides):
 def get_model_config(name: str, **overrides) -> ModelConfig:
     """Return a named model preset, optionally with top-level fields replaced."""
     return get_preset(MODEL_PRESETS, name, "model", **overrides)
+
+
+def model_overrides(base: ModelConfig, new: ModelConfig) -> tuple[tuple[str, object], ...]:
+    """The difference ``new - base`` in the ``TrainConfig.model_overrides`` form: ``(field, value)`` for a
+    changed top-level field, ``(field, {sub: value})`` with only the changed fields of a nested config.
+    Applying it to ``base`` gives ``new`` again, so a config edited on the command line (or resolved from a
+    Hugging Face checkpoint) is stored as its preset name plus these overrides."""
+    out = []
+    for f in dataclasses.fields(ModelConfig):
+        a, b = getattr(base, f.name), getattr(new, f.name)
+        if a == b:
+            continue
+        if dataclasses.is_dataclass(a):
+            out.append((f.name, {g.name: getattr(b, g.name) for g in dataclasses.fields(a)
+                                 if getattr(a, g.name) != getattr(b, g.name)}))
+        else:
+            out.append((f.name, b))
+    return tuple(out)
 
 
 def to_dict(cfg) -> dict:

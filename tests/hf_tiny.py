@@ -55,6 +55,28 @@ def build(name: str, seed: int = 0):
     return model
 
 
+def tokenizer(path, extra: int = 0) -> str:
+    """A word-level tokenizer whose special tokens sit on the tiny models' ids (150..156), saved to ``path``.
+    ``extra`` more words after them fill the vocabulary up, so that added tokens need new embedding rows."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    from mindvla_jax.hf import prompt
+
+    words = ["[UNK]", "what", "should", "the", "car", "do", "?", "turn", "left", "slow", "down", "user",
+             "assistant", "."]
+    words += [f"w{i}" for i in range(150 - len(words))]
+    specials = [prompt.IMAGE_PAD, prompt.VIDEO_PAD, prompt.VISION_START, prompt.VISION_END,
+                prompt.PAD, prompt.ANSWER_START, prompt.EOS]
+    vocab = {w: i for i, w in enumerate(words + specials + [f"x{i}" for i in range(extra)])}
+    tk = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
+    tk.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
+    tok = PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token=prompt.PAD,
+                                  eos_token=prompt.EOS, extra_special_tokens=specials)
+    tok.save_pretrained(str(path))
+    return str(path)
+
+
 def save(model, path) -> str:
     model.save_pretrained(str(path))
     return str(path)

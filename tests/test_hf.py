@@ -207,22 +207,7 @@ def test_legacy_rope_fields():
 
 
 # -------------------------------------------------------------------------------------- tokenizer and prompts
-def _tiny_tokenizer(path):
-    """A word-level tokenizer whose special tokens sit on the tiny models' ids (150..156)."""
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast
-
-    words = ["[UNK]", "what", "should", "the", "car", "do", "?", "turn", "left", "slow", "down", "user",
-             "assistant", "."]
-    words += [f"w{i}" for i in range(150 - len(words))]
-    specials = [hf.prompt.IMAGE_PAD, hf.prompt.VIDEO_PAD, hf.prompt.VISION_START, hf.prompt.VISION_END,
-                hf.prompt.PAD, hf.prompt.ANSWER_START, hf.prompt.EOS]
-    vocab = {w: i for i, w in enumerate(words + specials)}
-    tk = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
-    tk.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
-    tok = PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token=hf.prompt.PAD,
-                                  eos_token=hf.prompt.EOS, extra_special_tokens=specials)
-    tok.save_pretrained(str(path))
+_tiny_tokenizer = hf_tiny.tokenizer
 
 
 def test_processor_prompt_and_logits(tiny, tmp_path, monkeypatch):

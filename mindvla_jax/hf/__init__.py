@@ -10,6 +10,9 @@ Everything reads or writes a *local* model directory; nothing is fetched from a 
   group 0 (the context group) and the vision tower.
 * :func:`vlm_logits`, :func:`rope_index` -- the HF forward pass (see :mod:`mindvla_jax.hf.vlm`).
 * :func:`mot_from_dense` -- Mixture-of-Transformers initialisation from a dense checkpoint.
+* :func:`dense_view` -- the dense VLM (text group 0 + vision) inside a MoT model: what is exported.
+* :mod:`mindvla_jax.hf.init` -- ``mindvla train --init-from``: config resolution, tokenizer extension,
+  initial parameters.
 * :mod:`mindvla_jax.hf.prompt` -- tokenizer loading and the driving prompt format.
 
 The tensor-name table lives in :mod:`mindvla_jax.hf.weights`, the config translation in
@@ -26,10 +29,11 @@ import jax
 from mindvla_jax import nn
 from mindvla_jax.config import ConfigError, ModelConfig, MoTConfig
 from mindvla_jax.hf.config import HFConfigError, config_from_hf, config_to_hf, read_config
+from mindvla_jax.hf.init import dense_view
 from mindvla_jax.hf.weights import CheckpointError, read_weights, weight_table, write_weights
 
-__all__ = ["load", "save", "vlm_logits", "rope_index", "mot_from_dense", "CheckpointError", "HFConfigError",
-           "config_from_hf", "config_to_hf", "weight_table"]
+__all__ = ["load", "save", "vlm_logits", "rope_index", "mot_from_dense", "dense_view", "CheckpointError",
+           "HFConfigError", "config_from_hf", "config_to_hf", "weight_table"]
 
 
 def __getattr__(name):

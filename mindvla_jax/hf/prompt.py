@@ -6,7 +6,8 @@ into ids): the model places the vision tokens of each view (``<|vision_start|>``
 ``[answer_start, intent token, answer words..., eos]``. :func:`token_config` fills the TokenConfig ids from a
 Qwen3-VL tokenizer: answer start and eos are ``<|im_start|>`` and ``<|im_end|>``, padding is ``<|endoftext|>``,
 and the intent tokens (``<|intent_straight|>``...) are added as special tokens (Qwen's embedding table has spare
-rows beyond the tokenizer's vocabulary, so no resize is needed).
+rows beyond the tokenizer's vocabulary, so no resize is needed for the released checkpoints;
+:mod:`mindvla_jax.hf.init` grows the table when a tokenizer has no room).
 
 :func:`chat_prompt` builds the stock Qwen chat prompt with images expanded exactly as ``Qwen3VLProcessor``
 expands them, for zero-shot use of a pretrained checkpoint.
@@ -37,20 +38,21 @@ def _id(tokenizer, token: str) -> int:
     return int(i)
 
 
-def add_intent_tokens(tokenizer, vocab_size: int, names: tuple[str, ...] = INTENT_TOKENS) -> tuple[int, ...]:
+def add_intent_tokens(tokenizer, vocab_size: int | None, names: tuple[str, ...] = INTENT_TOKENS) -> tuple[int, ...]:
     """Make sure each intent name is one special token; returns their ids in class order. They must fall inside
-    the model's embedding table (``vocab_size`` rows)."""
+    the model's embedding table (``vocab_size`` rows; None: the caller grows the table, as
+    :func:`mindvla_jax.hf.init.resolve` does)."""
     missing = [n for n in names if n not in tokenizer.get_vocab()]
     if missing:
         tokenizer.add_special_tokens({"extra_special_tokens": missing}, replace_extra_special_tokens=False)
     ids = tuple(_id(tokenizer, n) for n in names)
-    if max(ids) >= vocab_size:
+    if vocab_size is not None and max(ids) >= vocab_size:
         raise ValueError(f"intent token ids {ids} do not fit the embedding table of {vocab_size} rows; resize "
                          f"text.vocab_size")
     return ids
 
 
-def token_config(tokenizer, base: TokenConfig, vocab_size: int,
+def token_config(tokenizer, base: TokenConfig, vocab_size: int | None,
                  intent_names: tuple[str, ...] = INTENT_TOKENS) -> TokenConfig:
     """``base`` with every special id resolved from the tokenizer (intent tokens added if needed)."""
     pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else _id(tokenizer, PAD)

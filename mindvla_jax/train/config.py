@@ -83,6 +83,10 @@ class TrainConfig:
     eval_ordering: str = "vqa_first"
     eval_intent_source: str = "predicted"
     mesh: str = ""                    # default mesh, e.g. "fsdp=8" (the CLI's --mesh overrides)
+    # Initialisation from a Hugging Face Qwen3-VL directory (`mindvla train --init-from`, mindvla_jax.hf.init):
+    # the directory read, and the tokenizer training encodes prompts with ("" = the data root's tokenizer/).
+    init_from: str = ""
+    tokenizer_dir: str = ""
 
     def __post_init__(self):
         # Nested overrides may be given as dicts; store them as sorted (key, value) tuples so the config
@@ -163,6 +167,45 @@ class TrainConfig:
 
     def replace(self, **kw) -> "TrainConfig":
         return replace(self, **kw)
+
+
+# ------------------------------------------------------------------------------------ command-line overrides
+# Not settable as `--train.<field>`: the preset's identity (chosen with --config) and the model's overrides,
+# which are written as `--model.<section>.<field>` instead; `init_from` needs the resolution of --init-from.
+_NOT_ON_CLI = ("name", "model", "model_overrides", "init_from")
+
+
+def cli_overrides(tcfg: TrainConfig, argv: list[str], prog: str = "mindvla train") -> TrainConfig:
+    """Apply ``--train.<field> VALUE`` and ``--model.<section>.<field> VALUE`` (any field of
+    :class:`TrainConfig` and of the :class:`~mindvla_jax.config.ModelConfig` tree, e.g.
+    ``--model.text.num_layers 4``) to ``tcfg``, parsed by tyro from the field types.
+
+    Overrides start from the preset (its own ``model_overrides`` included); the configs validate on
+    construction, so a bad value names its field. The model's changes are stored back as
+    ``model_overrides`` relative to the model preset (:func:`mindvla_jax.config.model_overrides`), so the
+    checkpoint's ``config.json`` rebuilds exactly this model. An unknown field is tyro's error naming it (with
+    the nearest field names), a SystemExit(2) like argparse's.
+    """
+    if not argv:
+        return tcfg
+    import typing
+
+    import tyro
+
+    from mindvla_jax.config import ModelConfig
+    from mindvla_jax.config import model_overrides as diff
+
+    hints = typing.get_type_hints(TrainConfig)
+    fields = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in _NOT_ON_CLI]
+    train_cls = dataclasses.make_dataclass(
+        "train", [(n, hints[n], dataclasses.field(default=getattr(tcfg, n))) for n in fields], frozen=True)
+    cli_cls = dataclasses.make_dataclass("overrides", [("train", train_cls), ("model", ModelConfig)], frozen=True)
+    default = cli_cls(train=train_cls(**{n: getattr(tcfg, n) for n in fields}), model=tcfg.model_config())
+    # tyro reports a ConfigError raised while it builds a config as a usage error naming the field.
+    got = tyro.cli(cli_cls, args=list(argv), default=default, prog=prog, use_underscores=True)
+    changed = {n: getattr(got.train, n) for n in fields if getattr(got.train, n) != getattr(tcfg, n)}
+    overrides = diff(get_model_config(tcfg.model), got.model)
+    return replace(tcfg, model_overrides=overrides, **changed)
 
 
 def _tiny() -> TrainConfig:

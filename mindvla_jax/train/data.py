@@ -52,6 +52,10 @@ def split_dir(root: Path, split: str) -> Path:
 
 
 def tokenizer_dir(tcfg: TrainConfig) -> str | None:
+    """``tcfg.tokenizer_dir`` when set (``--init-from``: the extended Hugging Face tokenizer in the work
+    directory), else the data root's ``tokenizer/`` (the synthetic world writes one), else None."""
+    if tcfg.tokenizer_dir:
+        return tcfg.tokenizer_dir
     root = data_root(tcfg)
     if root is not None and (root / "tokenizer").is_dir():
         return str(root / "tokenizer")

@@ -125,6 +125,32 @@ def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
     return S.action_statistics(moments)
 
 
+def check_batch(cfg, tcfg: TrainConfig, batch: dict) -> dict:
+    """The jit boundary's contract, checked on the host before every step with chex: each field of
+    ``window_spec`` present with its shape (this process's rows) and dtype. The compiled step would reject a
+    wrong shape too, but as a positional argument mismatch; this names the field."""
+    import chex
+
+    from mindvla_jax.train.source import window_spec
+
+    rows = tcfg.batch_size // _process_count()
+    for name, (shape, dtype) in window_spec(cfg, rows, tcfg.frames_per_step).items():
+        if name not in batch:
+            raise ValueError(f"train batch is missing field `{name}` (expected {shape} {dtype})")
+        try:
+            chex.assert_shape(batch[name], shape)
+            chex.assert_type(batch[name], dtype)
+        except AssertionError as e:
+            raise ValueError(f"train batch field `{name}`: {e}") from None
+    return batch
+
+
+def _process_count() -> int:
+    import jax
+
+    return jax.process_count()
+
+
 def to_global(batch: dict, sharding):
     import jax
 
@@ -206,14 +232,17 @@ def _assets(cfg, tcfg: TrainConfig, stats: dict) -> dict:
 # -------------------------------------------------------------------------------------------------- train
 def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = None, devices=None, source=None,
           stop_after: int | None = None, evaluate_fn=None, progress: bool = True,
-          compilation_cache: str | None = None) -> dict:
+          compilation_cache: str | None = None, init_params=None) -> dict:
     """Train (or resume) ``tcfg`` in ``workdir``. Returns a summary dict (also written to
     ``<workdir>/train_summary.json``).
 
     ``source`` replaces the configured data source (tests inject faults through it); ``stop_after`` ends
     this invocation after that many steps with a checkpoint, as a preemption would; ``evaluate_fn(state,
     step) -> dict`` is the evaluation hook (run every ``eval_every`` steps and after the last; the command
-    line builds it from :mod:`mindvla_jax.evaluation`, the trainer itself knows nothing of evaluation)."""
+    line builds it from :mod:`mindvla_jax.evaluation`, the trainer itself knows nothing of evaluation).
+    ``init_params(params) -> params`` replaces the fresh parameters of a run that restores nothing (``mindvla
+    train --init-from`` puts a Hugging Face checkpoint in, keeping shardings); such a run saves step 0 at
+    once, so a resume never initialises again."""
     import jax
 
     from mindvla_jax.train import state as S
@@ -234,6 +263,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         start, state, _ = restored
     else:
         state = init_fn(jax.random.PRNGKey(tcfg.seed))
+        if init_params is not None:  # the optimizer state (zero moments) does not depend on the values
+            state = {**state, "params": init_params(state["params"])}
         state = S.set_action_stats(state, compute_action_stats(tcfg, cfg), shardings)
         start = 0
     stats = {k: _host(v) for k, v in state["params"]["action_stats"].items()}
@@ -254,6 +285,9 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         pass
 
     step, saved, reason = start, start if restored is not None else -1, "done"
+    if restored is None and init_params is not None:
+        ckpt.save(0, state, source, assets, tok_dir)
+        saved = 0
     compiled, compile_s = _compiled_step(tcfg, mesh)
     logger.message(f"compiled the train step in {compile_s:.1f} s")
     last_log_t, last_log_step = time.perf_counter(), start
@@ -275,7 +309,7 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
 
     try:
         while step < tcfg.steps:
-            batch = to_global(next(source), bsh)
+            batch = to_global(check_batch(cfg, tcfg, next(source)), bsh)
             state, metrics = compiled(state, batch, ST.step_rng(base_rng, step))
             step += 1
             logger.advance()
