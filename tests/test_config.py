@@ -46,3 +46,53 @@ def test_mindvla_config_prints_every_preset(capsys):
         assert C.from_dict(C.ModelConfig, out["model"]) == tcfg.model_config()
     assert cli(["no-such-preset"]) == 2
     assert "training presets" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------ command-line overrides
+def test_cli_overrides_any_field_and_round_trip():
+    """tyro sets any TrainConfig / nested ModelConfig field; the model's change is stored as model_overrides
+    relative to the preset, so the saved config (to_dict -> from_dict) rebuilds the same model."""
+    from mindvla_jax.train import config as TC
+
+    base = TC.get_train_config("tiny")
+    t = TC.cli_overrides(base, ["--model.text.num_layers", "4", "--train.lr", "3e-4", "--model.memory.mode",
+                                "no_memory", "--model.mot.num-heads", "None", "1", "--train.orderings", "vqa_only"])
+    m = t.model_config()
+    assert (m.text.num_layers, m.memory.mode, m.mot.num_heads, t.lr, t.orderings) == (
+        4, "no_memory", (None, 1), 3e-4, ("vqa_only",))
+    assert m.text.hidden_size == base.model_config().text.hidden_size  # untouched fields keep the preset's
+    assert dict(t.model_overrides)["text"] == (("num_layers", 4),)
+    back = TC.from_dict(TC.to_dict(t))
+    assert back == t and back.model_config() == m
+    assert TC.cli_overrides(base, []) is base
+
+
+def test_cli_overrides_name_unknown_and_invalid_fields(capsys):
+    from mindvla_jax.commands import train as cmd
+    from mindvla_jax.train import config as TC
+
+    base = TC.get_train_config("tiny")
+    with pytest.raises(SystemExit) as e:
+        TC.cli_overrides(base, ["--model.text.num_layerz", "4"])
+    assert e.value.code == 2 and "--model.text.num_layerz" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        TC.cli_overrides(base, ["--model.text.head_dim", "7"])  # validation runs on the overridden config
+    assert "text.head_dim" in capsys.readouterr().err
+    # Through `mindvla train`: usage errors exit 2 before anything is built; --help-fields lists the fields.
+    assert cmd.cli(["--config", "tiny", "--train.no_such_field", "1"]) == 2
+    assert "--train.no_such_field" in capsys.readouterr().err
+    assert cmd.cli(["--config", "tiny", "--help-fields"]) == 0
+    assert "--model.text.num_layers" in capsys.readouterr().out
+
+
+def test_2b_preset_has_intent_ids_and_answer_room(tmp_path, capsys):
+    """NTP-predicted Intent-CFG needs intent token ids (else it silently runs unconditional); without a
+    tokenizer the real-data preset stops at the start with what to pass."""
+    from mindvla_jax.commands import train as cmd
+
+    cfg = C.get_model_config("qwen3vl-2b")
+    assert cfg.tokens.intent_token_ids == C.QWEN3VL_INTENT_TOKEN_IDS == (151669, 151670, 151671)
+    assert max(cfg.tokens.intent_token_ids) < cfg.text.vocab_size
+    assert cfg.tokens.answer_len == 128 > 81  # the paper's mean answer length
+    assert cmd.cli(["--config", "wod-qwen3vl-2b", "--workdir", str(tmp_path), "--data", str(tmp_path)]) == 2
+    assert "--init-from" in capsys.readouterr().err

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from mindvla_jax import hf
+from mindvla_jax import config as C
 from mindvla_jax.config import MoTConfig
 from mindvla_jax.hf import prompt
 from tests import hf_tiny
@@ -296,3 +297,111 @@ def test_mot_from_dense_keeps_group0(tmp_path):
     hf.save(str(tmp_path / "export"), mcfg, mparams)
     _, back = hf.load(str(tmp_path / "export"))
     jax.tree.map(np.testing.assert_array_equal, back, params)
+
+
+# ------------------------------------------------------------------------------ mindvla train --init-from
+def _hf_dir(tmp_path, name="gqa2", extra=0):
+    """A tiny random HF Qwen3-VL directory with its tokenizer: what a user downloads."""
+    model = hf_tiny.build(name)
+    path = hf_tiny.save(model, tmp_path / "hf")
+    hf_tiny.tokenizer(path, extra=extra)
+    return model, path
+
+
+def test_init_resolution_takes_the_backbone_from_the_checkpoint(tmp_path):
+    """Dims from config.json, the rest from the preset; the tokenizer gains the intent tokens, and the
+    vocabulary grows only when they do not fit. A command-line backbone field that disagrees is an error
+    naming both fields; a tokenizer whose image token is not config.json's is refused."""
+    from mindvla_jax.config import get_model_config
+    from mindvla_jax.hf import init as hfinit
+
+    model, path = _hf_dir(tmp_path)
+    preset = get_model_config("tiny")
+    res = hfinit.resolve(preset, path)
+    cfg, tc = res.config, model.config.text_config
+    assert (cfg.text.intermediate_size, cfg.text.tie_word_embeddings) == (tc.intermediate_size, False)
+    assert cfg.mot == preset.mot and cfg.memory == preset.memory and cfg.vision.frozen == preset.vision.frozen
+    assert cfg.tokens.intent_token_ids == (157, 158, 159) and cfg.text.vocab_size == 160  # fits: no growth
+    assert (cfg.tokens.answer_start_id, cfg.tokens.eos_id, cfg.tokens.image_pad_id) == (155, 156, IMG)
+    assert res.report["from_checkpoint"]["text.intermediate_size"] == [128, 96]
+    with pytest.raises(hf.HFConfigError, match=r"--model.text.intermediate_size 128.*text_config.intermediate_size"):
+        hfinit.resolve(preset, path, user_set=("text.intermediate_size",))
+    tok_cfg = json.loads(open(os.path.join(path, "config.json")).read())
+    tok_cfg["image_token_id"] = 149
+    with open(os.path.join(path, "config.json"), "w") as f:
+        json.dump(tok_cfg, f)
+    with pytest.raises(hf.HFConfigError, match="image_token_id"):
+        hfinit.resolve(preset, path)
+
+
+def test_new_token_rows_are_the_mean_of_the_pretrained_rows():
+    from mindvla_jax.hf import init as hfinit
+
+    x = np.arange(12, dtype=np.float32).reshape(4, 3)
+    out = hfinit.grow_rows(x, 6, lo=3, hi=6)  # rows 0-2 pretrained, 3 an unused-until-now row, 4-5 appended
+    np.testing.assert_array_equal(out[:3], x[:3])
+    np.testing.assert_allclose(out[3:], np.broadcast_to(x[:3].mean(0), (3, 3)))
+    head = hfinit.grow_rows(x.T, 5, lo=4, hi=5, axis=1)  # an untied LM head kernel [H, V]
+    np.testing.assert_array_equal(head[:, :4], x.T)
+    np.testing.assert_allclose(head[:, 4], x.mean(0))
+
+
+@pytest.mark.slow
+def test_init_from_train_export_round_trip(tmp_path, capsys):
+    """The user path end to end: `mindvla train --init-from` a tiny random HF model whose tokenizer has no room
+    for the intent tokens (the table grows, new rows = mean), a few steps, `mindvla export`, transformers.
+
+    * Step 0 (written at once) is the checkpoint: its dense VLM gives transformers' logits (1e-4) for the same
+      model resized the same way, and holds exactly the checkpoint's tensors.
+    * The export after training loads in transformers with our logits at the trained params (1e-4), and its
+      tokenizer has the intent tokens at the config's ids; training did change the backbone.
+    * The same command without --init-from resumes from the record (nothing re-initialised)."""
+    from transformers import AutoTokenizer, Qwen3VLForConditionalGeneration
+
+    import chex
+    from mindvla_jax.commands import export as export_cmd
+    from mindvla_jax.commands import train as train_cmd
+    from mindvla_jax.data.prompt import INTENT_TOKENS
+    from mindvla_jax.hf import init as hfinit
+    from mindvla_jax.train import checkpoint as ckpt
+
+    model, path = _hf_dir(tmp_path, extra=3)  # tokenizer of 160 = the table's rows: intents at 160..162
+    work, out = str(tmp_path / "work"), str(tmp_path / "export")
+    # --train.window 1: one frame per step keeps the (unrolled) compile small.
+    args = ["--config", "tiny", "--workdir", work, "--steps", "2", "--checkpoint-every", "0", "--no-progress",
+            "--train.window", "1"]
+    assert train_cmd.cli(args + ["--init-from", path]) == 0
+    record = json.loads(open(os.path.join(work, "init_from.json")).read())
+    assert record["vocab"]["model_rows"] == 163 and record["tokens"]["intent_token_ids"] == [160, 161, 162]
+
+    # Step 0 against transformers, resized and mean-initialised the same way.
+    first = ckpt.load_for_eval(work, step=0)
+    cfg0, p0 = hf.dense_view(first.model_cfg, first.params)
+    res = hfinit.resolve(C.get_model_config("tiny"), path)
+    chex.assert_trees_all_close(p0, hfinit.pretrained_params(res), rtol=0, atol=0)
+    model.resize_token_embeddings(163)
+    with torch.no_grad():
+        for w in (model.get_input_embeddings().weight, model.lm_head.weight):
+            w[160:] = w[:160].double().mean(0).float()
+    ids, pv, grid, mask = _image_batch(cfg0, np.random.default_rng(5))
+    ids[0, :3] = [160, 161, 162]  # the new tokens as inputs too
+    valid = mask.astype(bool)
+    ref = hf_tiny.hf_forward(model, ids, pv, grid, mask)
+    assert hf_tiny.rel_err(_logits(cfg0, p0, ids, pv, grid, mask)[valid], ref[valid]) <= TOL
+
+    # Export after training: transformers loads it and agrees with our backbone at the trained params.
+    assert export_cmd.cli(["--workdir", work, "--out", out]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["step"] == 2 and report["exported_group"] == {"index": 0, "modalities": "VL"}
+    assert "text/layers/group_1" in report["left_out"] and "action" in report["left_out"]
+    cfg2, p2 = hf.dense_view(ckpt.load_for_eval(work).model_cfg, ckpt.load_for_eval(work).params)
+    back = Qwen3VLForConditionalGeneration.from_pretrained(out, attn_implementation="eager").eval()
+    ours = _logits(cfg2, p2, ids, pv, grid, mask)
+    assert hf_tiny.rel_err(ours[valid], hf_tiny.hf_forward(back, ids, pv, grid, mask)[valid]) <= TOL
+    assert not np.allclose(ours[valid], ref[valid], atol=1e-3)  # the steps trained the backbone
+    tok = AutoTokenizer.from_pretrained(out)
+    assert tok.convert_tokens_to_ids(list(INTENT_TOKENS)) == list(cfg2.tokens.intent_token_ids) == [160, 161, 162]
+
+    # Resume without --init-from: the record rebuilds the config, the checkpoint is restored as it is.
+    assert train_cmd.cli(args) == 0
+    assert json.loads(open(os.path.join(work, "train_summary.json")).read())["step"] == 2
