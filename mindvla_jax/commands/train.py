@@ -138,7 +138,8 @@ def _backbone_fields(base, new) -> tuple[str, ...]:
                  for k in dict(v))
 
 
-def resolve_init_from(tcfg: TrainConfig, hf_dir: str | None, workdir: Path, user_set: tuple[str, ...] = ()):
+def resolve_init_from(tcfg: TrainConfig, hf_dir: str | None, workdir: Path, user_set: tuple[str, ...] = (),
+                      write: bool = True):
     """``(tcfg, init_params)`` of a run initialised from a Hugging Face directory.
 
     With ``hf_dir``: resolve the model config against the checkpoint (:func:`mindvla_jax.hf.init.resolve`),
@@ -146,7 +147,8 @@ def resolve_init_from(tcfg: TrainConfig, hf_dir: str | None, workdir: Path, user
     and return the training config that builds that model (preset + ``model_overrides``, ``init_from``,
     ``tokenizer_dir``) and the trainer's ``init_params`` hook (reads the weights only if nothing is restored).
     Without it, a work directory that was started with ``--init-from`` gets the same config back from its
-    record (resume). Otherwise ``(tcfg, None)``."""
+    record (resume). Otherwise ``(tcfg, None)``. ``write=False`` (the dry run) resolves without writing;
+    its tokenizer directory is then not created."""
     from mindvla_jax.hf import init as hfinit
 
     record = workdir / hfinit.RECORD
@@ -170,7 +172,7 @@ def resolve_init_from(tcfg: TrainConfig, hf_dir: str | None, workdir: Path, user
         raise ConfigError("internal: the resolved model config does not round-trip through model_overrides")
     import jax
 
-    if jax.process_index() == 0:
+    if write and jax.process_index() == 0:
         workdir.mkdir(parents=True, exist_ok=True)
         res.tokenizer.save_pretrained(str(tok_dir))
         from mindvla_jax.train.config import to_dict
@@ -178,6 +180,10 @@ def resolve_init_from(tcfg: TrainConfig, hf_dir: str | None, workdir: Path, user
         rec = {"config": tcfg.name, **res.report, "tokenizer_dir": str(tok_dir),
                "model_overrides": to_dict(out)["model_overrides"]}
         record.write_text(json.dumps(rec, indent=2))
+    if write and jax.process_count() > 1:  # the others read the tokenizer process 0 wrote
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("mindvla init-from tokenizer")
     return out, lambda params: hfinit.load_params(res, params)
 
 
@@ -212,12 +218,9 @@ def cli(argv: list[str]) -> int:
                                   "real or synthetic data (or --train.data wod)")
             over["cache_dir" if tcfg.data == "synthetic" else "data_dir"] = args.data
         tcfg = tcfg.replace(**over) if over else tcfg
-        user_set = _backbone_fields(preset.model_config(), tcfg.model_config())
-        tcfg, init_params = resolve_init_from(tcfg, args.init_from, workdir, user_set)
-        _check_tokenizer(tcfg)
     except SystemExit as e:  # tyro's usage errors and --help-fields
         return int(e.code or 0)
-    except (ConfigError, ValueError) as e:
+    except ConfigError as e:
         print(f"mindvla train: {e}", file=sys.stderr)
         return 2
     spec = tcfg.mesh if args.mesh is None else args.mesh
@@ -228,6 +231,17 @@ def cli(argv: list[str]) -> int:
             # Must happen before jax is imported; only affects the host (CPU) platform.
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                        f" --xla_force_host_platform_device_count={n}").strip()
+    else:
+        maybe_initialize_distributed()  # before the init-from resolution writes into the work directory
+    try:
+        user_set = _backbone_fields(preset.model_config(), tcfg.model_config())
+        tcfg, init_params = resolve_init_from(tcfg, args.init_from, workdir, user_set, write=not args.dry_run)
+        if not args.dry_run:
+            _check_tokenizer(tcfg)
+    except (ConfigError, ValueError) as e:
+        print(f"mindvla train: {e}", file=sys.stderr)
+        return 2
+    if args.dry_run:
         try:
             modes = tuple(args.sharding.split(",")) if args.sharding else None
             for m in modes or ():
@@ -238,7 +252,6 @@ def cli(argv: list[str]) -> int:
             return 2
         _print_dry_run(report)
         return 0
-    maybe_initialize_distributed()
     try:
         evaluate_fn = (make_evaluator(tcfg.model_config(), tcfg, workdir)
                        if tcfg.eval_sequences and tcfg.data != "random" else None)
