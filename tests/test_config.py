@@ -96,3 +96,24 @@ def test_2b_preset_has_intent_ids_and_answer_room(tmp_path, capsys):
     assert cfg.tokens.answer_len == 128 > 81  # the paper's mean answer length
     assert cmd.cli(["--config", "wod-qwen3vl-2b", "--workdir", str(tmp_path), "--data", str(tmp_path)]) == 2
     assert "--init-from" in capsys.readouterr().err
+
+
+def test_train_batch_contract_is_checked_before_the_step():
+    """The host-side chex check at the jit boundary names the field whose shape or dtype breaks the config's
+    window spec (the compiled step itself would only report a positional argument mismatch)."""
+    import numpy as np
+
+    from mindvla_jax.train import config as TC
+    from mindvla_jax.train.source import RandomSource
+    from mindvla_jax.train.trainer import check_batch
+
+    tcfg = TC.get_train_config("tiny")
+    cfg = tcfg.model_config()
+    batch = next(RandomSource(cfg, tcfg.batch_size, tcfg.frames_per_step, seed=0))
+    assert check_batch(cfg, tcfg, batch) is batch
+    with pytest.raises(ValueError, match="`images`.*shape"):
+        check_batch(cfg, tcfg, dict(batch, images=batch["images"][:, :, :1]))
+    with pytest.raises(ValueError, match="`time`.*float64"):
+        check_batch(cfg, tcfg, dict(batch, time=batch["time"].astype(np.float64)))
+    with pytest.raises(ValueError, match="missing field `answer_ids`"):
+        check_batch(cfg, tcfg, {k: v for k, v in batch.items() if k != "answer_ids"})

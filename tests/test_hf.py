@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -120,7 +121,7 @@ def test_sharded_and_bfloat16_load(tiny, tmp_path):
     model.save_pretrained(str(tmp_path), max_shard_size="40KB")
     assert os.path.exists(tmp_path / "model.safetensors.index.json")
     cfg2, sharded = hf.load(str(tmp_path))
-    jax.tree.map(np.testing.assert_array_equal, sharded, params)
+    chex.assert_trees_all_equal(sharded, params)
     cfg16, p16 = hf.load(path, dtype="bfloat16")
     assert cfg16.dtype == cfg16.param_dtype == "bfloat16"
     assert {x.dtype for x in jax.tree.leaves(p16)} == {jnp.dtype(jnp.bfloat16)}
@@ -296,7 +297,7 @@ def test_mot_from_dense_keeps_group0(tmp_path):
     # Export writes the dense VLM (group 0 + vision); the action group has no HF counterpart.
     hf.save(str(tmp_path / "export"), mcfg, mparams)
     _, back = hf.load(str(tmp_path / "export"))
-    jax.tree.map(np.testing.assert_array_equal, back, params)
+    chex.assert_trees_all_equal(back, params)
 
 
 # ------------------------------------------------------------------------------ mindvla train --init-from
@@ -358,7 +359,6 @@ def test_init_from_train_export_round_trip(tmp_path, capsys):
     * The same command without --init-from resumes from the record (nothing re-initialised)."""
     from transformers import AutoTokenizer, Qwen3VLForConditionalGeneration
 
-    import chex
     from mindvla_jax.commands import export as export_cmd
     from mindvla_jax.commands import train as train_cmd
     from mindvla_jax.data.prompt import INTENT_TOKENS

@@ -139,7 +139,7 @@ def grow_rows(table: np.ndarray, rows: int, lo: int, hi: int, axis: int = 0) -> 
         raise ValueError(f"cannot shrink a vocabulary of {x.shape[0]} rows to {rows}")
     out = np.concatenate([x, np.zeros((rows - x.shape[0],) + x.shape[1:], x.dtype)]) if rows > x.shape[0] else x.copy()
     if hi > lo:
-        out[lo:hi] = x[:lo].astype(np.float64).mean(0).astype(x.dtype)
+        out[lo:hi] = x[:lo].mean(0, dtype=np.float64).astype(x.dtype)
     return np.moveaxis(out, 0, axis)
 
 
@@ -149,7 +149,8 @@ def pretrained_params(res: Resolution) -> dict:
     import jax
 
     cfg, ckpt = res.config, res.checkpoint_config
-    loaded = jax.tree.map(np.asarray, read_weights(res.report["hf_dir"], ckpt, _dtype(cfg.param_dtype)))
+    with jax.default_device(jax.devices("cpu")[0]):  # host memory: the accelerators get only their shards
+        loaded = jax.tree.map(np.asarray, read_weights(res.report["hf_dir"], ckpt, _dtype(cfg.param_dtype)))
     lo, hi = res.report["vocab"]["mean_initialised_rows"]
     text = loaded["text"]
     text["embed"]["embedding"] = grow_rows(text["embed"]["embedding"], cfg.text.vocab_size, lo, hi, 0)
