@@ -56,10 +56,11 @@ def test_cli_overrides_any_field_and_round_trip():
 
     base = TC.get_train_config("tiny")
     t = TC.cli_overrides(base, ["--model.text.num_layers", "4", "--train.lr", "3e-4", "--model.memory.mode",
-                                "no_memory", "--model.mot.num-heads", "None", "1", "--train.orderings", "vqa_only"])
+                                "no_memory", "--model.mot.num-heads", "None", "1", "--train.orderings", "vqa_only",
+                                "--model.vision.frozen", "True"])
     m = t.model_config()
-    assert (m.text.num_layers, m.memory.mode, m.mot.num_heads, t.lr, t.orderings) == (
-        4, "no_memory", (None, 1), 3e-4, ("vqa_only",))
+    assert (m.text.num_layers, m.memory.mode, m.mot.num_heads, t.lr, t.orderings, m.vision.frozen) == (
+        4, "no_memory", (None, 1), 3e-4, ("vqa_only",), True)
     assert m.text.hidden_size == base.model_config().text.hidden_size  # untouched fields keep the preset's
     assert dict(t.model_overrides)["text"] == (("num_layers", 4),)
     back = TC.from_dict(TC.to_dict(t))

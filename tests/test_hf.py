@@ -367,9 +367,9 @@ def test_init_from_train_export_round_trip(tmp_path, capsys):
 
     model, path = _hf_dir(tmp_path, extra=3)  # tokenizer of 160 = the table's rows: intents at 160..162
     work, out = str(tmp_path / "work"), str(tmp_path / "export")
-    # --train.window 1: one frame per step keeps the (unrolled) compile small.
+    # One frame per step keeps the (unrolled) compile small; the ViT frozen as in the 2B preset.
     args = ["--config", "tiny", "--workdir", work, "--steps", "2", "--checkpoint-every", "0", "--no-progress",
-            "--train.window", "1"]
+            "--train.window", "1", "--model.vision.frozen", "True"]
     assert train_cmd.cli(args + ["--init-from", path]) == 0
     record = json.loads(open(os.path.join(work, "init_from.json")).read())
     assert record["vocab"]["model_rows"] == 163 and record["tokens"]["intent_token_ids"] == [160, 161, 162]
@@ -399,6 +399,7 @@ def test_init_from_train_export_round_trip(tmp_path, capsys):
     ours = _logits(cfg2, p2, ids, pv, grid, mask)
     assert hf_tiny.rel_err(ours[valid], hf_tiny.hf_forward(back, ids, pv, grid, mask)[valid]) <= TOL
     assert not np.allclose(ours[valid], ref[valid], atol=1e-3)  # the steps trained the backbone
+    chex.assert_trees_all_equal(p2["vision"]["blocks"], p0["vision"]["blocks"])  # ... but not the frozen ViT
     tok = AutoTokenizer.from_pretrained(out)
     assert tok.convert_tokens_to_ids(list(INTENT_TOKENS)) == list(cfg2.tokens.intent_token_ids) == [160, 161, 162]
 

@@ -202,7 +202,9 @@ def cli_overrides(tcfg: TrainConfig, argv: list[str], prog: str = "mindvla train
     cli_cls = dataclasses.make_dataclass("overrides", [("train", train_cls), ("model", ModelConfig)], frozen=True)
     default = cli_cls(train=train_cls(**{n: getattr(tcfg, n) for n in fields}), model=tcfg.model_config())
     # tyro reports a ConfigError raised while it builds a config as a usage error naming the field.
-    got = tyro.cli(cli_cls, args=list(argv), default=default, prog=prog, use_underscores=True)
+    # FlagConversionOff: a bool takes a value like every other field (`--model.vision.frozen False`).
+    got = tyro.cli(cli_cls, args=list(argv), default=default, prog=prog, use_underscores=True,
+                   config=(tyro.conf.FlagConversionOff,))
     changed = {n: getattr(got.train, n) for n in fields if getattr(got.train, n) != getattr(tcfg, n)}
     overrides = diff(get_model_config(tcfg.model), got.model)
     return replace(tcfg, model_overrides=overrides, **changed)
