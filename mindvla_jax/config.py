@@ -8,7 +8,9 @@ Presets (``get_model_config(name)``):
   * ``tiny``       -- unit tests; compiles in seconds.
   * ``synth-tiny`` -- the CPU main job on the embedded synthetic driving data.
   * ``qwen3vl-2b`` -- the paper's dimensions (Qwen3-VL-2B text and vision sizes, 128 memory tokens, 20x6
-                      action, action FFN width 1024, 4 action heads).
+                      action, action FFN width 1024, 4 action heads), the stock Qwen3-VL tokenizer's intent ids
+                      and 128 answer slots; ``mindvla train --init-from`` takes text and vision sizes and token
+                      ids from a Hugging Face checkpoint instead (mindvla_jax.hf.init).
 """
 
 from __future__ import annotations

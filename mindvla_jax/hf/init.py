@@ -55,8 +55,6 @@ _HF_FIELDS = {
     "vision.deepstack_visual_indexes": "vision_config.deepstack_visual_indexes",
     "vision.image_mean": "preprocessor_config.json image_mean", "vision.image_std": "preprocessor_config.json image_std",
 }
-# What the preset keeps even though config_from_hf has a value for it (not an architecture fact).
-_PRESET_KEEPS = ("vision.frozen",)
 
 
 @dataclasses.dataclass
@@ -104,8 +102,8 @@ def resolve(preset: ModelConfig, hf_dir: str, user_set: tuple[str, ...] = ()) ->
     n_after = len(tokenizer)
     rows = max(ckpt.text.vocab_size, n_after)
     text = dataclasses.replace(ckpt.text, vocab_size=rows)
-    vision = dataclasses.replace(ckpt.vision, **{k.split(".")[1]: getattr(preset.vision, k.split(".")[1])
-                                                 for k in _PRESET_KEEPS})
+    # Whether the ViT trains is the recipe's choice (the preset's), not a fact of the checkpoint.
+    vision = dataclasses.replace(ckpt.vision, frozen=preset.vision.frozen)
     before = {**_fields(preset.text, "text"), **_fields(preset.vision, "vision")}
     after = {**_fields(text, "text"), **_fields(vision, "vision")}
     changed = {k: (before[k], after[k]) for k in before if before[k] != after[k]}
