@@ -406,3 +406,39 @@ def test_init_from_train_export_round_trip(tmp_path, capsys):
     # Resume without --init-from: the record rebuilds the config, the checkpoint is restored as it is.
     assert train_cmd.cli(args) == 0
     assert json.loads(open(os.path.join(work, "train_summary.json")).read())["step"] == 2
+
+
+def test_init_from_qwen3vl_2b_resolves_to_the_2b_preset(tmp_path):
+    """Qwen3-VL-2B-Instruct's config.json and a tokenizer of the stock length (151669: its added tokens end
+    at ``</think>`` = 151668) resolve to exactly the ``qwen3vl-2b`` preset: no dimension differs, the intent
+    tokens land on the preset's ids inside the 151936-row table, and nothing grows. (No weights are read.)"""
+    from tokenizers import Tokenizer, models
+    from transformers import PreTrainedTokenizerFast
+
+    from mindvla_jax.hf import init as hfinit
+
+    text = dict(attention_bias=False, head_dim=128, hidden_act="silu", hidden_size=2048, intermediate_size=6144,
+                model_type="qwen3_vl_text", num_attention_heads=16, num_hidden_layers=28, num_key_value_heads=8,
+                rms_norm_eps=1e-6, rope_scaling=dict(mrope_interleaved=True, mrope_section=[24, 20, 20],
+                                                     rope_type="default"),
+                rope_theta=5000000, tie_word_embeddings=True, vocab_size=151936)
+    vision = dict(deepstack_visual_indexes=[5, 11, 17], depth=24, hidden_act="gelu_pytorch_tanh", hidden_size=1024,
+                  in_channels=3, intermediate_size=4096, model_type="qwen3_vl", num_heads=16,
+                  num_position_embeddings=2304, out_hidden_size=2048, patch_size=16, spatial_merge_size=2,
+                  temporal_patch_size=2)
+    with open(tmp_path / "config.json", "w") as f:
+        json.dump(dict(architectures=["Qwen3VLForConditionalGeneration"], model_type="qwen3_vl", text_config=text,
+                       vision_config=vision, tie_word_embeddings=True, image_token_id=151655,
+                       video_token_id=151656, vision_start_token_id=151652, vision_end_token_id=151653), f)
+    specials = {151643: prompt.PAD, 151644: prompt.ANSWER_START, 151645: prompt.EOS, 151652: prompt.VISION_START,
+                151653: prompt.VISION_END, 151655: prompt.IMAGE_PAD, 151656: prompt.VIDEO_PAD}
+    vocab = {specials.get(i, f"t{i}"): i for i in range(151669)}
+    tok = PreTrainedTokenizerFast(tokenizer_object=Tokenizer(models.WordLevel(vocab, unk_token="t0")),
+                                  pad_token=prompt.PAD, eos_token=prompt.EOS,
+                                  extra_special_tokens=list(specials.values()))
+    tok.save_pretrained(str(tmp_path))
+    preset = C.get_model_config("qwen3vl-2b")
+    res = hfinit.resolve(preset, str(tmp_path))
+    assert res.report["from_checkpoint"] == {} and res.report["vocab"]["model_rows"] == 151936
+    assert res.config.tokens.intent_token_ids == C.QWEN3VL_INTENT_TOKEN_IDS
+    assert res.config == preset
