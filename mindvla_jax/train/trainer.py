@@ -130,10 +130,11 @@ def check_batch(cfg, tcfg: TrainConfig, batch: dict) -> dict:
     ``window_spec`` present with its shape (this process's rows) and dtype. The compiled step would reject a
     wrong shape too, but as a positional argument mismatch; this names the field."""
     import chex
+    import jax
 
     from mindvla_jax.train.source import window_spec
 
-    rows = tcfg.batch_size // _process_count()
+    rows = tcfg.batch_size // jax.process_count()
     for name, (shape, dtype) in window_spec(cfg, rows, tcfg.frames_per_step).items():
         if name not in batch:
             raise ValueError(f"train batch is missing field `{name}` (expected {shape} {dtype})")
@@ -143,12 +144,6 @@ def check_batch(cfg, tcfg: TrainConfig, batch: dict) -> dict:
         except AssertionError as e:
             raise ValueError(f"train batch field `{name}`: {e}") from None
     return batch
-
-
-def _process_count() -> int:
-    import jax
-
-    return jax.process_count()
 
 
 def to_global(batch: dict, sharding):
