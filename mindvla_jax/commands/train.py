@@ -165,7 +165,7 @@ def resolve_init_from(tcfg: TrainConfig, hf_dir: str | None, workdir: Path, user
         if not os.path.isdir(hf_dir):  # a resume needs the config only; the weights are in the checkpoint
             return base, None
     res = hfinit.resolve(tcfg.model_config(), hf_dir, user_set)
-    tok_dir = workdir / "tokenizer"
+    tok_dir = workdir.resolve() / "tokenizer"  # absolute: the saved config is read from any directory
     out = tcfg.replace(model_overrides=model_overrides(get_model_config(tcfg.model), res.config),
                        init_from=os.path.abspath(hf_dir), tokenizer_dir=str(tok_dir))
     if out.model_config() != res.config:  # the overrides must rebuild the resolved model exactly
