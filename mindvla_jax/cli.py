@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
              "synthetic data (`data synth`), frame inspection (`data inspect`), statistics (`data stats`)"),
     "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`, `bench data`, `bench gpu`"),
     "config": ("mindvla_jax.commands.config", "print a model or training preset"),
+    "export": ("mindvla_jax.commands.export", "write a work directory's backbone as a Hugging Face Qwen3-VL directory"),
 }
 
 

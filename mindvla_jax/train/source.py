@@ -385,14 +385,18 @@ def window_spec(cfg: ModelConfig, batch: int, window: int) -> dict[str, tuple[tu
     return spec
 
 
-def check_windows(cfg: ModelConfig, batch: dict, window: int) -> None:
-    """Raise a ValueError naming the field if a window batch does not match the config's shapes."""
-    b = int(np.shape(batch["past_states"])[0])
+def check_windows(cfg: ModelConfig, batch: dict, window: int) -> dict:
+    """The train step's input contract (``window_spec``), checked with chex on the host: every field present
+    with its shape and dtype. Raises a ValueError naming the field; returns the batch."""
+    import chex
+
+    b = int(np.shape(batch["past_states"])[0]) if "past_states" in batch else 0
     for name, (shape, dtype) in window_spec(cfg, b, window).items():
         if name not in batch:
             raise ValueError(f"window batch is missing field `{name}` (expected {shape} {dtype})")
-        got = np.asarray(batch[name])
-        if tuple(got.shape) != shape:
-            raise ValueError(f"window batch field `{name}` has shape {tuple(got.shape)}, expected {shape}")
-        if got.dtype != np.dtype(dtype):
-            raise ValueError(f"window batch field `{name}` has dtype {got.dtype}, expected {dtype}")
+        try:
+            chex.assert_shape(batch[name], shape)
+            chex.assert_type(batch[name], np.dtype(dtype))
+        except AssertionError as e:
+            raise ValueError(f"window batch field `{name}`: {e}") from None
+    return batch

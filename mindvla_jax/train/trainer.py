@@ -44,6 +44,7 @@ from mindvla_jax.config import to_dict as model_to_dict
 from mindvla_jax.train.config import TrainConfig
 from mindvla_jax.train.config import to_dict as train_to_dict
 from mindvla_jax.train.data import make_source, tokenizer_dir
+from mindvla_jax.train.source import check_windows
 
 
 class NonFiniteLossError(RuntimeError):
@@ -216,14 +217,17 @@ def _assets(cfg, tcfg: TrainConfig, stats: dict) -> dict:
 # -------------------------------------------------------------------------------------------------- train
 def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = None, devices=None, source=None,
           stop_after: int | None = None, evaluate_fn=None, progress: bool = True,
-          compilation_cache: str | None = None) -> dict:
+          compilation_cache: str | None = None, init_params=None) -> dict:
     """Train (or resume) ``tcfg`` in ``workdir``. Returns a summary dict (also written to
     ``<workdir>/train_summary.json``).
 
     ``source`` replaces the configured data source (tests inject faults through it); ``stop_after`` ends
     this invocation after that many steps with a checkpoint, as a preemption would; ``evaluate_fn(state,
     step) -> dict`` is the evaluation hook (run every ``eval_every`` steps and after the last; the command
-    line builds it from :mod:`mindvla_jax.evaluation`, the trainer itself knows nothing of evaluation)."""
+    line builds it from :mod:`mindvla_jax.evaluation`, the trainer itself knows nothing of evaluation).
+    ``init_params(params) -> params`` replaces the fresh parameters of a run that restores nothing (``mindvla
+    train --init-from`` puts a Hugging Face checkpoint in, keeping shardings); such a run saves step 0 at
+    once, so a resume never initialises again."""
     import jax
 
     from mindvla_jax.train import state as S
@@ -245,6 +249,8 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         start, state, _ = restored
     else:
         state = init_fn(jax.random.PRNGKey(tcfg.seed))
+        if init_params is not None:  # the optimizer state (zero moments) does not depend on the values
+            state = {**state, "params": init_params(state["params"])}
         state = S.set_action_stats(state, compute_action_stats(tcfg, cfg), shardings)
         start = 0
     stats = {k: _host(v) for k, v in state["params"]["action_stats"].items()}
@@ -265,6 +271,9 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
         pass
 
     step, saved, reason = start, start if restored is not None else -1, "done"
+    if restored is None and init_params is not None:
+        ckpt.save(0, state, source, assets, tok_dir)
+        saved = 0
     compiled, compile_s = _compiled_step(tcfg, mesh)
     logger.message(f"compiled the train step in {compile_s:.1f} s")
     last_log_t, last_log_step = time.perf_counter(), start
@@ -286,12 +295,9 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
 
     try:
         while step < tcfg.steps:
-            local = next(source)
-            if step == start:  # a missing or misshapen field is named here, not deep inside the step
-                from mindvla_jax.train.source import check_windows
-
-                check_windows(cfg, local, tcfg.frames_per_step)
-            batch = to_global(local, bsh)
+            # the jit boundary's contract, on the host: a missing or misshapen field is named here, not as
+            # an argument mismatch deep inside the compiled step
+            batch = to_global(check_windows(cfg, next(source), tcfg.frames_per_step), bsh)
             state, metrics = compiled(state, batch, ST.step_rng(base_rng, step))
             step += 1
             logger.advance()
