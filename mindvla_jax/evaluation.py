@@ -75,13 +75,13 @@ def make_stream_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_sc
 
 def eval_streams(index, frame_step: int) -> list[tuple[int, np.ndarray]]:
     """Every (sequence number, positions) stream of ``index`` at ``frame_step``: one per offset in
-    ``[0, frame_step)``, so every frame is evaluated once, each with a memory history at the spacing the
-    model was trained with (frames ``frame_step`` apart), carried from its stream's first frame."""
+    ``[0, frame_step)`` of each gap-free run (``index.runs``; a sequence without missing frames is one run),
+    so every frame is evaluated once, each with a memory history at the spacing the model was trained with
+    (frames ``frame_step`` apart) carried from its stream's first frame and never across missing frames."""
     out = []
-    for q, info in enumerate(index.sequences):
-        n = len(info.names)
-        for off in range(min(frame_step, n)):
-            out.append((q, np.arange(off, n, frame_step)))
+    for q, a, b in index.runs:
+        for off in range(min(frame_step, b - a)):
+            out.append((q, np.arange(a + off, b, frame_step)))
     return out
 
 

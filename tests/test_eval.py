@@ -40,12 +40,14 @@ def test_settings_default_to_the_checkpoints_action_config_and_the_orderings_int
         evaluation.resolve_settings(cfg, "sideways")
 
 
-def test_every_frame_is_in_exactly_one_stream():
+def test_every_frame_is_in_exactly_one_stream_and_none_crosses_a_gap():
     seqs = [types.SimpleNamespace(names=[f"s{q}-{i}" for i in range(n)]) for q, n in enumerate((7, 1, 4))]
-    streams = evaluation.eval_streams(types.SimpleNamespace(sequences=seqs), frame_step=3)
+    runs = [(0, 0, 4), (0, 4, 7), (1, 0, 1), (2, 0, 4)]  # sequence 0 has frames missing after position 3
+    streams = evaluation.eval_streams(types.SimpleNamespace(sequences=seqs, runs=runs), frame_step=3)
     seen = [seqs[q].names[i] for q, pos in streams for i in pos]
     assert sorted(seen) == sorted(n for s in seqs for n in s.names) and len(seen) == len(set(seen))
     assert all(np.all(np.diff(pos) == 3) for _, pos in streams)
+    assert not any(q == 0 and pos.min() < 4 <= pos.max() for q, pos in streams)
 
 
 # -------------------------------------------------------------------------------------------- end to end

@@ -140,6 +140,23 @@ def test_windows_never_bridge_a_gap(tmp_path):
     assert info.runs.tolist() == [[0, 5], [5, 10]] and index.summary()["gaps"] == 1
     got = [list(info.frame_index[p]) for _, p in index.windows]
     assert got == [[0, 1, 2], [1, 2, 3], [2, 3, 4], [7, 8, 9], [8, 9, 10], [9, 10, 11]]
+    assert index.runs == [(0, 0, 5), (0, 5, 10)]
+    # Training streams the runs: a row never carries its memory over the missing frames (it resets instead).
+    from mindvla_jax.config import DataConfig, get_model_config
+    from mindvla_jax.train.source import StreamSource
+
+    cfg = get_model_config("tiny")
+    src = StreamSource(tmp_path, cfg, DataConfig(window=2, stride=2, batch_size=1, seed=0, shuffle=False,
+                                                 cameras=("FRONT",)), None, global_batch=1)
+    frames_seen = []
+    for _ in range(6):
+        b = next(src)
+        t = b["time"][0][b["valid"][0]]
+        if not b["reset"][0] and frames_seen:
+            t = np.concatenate([[frames_seen[-1]], t])
+        assert np.all(np.diff(t) < 0.75), t  # consecutive frames 0.5 s apart, never the 1.5 s jump
+        frames_seen += list(b["time"][0][b["valid"][0]])
+    assert len(set(np.round(frames_seen, 3))) == 10  # both runs were streamed, every frame once per pass
     # A jump in time without a jump in the index is a gap too.
     t = np.array([0, 0.1, 0.2, 0.3, 0.7, 0.8])
     assert streams.contiguous_runs(np.arange(6), t).tolist() == [[0, 4], [4, 6]]

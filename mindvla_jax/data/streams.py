@@ -535,6 +535,12 @@ class WindowIndex:
         state.pop("_tables", None)
         return state
 
+    @property
+    def runs(self) -> list[tuple[int, int, int]]:
+        """Every gap-free run of every sequence as ``(sequence number, start, stop)`` positions: the units a
+        stream (training's :class:`StreamSchedule`, evaluation's streams) follows without a reset."""
+        return [(q, int(a), int(b)) for q, info in enumerate(self.sequences) for a, b in info.runs]
+
     def __len__(self) -> int:
         return len(self.windows)
 

@@ -212,7 +212,10 @@ class StepLoader:
 
         step, j = divmod(int(k), self.rows)
         entry = self._plan_of(step)[j]
-        sample = self.decode.map(self.windows.window_at(entry["sequence"], entry["positions"]))
+        # the schedule streams gap-free runs (a row's memory never bridges missing frames): run -> sequence
+        seq, first, _ = self.windows.index.runs[entry["sequence"]]
+        positions = np.where(entry["positions"] >= 0, entry["positions"] + first, -1)
+        sample = self.decode.map(self.windows.window_at(seq, positions))
         # The prompt's randomness is keyed by (seed, step, row): the same in whichever process decodes it.
         sample = self.prompt.random_map(sample, np.random.default_rng([self.seed, step, entry["row"]]))
         # (without a prompt encoder the text ids are absent: ``mindvla bench data`` on data with no tokenizer)
@@ -276,7 +279,9 @@ class StreamSource(Iterator[dict]):
         if not index.sequences:
             raise ValueError(f"no sequences in {data_dir}")
         local = global_batch // process_count
-        make_schedule = functools.partial(StreamSchedule, [len(q.names) for q in index.sequences], global_batch,
+        # One stream per gap-free run of a sequence (``WindowIndex.runs``): where frames are missing, the row's
+        # memory channel is reset rather than carried across the gap.
+        make_schedule = functools.partial(StreamSchedule, [b - a for _, a, b in index.runs], global_batch,
                                           data_cfg.window, index.frame_step, seed=data_cfg.seed,
                                           rows=range(process_index * local, (process_index + 1) * local),
                                           shuffle=data_cfg.shuffle)
@@ -290,7 +295,8 @@ class StreamSource(Iterator[dict]):
                                  pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode), self.seed, local)
         self.workers = pipeline.resolve_workers(data_cfg.worker_count if workers is None else workers, self.windows)
         self.threads, self.prefetch = max(1, threads), max(1, prefetch)
-        self.sequence_ids = [q.sequence_id for q in index.sequences]
+        self.sequence_ids = [index.sequences[q].sequence_id if a == 0 else f"{index.sequences[q].sequence_id}@{a}"
+                             for q, a, _ in index.runs]
         self.index_skips = list(getattr(index, "skips", []))
         self.decode_skips: dict[tuple[str, str, str], object] = {}
         self.decoded_by: set[int] = set()  # pids that decoded the batches read so far (tests, benchmarks)
