@@ -18,7 +18,7 @@ import pytest
 
 from _wod_fixtures import WORDS, make_sequence
 from mindvla_jax import evaluation
-from mindvla_jax.config import ORDERINGS, get_model_config
+from mindvla_jax.config import get_model_config
 
 CFG = get_model_config("tiny")
 
@@ -121,8 +121,10 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     assert step < tcfg.steps
 
     # every ordering, the checkpoint's action config unless a flag overrides it
+    # (action_first reads answers and trajectories exactly as vqa_first does; its sampler is tested in
+    # test_model, so one compile less here)
     docs = {}
-    for ordering in ORDERINGS:
+    for ordering in ("vqa_first", "vqa_only", "action_only"):
         extra = ["--euler-steps", "1"] if ordering == "action_only" else []
         assert eval_cmd.cli(["--workdir", str(work), "--step", str(step), "--ordering", ordering] + extra) == 0
         out = work / "eval" / "val" / f"step_{step}"
