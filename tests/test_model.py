@@ -572,3 +572,14 @@ def test_logged_velocities_are_used_where_present():
               "has_future_vel": np.array([[True], [False]])}
     m = action_moments([window])
     np.testing.assert_allclose(m[1:7], mixed.reshape(-1, 6).sum(0), rtol=1e-5)
+
+
+def test_predicted_intent_without_intent_token_ids_is_an_error():
+    """A config with no intent token ids cannot read the predicted intent: an error, not unconditional CFG
+    on every frame (what the 2B preset silently did before it had ids)."""
+    no_ids = CFG.replace(tokens=dataclasses.replace(CFG.tokens, intent_token_ids=()))
+    batch = {"past_states": np.zeros((2, 16, 6), np.float32)}
+    predicted = jnp.zeros((2,), jnp.int32)
+    assert sampling._select_intent(CFG, batch, "predicted", predicted) is predicted
+    with pytest.raises(ValueError, match="intent_token_ids"):
+        sampling._select_intent(no_ids, batch, "predicted", predicted)

@@ -287,3 +287,16 @@ def test_intrinsics_scale_with_the_jpegs_own_size():
                                                         k[3] * 12 / 24], rtol=1e-6)
     np.testing.assert_allclose(s["intrinsics"][0, 4:], k[4:], rtol=1e-6)
     assert s["images"].shape == (1, 12, 10, 3)
+
+
+def test_format_errors_cross_process_boundaries_intact():
+    """Errors raised in a grain worker are pickled back to the training process: class, fields and message
+    survive (a plain ValueError subclass with a 3-argument __init__ would arrive as a TypeError)."""
+    import pickle
+
+    from mindvla_jax.data.tfrecord import CorruptRecordError
+
+    for e in (wod.FrameFormatError("s.tfrecord:12", "frame.images[FRONT]", "cannot decode JPEG"),
+              CorruptRecordError("s.tfrecord", 12, "data crc mismatch")):
+        back = pickle.loads(pickle.dumps(e))
+        assert type(back) is type(e) and str(back) == str(e) and vars(back) == vars(e)

@@ -49,6 +49,9 @@ class CorruptRecordError(IOError):
         self.reason = reason
         super().__init__(f"{self.path}: corrupt TFRecord record at byte offset {self.offset}: {reason}")
 
+    def __reduce__(self):  # picklable with its fields (grain worker processes)
+        return type(self), (self.path, self.offset, self.reason)
+
 
 @dataclasses.dataclass
 class ReadStats:

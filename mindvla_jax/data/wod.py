@@ -49,8 +49,11 @@ class FrameFormatError(ValueError):
     """A frame is missing a required field or holds a value of the wrong shape, range or kind."""
 
     def __init__(self, source: str, field: str, msg: str):
-        self.source, self.field = source, field
+        self.source, self.field, self.msg = source, field, msg
         super().__init__(f"{source}: field `{field}`: {msg}")
+
+    def __reduce__(self):  # picklable with its fields, so it crosses from a grain worker process unchanged
+        return type(self), (self.source, self.field, self.msg)
 
 
 def parse_frame_name(name: str, source: str = "<frame>") -> tuple[str, int]:

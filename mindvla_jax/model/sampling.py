@@ -134,6 +134,9 @@ def _select_intent(cfg, batch, intent_source, predicted=None):
         if predicted is None:
             raise ValueError("intent_source='predicted' needs an ordering that decodes the answer before the "
                              "action (vqa_first)")
+        if not cfg.tokens.intent_token_ids:  # else every frame would silently fall back to unconditional
+            raise ValueError("intent_source='predicted' needs tokens.intent_token_ids, which this config does "
+                             "not set (mindvla train --init-from resolves them from the tokenizer)")
         return predicted
     raise ValueError(f"unknown intent_source {intent_source!r}; choose one of {INTENT_SOURCES}")
 
