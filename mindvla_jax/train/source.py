@@ -135,34 +135,24 @@ class RandomSource(Iterator[dict]):
         self.index = int(state["index"])
 
 
-def _error_to_json(e: BaseException) -> str:
-    """An exception as data. Exceptions with their own ``__init__`` signature (``FrameFormatError(source,
-    field, msg)``, ``CorruptRecordError``) do not survive grain's pickling from a worker process (the copy is
-    rebuilt from ``args`` alone and fails with a TypeError that hides the real error), so a row carries its
-    error as JSON and :func:`_error_from_json` raises the same class with the same message and attributes in
-    the training process, at the step that needed the row."""
-    import json
+def _error_as_data(e: BaseException) -> np.ndarray:
+    """An exception as a uint8 array that rides in the row, so the training process raises it at the step
+    that needed the row (not when a worker happens to decode it ahead). The data errors pickle with their
+    fields (``FrameFormatError.__reduce__``, ``CorruptRecordError.__reduce__``); anything that does not pickle
+    keeps its class name and message."""
+    import pickle
 
-    attrs = {k: v for k, v in vars(e).items() if isinstance(v, (str, int, float, bool, type(None)))}
-    return json.dumps({"module": type(e).__module__, "qualname": type(e).__qualname__, "message": str(e),
-                       "attrs": attrs})
-
-
-def _error_from_json(text) -> BaseException:
-    import importlib
-    import json
-
-    d = json.loads(str(text))
     try:
-        cls = importlib.import_module(d["module"])
-        for part in d["qualname"].split("."):
-            cls = getattr(cls, part)
-        err = cls.__new__(cls)
-        BaseException.__init__(err, d["message"])
-        err.__dict__.update(d["attrs"])
-    except Exception:  # noqa: BLE001 -- a class that cannot be rebuilt: keep the message
-        err = RuntimeError(f"{d['qualname']}: {d['message']}")
-    return err
+        data = pickle.dumps(e)
+    except Exception:  # noqa: BLE001 -- an exception that cannot be pickled: keep what it said
+        data = pickle.dumps(RuntimeError(f"{type(e).__qualname__}: {e}"))
+    return np.frombuffer(data, np.uint8)
+
+
+def _error_from_data(data: np.ndarray) -> BaseException:
+    import pickle
+
+    return pickle.loads(np.asarray(data, np.uint8).tobytes())
 
 
 class StepLoader:
@@ -205,7 +195,7 @@ class StepLoader:
         try:
             return self._row(k)
         except Exception as e:  # noqa: BLE001 -- carried to the training process and raised there
-            return {"error": np.asarray(_error_to_json(e)), "element": np.int64(k)}
+            return {"error": _error_as_data(e), "element": np.int64(k)}
 
     def _row(self, k: int) -> dict:
         import os
@@ -328,7 +318,7 @@ class StreamSource(Iterator[dict]):
             self.it = self._iterator(self.next_step)
         batch = dict(next(self.it))
         if "error" in batch:
-            raise _error_from_json(batch["error"])
+            raise _error_from_data(batch["error"])
         self.decoded_by.update(int(p) for p in batch.pop("decoded_by"))
         for s in batch_skips(batch.pop("skipped")):
             self.decode_skips.setdefault((s.shard, s.source, s.reason), s)
