@@ -256,7 +256,9 @@ class DataConfig:
     shuffle: bool = True
     seed: int = 0
     num_epochs: int | None = None  # None = repeat forever
-    qa_mode: str = "driving"       # "driving" (driving question) | "random" (any sidecar QA pair, seeded)
+    # "driving" (driving question) | "random" (any sidecar QA pair, seeded) | "mixed" (driving for half the
+    # frames, a grounded question otherwise: data.pipeline.choose_qa)
+    qa_mode: str = "driving"
     on_corrupt: str = "raise"      # "raise" | "skip" (drop and count corrupt records)
     # Decode worker processes (grain ``mp_prefetch``); 0 = decode on a prefetch thread of the reading process;
     # None = auto (``data.pipeline.resolve_workers``): none for small JPEGs (synthetic), half the cores for real shards.
@@ -273,8 +275,8 @@ class DataConfig:
                f"must be None (auto) or >= 0, got {self.worker_count}")
         _check(self.num_epochs is None or self.num_epochs >= 1, "data.num_epochs",
                f"must be None or >= 1, got {self.num_epochs}")
-        _check(self.qa_mode in ("driving", "random"), "data.qa_mode",
-               f"must be 'driving' or 'random', got {self.qa_mode!r}")
+        _check(self.qa_mode in ("driving", "random", "mixed"), "data.qa_mode",
+               f"must be 'driving', 'random' or 'mixed', got {self.qa_mode!r}")
         _check(self.on_corrupt in ("raise", "skip"), "data.on_corrupt",
                f"must be 'raise' or 'skip', got {self.on_corrupt!r}")
         _check(len(set(self.cameras)) == len(self.cameras), "data.cameras", f"duplicates in {self.cameras}")
@@ -354,7 +356,10 @@ def _synth_tiny() -> ModelConfig:
     vision = VisionConfig(depth=2, hidden_size=64, intermediate_size=128, num_heads=2, patch_size=8,
                           out_hidden_size=128, num_position_embeddings=64, deepstack_visual_indexes=(0,),
                           frozen=False)
-    tokens = TokenConfig(num_views=3, image_size=(48, 64), question_len=16, answer_len=12,
+    # All 8 WOD cameras at 32 x 48 (6 merged tokens a view, 64 vision tokens): 1.26x the matmul FLOPs of the
+    # former 3 views at 48 x 64 (9.5 vs 7.6 GFLOP a step, jaxpr count), where 8 views at 48 x 64 cost 2.05x
+    # and would not fit the main job's 20 minutes (docs/training.md, "Main job budget").
+    tokens = TokenConfig(num_views=8, image_size=(32, 48), question_len=16, answer_len=12,
                          vision_start_id=1, vision_end_id=2, image_pad_id=3, answer_start_id=4, eos_id=5,
                          pad_id=0, intent_token_ids=(6, 7, 8))
     return ModelConfig(

@@ -394,3 +394,24 @@ def test_submission_roundtrip(tmp_path):
         write_submission(tmp_path / "x.tar.gz", {"a-1": np.zeros((19, 2))}, info)
     with pytest.raises(SubmissionError, match="num_model_parameters"):
         write_submission(tmp_path / "x.tar.gz", preds, dataclasses.replace(info, num_model_parameters="2 billion"))
+
+
+def test_mixed_qa_keeps_the_driving_question_for_about_half_the_frames():
+    cands = [(DRIVING_QUESTION, "<d> keep the lane."), ("is the light red ?", "<d> no."),
+             ("is there a pedestrian ?", "<d> yes.")]
+    rng = np.random.default_rng(0)
+    picks = [pipeline.choose_qa(cands, 1, "mixed", rng)[0] for _ in range(2000)]
+    share = np.mean([q == DRIVING_QUESTION for q in picks])
+    assert abs(share - pipeline.MIXED_DRIVING_SHARE) < 0.04, share
+    grounded = [q for q in picks if q != DRIVING_QUESTION]
+    assert abs(np.mean([q == "is the light red ?" for q in grounded]) - 0.5) < 0.05
+    # a frame with only the driving pair, or none, keeps the driving question
+    assert pipeline.choose_qa(cands[:1], 1, "mixed", rng)[0] == DRIVING_QUESTION
+    assert pipeline.choose_qa([], 2, "mixed", rng)[0] == DRIVING_QUESTION
+
+
+def test_evaluation_splits_ask_the_driving_question_whatever_the_training_mix():
+    from mindvla_jax.train.config import get_train_config
+    tcfg = get_train_config("synth-tiny").replace(qa_mode="mixed")
+    assert tcfg.data_config("train").qa_mode == "mixed"
+    assert tcfg.data_config("val").qa_mode == "driving" and tcfg.data_config("test").qa_mode == "driving"

@@ -41,7 +41,10 @@ from mindvla_jax.data.skips import BAD_JPEG, INVALID_FRAME, Skip
 from mindvla_jax.data.streams import WindowIndex, frames_dir
 from mindvla_jax.data.wod import FrameFormatError, camera_ids, decode_frame, frame_to_sample
 
-QA_MODES = ("driving", "random")
+QA_MODES = ("driving", "random", "mixed")
+# "mixed": the share of frames that keep the driving question (the deployed question, which the action is
+# conditioned on in vqa_first); the rest ask one of the frame's grounded questions.
+MIXED_DRIVING_SHARE = 0.5
 
 
 class WindowSource:
@@ -220,9 +223,16 @@ def choose_qa(candidates: Sequence[tuple[str, str]], intent: int, mode: str,
               rng: np.random.Generator | None) -> tuple[str, str | None]:
     """One (question, answer) for a frame. ``"driving"``: the sidecar's driving-question pair if any, else the
     templated driving answer for the WOD intent (None for UNKNOWN). ``"random"``: a uniformly chosen sidecar pair
-    (the driving default when there is none)."""
+    (the driving default when there is none). ``"mixed"``: the driving pair for a share
+    :data:`MIXED_DRIVING_SHARE` of the frames, otherwise a uniformly chosen grounded (non-driving) pair; so the
+    grounded questions (light, lead vehicle, sign, pedestrian, ...) are trained while the deployed question,
+    which conditions the action in ``vqa_first``, keeps half of the frames."""
     if mode == "random" and candidates:
         return candidates[int(rng.integers(len(candidates)))]
+    if mode == "mixed" and candidates:
+        grounded = [c for c in candidates if c[0] != DRIVING_QUESTION]
+        if grounded and rng.uniform() >= MIXED_DRIVING_SHARE:
+            return grounded[int(rng.integers(len(grounded)))]
     for q, a in candidates:
         if q == DRIVING_QUESTION:
             return q, a
@@ -230,7 +240,7 @@ def choose_qa(candidates: Sequence[tuple[str, str]], intent: int, mode: str,
 
 
 class EncodePrompt(grain.transforms.RandomMap):
-    """Choose a QA pair per frame (seeded RNG for ``qa_mode="random"``), keep the strings as metadata, and
+    """Choose a QA pair per frame (seeded RNG for ``qa_mode="random"`` and ``"mixed"``), keep the strings as metadata, and
     tokenise them with the passed :class:`PromptEncoder` (text ids are left out when it is None)."""
 
     def __init__(self, encoder: PromptEncoder | None, qa_mode: str = "driving"):

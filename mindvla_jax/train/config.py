@@ -139,12 +139,15 @@ class TrainConfig:
     def data_config(self, split: str = "train", batch_size: int | None = None) -> DataConfig:
         """The pipeline's DataConfig; ``batch_size`` is per process. Training repeats forever, shuffled; its
         window is the frames of one step, read ``frame_step_s`` apart (evaluation streams whole sequences at
-        the same spacing)."""
+        the same spacing). The QA mix (``qa_mode``) is a training choice: every other split asks the driving
+        question, the one deployed, so the action a ``vqa_first`` evaluation scores is conditioned as at
+        deployment (the grounded questions are scored by their own language pass)."""
         train = split == "train"
         f = self.frames_per_step
         return DataConfig(window=f, stride=f, frame_step_s=self.frame_step_s,
                           batch_size=batch_size or self.batch_size, drop_remainder=train, shuffle=train,
-                          seed=self.seed, num_epochs=None if train else 1, qa_mode=self.qa_mode,
+                          seed=self.seed, num_epochs=None if train else 1,
+                          qa_mode=self.qa_mode if train else "driving",
                           worker_count=self.data_workers, on_corrupt=self.on_corrupt)
 
     def model_config(self) -> ModelConfig:
@@ -227,6 +230,7 @@ def _synth_tiny() -> TrainConfig:
     # reaches later frames only by being re-written, which the carried state lets training learn.
     return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
                        batch_size=8, window=2, frame_step_s=1.0, steps=2000, lr=1e-3, warmup_steps=100,
+                       qa_mode="mixed",
                        stats_windows=256, log_every=10, checkpoint_every=250, eval_every=0, eval_sequences=8)
 
 
