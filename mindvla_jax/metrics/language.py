@@ -113,40 +113,61 @@ def _ngrams(tokens: Sequence[str], n: int) -> Counter:
     return Counter(tuple(tokens[i:i + n]) for i in range(len(tokens) - n + 1))
 
 
-def corpus_bleu(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]], *, n: int = 4,
-                tokenized: bool = False) -> list[float]:
-    """Corpus BLEU-1..n, pycocoevalcap semantics (module doc). ``references[i]`` is one string or a list.
+def bleu_counts(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]], *, n: int = 4,
+                tokenized: bool = False) -> np.ndarray:
+    """Per-frame sufficient statistics of corpus BLEU-1..n, ``[F, 2 + 2 n]``: hypothesis length, closest
+    reference length (ties -> the shorter), clipped matches of each order, hypothesis n-grams of each order.
 
-    ``tokenized``: inputs are already token lists (hypotheses[i] a list, references[i] a list of lists).
-    Returns [BLEU-1, ..., BLEU-n].
-    """
+    Why: corpus BLEU is not a mean of sentence scores, it is a function of these counts summed over the
+    corpus (:func:`bleu_from_counts`). Keeping them per frame lets any frame subset (a probe, a question type)
+    and every bootstrap replicate (:meth:`mindvla_jax.metrics.bootstrap.Resampler.ratio`) be scored by summing
+    rows, without re-tokenising."""
     if len(hypotheses) != len(references):
-        raise ValueError(f"corpus_bleu: {len(hypotheses)} hypotheses but {len(references)} reference sets")
+        raise ValueError(f"bleu_counts: {len(hypotheses)} hypotheses but {len(references)} reference sets")
     if tokenized:
         hyps = [list(h) for h in hypotheses]
         refs = [[list(r) for r in rs] for rs in references]
     else:
         hyps = [tokenize(h) for h in hypotheses]
         refs = [[tokenize(r) for r in rs] for rs in _as_refs(references)]
-    correct, guess = [0] * n, [0] * n
-    hyp_len = ref_len = 0
-    for h, rs in zip(hyps, refs):
-        hyp_len += len(h)
-        ref_len += min((abs(len(r) - len(h)), len(r)) for r in rs)[1]
+    out = np.zeros((len(hyps), 2 + 2 * n), np.float64)
+    for i, (h, rs) in enumerate(zip(hyps, refs)):
+        out[i, 0] = len(h)
+        out[i, 1] = min((abs(len(r) - len(h)), len(r)) for r in rs)[1]
         for k in range(1, n + 1):
             counts = _ngrams(h, k)
             max_ref = Counter()
             for r in rs:
                 max_ref |= _ngrams(r, k)
-            correct[k - 1] += sum(min(c, max_ref[g]) for g, c in counts.items())
-            guess[k - 1] += max(0, len(h) - k + 1)
-    ratio = (hyp_len + _TINY) / (ref_len + _SMALL)
+            out[i, 1 + k] = sum(min(c, max_ref[g]) for g, c in counts.items())
+            out[i, 1 + n + k] = max(0, len(h) - k + 1)
+    return out
+
+
+def bleu_from_counts(totals, *, n: int = 4) -> list[float]:
+    """Corpus BLEU-1..n from summed :func:`bleu_counts` rows ``[2 + 2 n]`` (pycocoevalcap's epsilons and
+    brevity penalty, module doc)."""
+    t = np.asarray(totals, np.float64).reshape(-1)
+    if t.shape[0] != 2 + 2 * n:
+        raise ValueError(f"bleu_from_counts: expected {2 + 2 * n} totals for BLEU-{n}, got {t.shape[0]}")
+    ratio = (t[0] + _TINY) / (t[1] + _SMALL)
     bp = math.exp(1 - 1 / ratio) if ratio < 1 else 1.0
     scores, prod = [], 1.0
     for k in range(n):
-        prod *= (correct[k] + _TINY) / (guess[k] + _SMALL)
+        prod *= (t[2 + k] + _TINY) / (t[2 + n + k] + _SMALL)
         scores.append(bp * prod ** (1.0 / (k + 1)))
     return scores
+
+
+def corpus_bleu(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]], *, n: int = 4,
+                tokenized: bool = False) -> list[float]:
+    """Corpus BLEU-1..n, pycocoevalcap semantics (module doc). ``references[i]`` is one string or a list.
+
+    ``tokenized``: inputs are already token lists (hypotheses[i] a list, references[i] a list of lists).
+    Returns [BLEU-1, ..., BLEU-n]: :func:`bleu_from_counts` of the summed :func:`bleu_counts`.
+    """
+    counts = bleu_counts(hypotheses, references, n=n, tokenized=tokenized)
+    return bleu_from_counts(counts.sum(0), n=n)
 
 
 def bleu4(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]]) -> float:
@@ -198,25 +219,41 @@ def mean_rouge_l(hypotheses: Sequence[str], references: Sequence[str | Sequence[
     return float(np.mean([rouge_l(h, r, beta=beta) for h, r in zip(hypotheses, refs)]))
 
 
+def language_frames(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]]) -> dict:
+    """Per-frame language statistics on answer words: ``scored`` [F] (the reference has answer words),
+    ``bleu_counts`` [F, 10] (:func:`bleu_counts`, zero rows where not scored), ``rouge_l`` [F] (NaN where not
+    scored). :func:`language_metrics` is their corpus summary; a bootstrap or a subset sums the same rows."""
+    if len(hypotheses) != len(references):
+        raise ValueError(f"language_metrics: {len(hypotheses)} hypotheses but {len(references)} reference sets")
+    f = len(hypotheses)
+    scored = np.zeros(f, bool)
+    counts = np.zeros((f, 10), np.float64)
+    rouge = np.full(f, np.nan)
+    for i, (h, rs) in enumerate(zip(hypotheses, references)):
+        rs = [answer_words(r) for r in ([rs] if isinstance(rs, str) else list(rs))]
+        toks = [tokenize(r) for r in rs]
+        toks = [t for t in toks if t]
+        if not toks:
+            continue
+        hyp = tokenize(answer_words(h or ""))
+        scored[i] = True
+        counts[i] = bleu_counts([hyp], [toks], tokenized=True)[0]
+        rouge[i] = rouge_l(hyp, toks, tokenized=True)
+    return {"scored": scored, "bleu_counts": counts, "rouge_l": rouge}
+
+
 def language_metrics(hypotheses: Sequence[str], references: Sequence[str | Sequence[str]]) -> dict:
     """BLEU-4 and ROUGE-L of answers on their words only, over the frames that have a reference.
 
     Special tokens (the intent token) are removed from hypotheses and references (:func:`answer_words`); a
     frame whose references are all empty after that is left out. Returns ``bleu4``, ``rouge_l`` (NaN when no
     frame is left), ``num_language`` (frames scored) and ``num_no_reference`` (frames left out)."""
-    if len(hypotheses) != len(references):
-        raise ValueError(f"language_metrics: {len(hypotheses)} hypotheses but {len(references)} reference sets")
-    hyps, refs, missing = [], [], 0
-    for h, rs in zip(hypotheses, references):
-        rs = [answer_words(r) for r in ([rs] if isinstance(rs, str) else list(rs))]
-        rs = [r for r in rs if tokenize(r)]
-        if not rs:
-            missing += 1
-            continue
-        hyps.append(answer_words(h or ""))
-        refs.append(rs)
-    return {"bleu4": bleu4(hyps, refs) if hyps else float("nan"),
-            "rouge_l": mean_rouge_l(hyps, refs), "num_language": len(hyps), "num_no_reference": missing}
+    per = language_frames(hypotheses, references)
+    m = per["scored"]
+    n = int(m.sum())
+    return {"bleu4": bleu_from_counts(per["bleu_counts"][m].sum(0))[3] if n else float("nan"),
+            "rouge_l": float(per["rouge_l"][m].mean()) if n else float("nan"),
+            "num_language": n, "num_no_reference": len(m) - n}
 
 
 def intent_accuracy(pred, gt, ignore: Sequence = (), mask=None) -> float:

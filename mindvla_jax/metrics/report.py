@@ -18,6 +18,23 @@ L B/R                   frames whose reference answer has words (intent token re
 Intent acc              frames with a prediction and a label outside ``intent_ignore``               ``num_intent``
 N                       every frame                                                                  ``num_frames``
 ======================  ==========================================================================  ================
+
+Intervals. With ``replicates > 0`` every row (the overall one, every cluster, "no cluster", every probe)
+gets an ``intervals`` dict: for each metric of :data:`INTERVAL_METRICS` that the row has frames for, a 95 %
+percentile interval ``{"value", "lo", "hi", "half_width", "se"}`` from the shared cluster-stratified
+bootstrap over sequences (:mod:`mindvla_jax.metrics.bootstrap`). Each statistic is bootstrapped the way its
+point value is defined, over the same frames: corpus BLEU-4 from the summed per-frame n-gram counts
+(:meth:`~mindvla_jax.metrics.bootstrap.Resampler.ratio`), ROUGE-L, ADE/FDE, the trust-region rate, the
+per-horizon scores and intent accuracy as frame means over their frame sets, RFS as the cluster mean on the
+overall row and as the frame mean on sub-rows. The bootstrap settings (replicates, seed, strata) are in the
+top row's ``bootstrap`` dict. :func:`replicate_rows` returns the raw ``(point, replicates)`` pairs, which is
+what a paired comparison of two runs on the same frames needs (``mindvla compare``). The sequence-level
+ADEs (``seq_*``) have no interval.
+
+Strata. The leaderboard's clusters are per sequence on WOD; a label sidecar may still name a cluster on
+some frames of a sequence only. A sequence's stratum is therefore the set of clusters its frames carry
+(``"cruise"``, ``"cruise|"`` for a sequence with clustered and unclustered frames, ``""`` for none), so the
+resampling stays over whole sequences whatever the labels say.
 """
 
 from __future__ import annotations
@@ -28,6 +45,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from mindvla_jax.metrics import ade as A
+from mindvla_jax.metrics import bootstrap as B
 from mindvla_jax.metrics import language as L
 from mindvla_jax.metrics.rfs import HORIZONS_S, dataset_rfs, rater_feedback_score
 
@@ -39,6 +57,9 @@ FRAME_SETS = {"rfs": "num_clustered", "rfs_frame_mean": "num_rated", "trust_regi
               "matched_ade_3s": "num_rated", "matched_ade_5s": "num_rated", "top_rater_ade_3s": "num_rated",
               "top_rater_ade_5s": "num_rated", "min_rater_ade_3s": "num_rated", "min_rater_ade_5s": "num_rated",
               "bleu4": "num_language", "rouge_l": "num_language", "intent_acc": "num_intent"}
+# Every metric that gets a bootstrap interval: the FRAME_SETS columns and the FDEs beside their ADEs.
+INTERVAL_METRICS = tuple(FRAME_SETS) + tuple(f"{n}_fde_{h}s" for n in ("gt", "matched", "top_rater", "min_rater")
+                                             for h in HORIZONS_S)
 
 
 def _has_cluster(clusters) -> np.ndarray:
@@ -125,18 +146,36 @@ def _subset(per, mask, clusters) -> dict:
     return out
 
 
-def _language(frames, mask, intent_ignore) -> dict:
+def _language_frames(frames, intent_ignore) -> dict:
+    """Per-frame language and intent statistics, computed once for every row (tokenising is the slow part):
+    :func:`language.language_frames` plus ``intent_correct`` [B] and ``intent_known`` [B]."""
+    out = {}
+    if frames.get("answer_pred") is not None and frames.get("answer_ref") is not None:
+        out.update(L.language_frames(list(frames["answer_pred"]), list(frames["answer_ref"])))
+    if frames.get("intent_pred") is not None and frames.get("intent_gt") is not None:
+        gt = np.asarray(frames["intent_gt"]).reshape(-1)
+        pred = np.asarray(frames["intent_pred"]).reshape(-1)
+        if pred.shape != gt.shape:
+            raise ValueError(f"compute_metrics: intent_pred has {pred.shape[0]} frames, intent_gt {gt.shape[0]}")
+        out["intent_known"] = ~np.isin(gt, np.asarray(list(intent_ignore), dtype=gt.dtype))
+        out["intent_correct"] = (pred == gt).astype(np.float64)
+    return out
+
+
+def _language(lang, mask) -> dict:
     """BLEU-4 / ROUGE-L on answer words over the frames with a reference (:func:`language.language_metrics`),
     intent accuracy over the frames with a known label."""
     out = {}
-    if frames.get("answer_pred") is not None and frames.get("answer_ref") is not None:
-        hyps = [h for h, m in zip(frames["answer_pred"], mask) if m]
-        refs = [r for r, m in zip(frames["answer_ref"], mask) if m]
-        out.update(L.language_metrics(hyps, refs))
-    if frames.get("intent_pred") is not None and frames.get("intent_gt") is not None:
-        gt = np.asarray(frames["intent_gt"]).reshape(-1)
-        known = np.asarray(mask, bool) & ~np.isin(gt, np.asarray(list(intent_ignore), dtype=gt.dtype))
-        out["intent_acc"] = L.intent_accuracy(frames["intent_pred"], gt, mask=known)
+    mask = np.asarray(mask, bool)
+    if "scored" in lang:
+        m = lang["scored"] & mask
+        n = int(m.sum())
+        out.update(bleu4=L.bleu_from_counts(lang["bleu_counts"][m].sum(0))[3] if n else float("nan"),
+                   rouge_l=float(lang["rouge_l"][m].mean()) if n else float("nan"),
+                   num_language=n, num_no_reference=int(mask.sum()) - n)
+    if "intent_known" in lang:
+        known = lang["intent_known"] & mask
+        out["intent_acc"] = _mean(lang["intent_correct"], known)
         out["num_intent"] = int(known.sum())
     return out
 
@@ -166,7 +205,7 @@ def _sequences(pred, frames, clip_interval_s) -> dict:
 
 
 def compute_metrics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,),
-                    sequence_clip_interval_s: float | None = 4.0) -> dict:
+                    sequence_clip_interval_s: float | None = 4.0, replicates: int = 0, seed: int = 0) -> dict:
     """The full metrics dict for B frames, one prediction each.
 
     ``frames`` keys (arrays over B frames; optional ones may be missing or None):
@@ -191,7 +230,49 @@ def compute_metrics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,)
     {gt, top_rater, matched, min_rater}_{ade, fde}_{3, 5}s, bleu4, rouge_l, num_language, num_no_reference,
     intent_acc, num_intent, seq_{ade, fde}_{3, 5, 10, 15, 20, 25}s, seq_count_<h>s, num_sequences,
     per_cluster, no_cluster, per_probe. Each average's frame set and its N key: :data:`FRAME_SETS`.
+
+    ``replicates > 0`` (needs ``sequence_id``) adds ``intervals`` to every row and ``bootstrap`` (replicates,
+    seed, sequences, strata) to the top row (module doc); ``seed`` seeds the replicate draw.
     """
+    stats = frame_statistics(frames, intent_ignore=intent_ignore)
+    per, lang, b, clusters = stats["per"], stats["lang"], stats["num_frames"], stats["clusters"]
+    everything = np.ones(b, bool)
+
+    out = _subset(per, everything, clusters)
+    out.update(_language(lang, everything))
+    if per is not None and all(frames.get(k) is not None for k in ("sequence_id", "pose", "time", "future_xy")):
+        out.update(_sequences(stats["pred"], frames, sequence_clip_interval_s))
+    sub = {}
+    if clusters is not None:
+        out["per_cluster"] = {}
+    if stats["probes"]:
+        out["per_probe"] = {}
+    for key, mask in _row_masks(stats)[1:]:
+        sub[key] = {**_subset(per, mask, None), **_language(lang, mask)}
+        kind, _, name = key.partition(" ")
+        if kind == "cluster":
+            out["per_cluster"][name] = sub[key]
+        elif kind == "probe":
+            out["per_probe"][name] = sub[key]
+        else:
+            out["no_cluster"] = sub[key]
+    if replicates:
+        if frames.get("sequence_id") is None:
+            raise ValueError("compute_metrics: intervals (replicates > 0) need sequence_id [B]: the bootstrap "
+                             "resamples whole sequences")
+        rs = make_resampler(frames["sequence_id"], clusters, replicates, seed)
+        reps = replicate_rows(stats, rs)
+        for key, row in [("all", out)] + list(sub.items()):
+            row["intervals"] = {m: B.interval(*pr) for m, pr in reps[key].items()}
+        out["bootstrap"] = bootstrap_info(rs, replicates, seed)
+    return _jsonable(out)
+
+
+def frame_statistics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,)) -> dict:
+    """Everything every row of :func:`compute_metrics` averages, per frame, computed once: ``per`` (the
+    trajectory metrics of every frame, None without trajectories), ``lang`` (language and intent
+    statistics), ``pred``, ``clusters`` and ``probes`` (name -> bool [B]), ``num_frames``. Validates the
+    fields (see :func:`compute_metrics`)."""
     traj = frames.get("pred_xy") is not None
     missing = [k for k in _TRAJ_KEYS if frames.get(k) is None and (traj or k != "pred_xy")]
     if missing and (traj or frames.get("answer_pred") is None):
@@ -205,29 +286,114 @@ def compute_metrics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,)
         per = _frame_metrics(pred, frames, _init_speed(frames, b), b)
     else:
         b = len(frames["answer_pred"])
-    everything = np.ones(b, bool)
     clusters = None if frames.get("cluster") is None else np.asarray(frames["cluster"], dtype=object).reshape(-1)
+    if clusters is not None and clusters.shape != (b,):
+        raise ValueError(f"compute_metrics: cluster has {clusters.shape[0]} frames, expected {b}")
+    probes = {}
+    for name, m in (frames.get("probes") or {}).items():
+        m = np.asarray(m, bool).reshape(-1)
+        if m.shape != (b,):
+            raise ValueError(f"compute_metrics: probe {name!r} has shape {m.shape}, expected ({b},)")
+        probes[str(name)] = m
+    return {"per": per, "lang": _language_frames(frames, intent_ignore), "pred": pred, "clusters": clusters,
+            "probes": probes, "num_frames": b}
 
-    out = _subset(per, everything, clusters)
-    out.update(_language(frames, everything, intent_ignore))
-    if traj and all(frames.get(k) is not None for k in ("sequence_id", "pose", "time", "future_xy")):
-        out.update(_sequences(pred, frames, sequence_clip_interval_s))
+
+def _row_masks(stats) -> list[tuple[str, np.ndarray]]:
+    """(row key, frame mask) of every row: ``all``, ``cluster <name>``, ``no cluster``, ``probe <name>``."""
+    b, clusters = stats["num_frames"], stats["clusters"]
+    rows = [("all", np.ones(b, bool))]
     if clusters is not None:
         named = _has_cluster(clusters)
-        out["per_cluster"] = {}
         for c in sorted(set(clusters[named].tolist()), key=str):
-            m = clusters == c
-            out["per_cluster"][str(c)] = {**_subset(per, m, None), **_language(frames, m, intent_ignore)}
+            rows.append((f"cluster {c}", clusters == c))
         if (~named).any():   # reported on their own row, never pooled into an unnamed cluster
-            out["no_cluster"] = {**_subset(per, ~named, None), **_language(frames, ~named, intent_ignore)}
-    if frames.get("probes"):
-        out["per_probe"] = {}
-        for name, m in frames["probes"].items():
-            m = np.asarray(m, bool).reshape(-1)
-            if m.shape != (b,):
-                raise ValueError(f"compute_metrics: probe {name!r} has shape {m.shape}, expected ({b},)")
-            out["per_probe"][str(name)] = {**_subset(per, m, None), **_language(frames, m, intent_ignore)}
-    return _jsonable(out)
+            rows.append(("no cluster", ~named))
+    rows += [(f"probe {p}", m) for p, m in stats["probes"].items()]
+    return rows
+
+
+def sequence_strata(sequence_ids, clusters) -> np.ndarray | None:
+    """Per-frame stratum of the bootstrap: the sorted set of clusters its sequence's frames carry, joined
+    with "|" (module doc); None without clusters."""
+    if clusters is None:
+        return None
+    seq = np.asarray(sequence_ids).reshape(-1).astype(str)
+    cl = np.asarray(clusters, dtype=object).reshape(-1)
+    if cl.shape != seq.shape:
+        raise ValueError(f"bootstrap: cluster has {cl.shape[0]} frames, sequence_id {seq.shape[0]}")
+    sets: dict[str, set] = {}
+    for s, c in zip(seq.tolist(), cl.tolist()):
+        sets.setdefault(s, set()).add("" if c is None else str(c))
+    joined = {s: "|".join(sorted(v, key=lambda x: (x == "", x))) for s, v in sets.items()}
+    return np.asarray([joined[s] for s in seq.tolist()], dtype=object)
+
+
+def make_resampler(sequence_ids, clusters=None, replicates: int = B.DEFAULT_REPLICATES,
+                   seed: int = 0) -> B.Resampler:
+    """The report's bootstrap: whole sequences, stratified by :func:`sequence_strata`."""
+    return B.Resampler.make(sequence_ids, sequence_strata(sequence_ids, clusters), replicates=replicates, seed=seed)
+
+
+def bootstrap_info(rs: B.Resampler, replicates: int, seed: int) -> dict:
+    """What a reader needs to reproduce or judge an interval (recorded next to the numbers)."""
+    return {"replicates": int(replicates), "seed": int(seed), "level": 0.95, "kind": "percentile",
+            "unit": "sequence", "strata": "the set of clusters of the sequence's frames",
+            "num_sequences": rs.num_sequences, "num_strata": int(len(np.unique(rs.strata))),
+            "singleton_strata": int(rs.singleton_strata)}
+
+
+def _bleu4_of_totals(t: np.ndarray) -> float:
+    return L.bleu_from_counts(t)[3]
+
+
+def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
+    """{metric: (point, replicates [R])} of one row (see :func:`replicate_rows`)."""
+    out = {}
+    per, lang = stats["per"], stats["lang"]
+    if per is not None:
+        valid = per["valid"] & mask
+        if valid.any():
+            if overall and stats["clusters"] is not None:
+                out["rfs"] = rs.cluster_mean(per["rfs"], stats["clusters"], valid)
+            else:
+                out["rfs"] = rs.mean(per["rfs"], valid)
+            out["rfs_frame_mean"] = rs.mean(per["rfs"], valid)
+            out["trust_region_rate"] = rs.mean(per["in_trust_region"].astype(np.float64), valid)
+            for h in HORIZONS_S:
+                out[f"score_{h}s"] = rs.mean(per[f"score_{h}s"], valid)
+        for name in ("gt", "top_rater", "matched", "min_rater"):
+            if f"{name}_valid" not in per:
+                continue
+            m = per[f"{name}_valid"] & mask & (per["valid"] if name != "gt" else True)
+            if not m.any():
+                continue
+            for h in HORIZONS_S:
+                for kind in ("ade", "fde"):
+                    out[f"{name}_{kind}_{h}s"] = rs.mean(per[f"{name}_{kind}_{h}s"], m)
+    if "scored" in lang:
+        m = lang["scored"] & mask
+        if m.any():
+            out["bleu4"] = rs.ratio(_bleu4_of_totals, lang["bleu_counts"], m)
+            out["rouge_l"] = rs.mean(lang["rouge_l"], m)
+    if "intent_known" in lang:
+        m = lang["intent_known"] & mask
+        if m.any():
+            out["intent_acc"] = rs.mean(lang["intent_correct"], m)
+    return out
+
+
+def replicate_rows(stats: Mapping, rs: B.Resampler) -> dict[str, dict[str, tuple[float, np.ndarray]]]:
+    """{row key: {metric: (point, replicates [R])}} for every row of :func:`compute_metrics` (``all``,
+    ``cluster <c>``, ``no cluster``, ``probe <p>``) and every metric of :data:`INTERVAL_METRICS` that the row
+    has frames for. ``stats``: :func:`frame_statistics`; ``rs``: a resampler over the same frames
+    (:func:`make_resampler`). Two runs on the same frames with the same ``rs`` give paired replicates
+    (:func:`mindvla_jax.metrics.bootstrap.paired`)."""
+    if rs.seq_index.shape[0] != stats["num_frames"]:
+        raise ValueError(f"replicate_rows: the resampler has {rs.seq_index.shape[0]} frames, the statistics "
+                         f"{stats['num_frames']}")
+    return {key: _row_replicates(stats, rs, mask, key == "all") for key, mask in _row_masks(stats)}
+
 
 
 # --------------------------------------------------------------------------------------------- the table
@@ -248,13 +414,26 @@ def _cell(metrics: Mapping, keys, digits) -> str:
                     for v in vals)
 
 
+def _half_width_cell(metrics: Mapping, keys, digits) -> str:
+    """The interval line's cell: "+-h" per value (the 95 % half-width), blank for N columns and rows
+    without intervals."""
+    iv = metrics.get("intervals") or {}
+    if not digits or not any(k in iv for k in keys):
+        return ""
+    hw = [(iv.get(k) or {}).get("half_width") for k in keys]
+    return "/".join("+-" + ("--" if h is None or (isinstance(h, float) and math.isnan(h)) else f"{h:.{digits}f}")
+                    for h in hw)
+
+
 def format_table(rows: Mapping[str, Mapping], *, sub_rows: bool = True) -> str:
     """A text table like the paper's: one line per method, then its per-cluster and per-probe lines.
 
     Columns: L B/R (BLEU-4 / ROUGE-L), RFS-GT ADE 3/5 s, RFS-matched ADE 3/5 s, RFS (the leaderboard's
     cluster mean) and RFS frame (the plain frame mean), trust-region rate, intent accuracy, each followed by
     its N (the frames it averages over, module doc), and N, every frame. Missing values print as "--".
-    Sub-rows: one per cluster, one for the frames without a cluster, one per probe.
+    Sub-rows: one per cluster, one for the frames without a cluster, one per probe. A row with ``intervals``
+    (:func:`compute_metrics` with ``replicates``) is followed by a line of 95 % half-widths ("+-0.12") under
+    its values, so that the value line stays as it was.
     """
     lines = []
     for name, m in rows.items():
@@ -267,9 +446,13 @@ def format_table(rows: Mapping[str, Mapping], *, sub_rows: bool = True) -> str:
             for p, pm in (m.get("per_probe") or {}).items():
                 lines.append((f"  probe {p}", pm))
     header = ["Method"] + [c[0] for c in _COLUMNS]
-    body = [[n] + [_cell(m, keys, d) for _, keys, d in _COLUMNS] for n, m in lines]
+    body = []
+    for n, m in lines:
+        body.append([n] + [_cell(m, keys, d) for _, keys, d in _COLUMNS])
+        if m.get("intervals"):
+            body.append(["    95% CI"] + [_half_width_cell(m, keys, d) for _, keys, d in _COLUMNS])
     widths = [max(len(r[i]) for r in [header] + body) for i in range(len(header))]
     fmt = lambda r: "  ".join(c.ljust(widths[i]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(r))
     out = [fmt(header), "  ".join("-" * w for w in widths)]
-    out += [fmt(r) for r in body]
+    out += [fmt(r).rstrip() for r in body]
     return "\n".join(out)
