@@ -38,6 +38,7 @@ from mindvla_jax.data import pipeline
 from mindvla_jax.data.wod import describe_data
 from mindvla_jax.memory import empty_channel
 from mindvla_jax.metrics import baselines, report
+from mindvla_jax.metrics.bootstrap import DEFAULT_REPLICATES
 from mindvla_jax.model import model as M
 
 MODEL_KEYS = ("images", "past_states", "question_ids", "question_mask", "answer_ids", "answer_mask", "future_xy",
@@ -96,11 +97,13 @@ def _load_streams(source: pipeline.WindowSource, streams, length: int, decode, p
 
 
 def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, *, ordering="vqa_first",
-            intent_source=None, cfg_scale=None, steps=None, seed=0, max_sequences=None, source=None):
+            intent_source=None, cfg_scale=None, steps=None, seed=0, max_sequences=None, source=None,
+            qa_mode=None):
     """Stream the model over every sequence of ``data_dir`` (every offset of the frame step, see
     :func:`eval_streams`); returns per-frame numpy arrays (valid frames only), in (sequence, frame index)
     order. ``pred_xy`` is absent for ``vqa_only``, ``answer_pred`` for ``action_only``. Settings left None
-    are resolved by :func:`resolve_settings`. ``source``: an already built window source of ``data_dir``."""
+    are resolved by :func:`resolve_settings`. ``source``: an already built window source of ``data_dir``.
+    ``qa_mode``: the question choice (``pipeline.QA_MODES``; default: ``data_cfg.qa_mode``)."""
     settings = resolve_settings(cfg, ordering, intent_source, cfg_scale, steps)
     if source is None:
         source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
@@ -113,7 +116,7 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     length = max(len(pos) for _, pos in streams)
     cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
     decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
-    prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+    prompt = pipeline.EncodePrompt(prompt_encoder, qa_mode or data_cfg.qa_mode)
     if settings["predicts_action"]:
         step = make_stream_step(cfg, ordering, settings["intent_source"], settings["cfg_scale"],
                                 settings["euler_steps"])
@@ -157,56 +160,226 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     return {k: v[order] for k, v in frames.items()}
 
 
-def score(frames: dict, cfg: ModelConfig, probe_names=()) -> dict:
-    """Metrics rows for the model and the two baselines from :func:`predict`'s per-frame arrays."""
-    base = {k: frames.get(k) for k in ("rater_xy", "rater_scores", "past_states", "future_xy", "has_future",
-                                       "sequence_id", "pose", "time")}
-    base["cluster"] = frames.get("cluster")
-    if "probes" in frames and len(probe_names):
-        base["probes"] = {name: frames["probes"][:, j] for j, name in enumerate(probe_names)}
+# --------------------------------------------------------------------------------- scoring and the results
+BASELINES = {"constant_velocity": "constant velocity", "logged_future": "logged future"}
+MODEL_ROW = "MindVLA-U1 (ours)"
+# What a saved frames file holds (:func:`save_frames`): everything :func:`metric_inputs` reads, the frame
+# identity (names, sequences, clusters, probes) and the predictions; never the images.
+FRAME_FIELDS = ("frame_name", "sequence_id", "frame_index", "cluster", "probes", "probe_known", "past_states",
+                "future_xy", "has_future", "rater_xy", "rater_scores", "pose", "time", "intent", "question",
+                "answer", "pred_xy", "intent_used", "answer_pred", "intent_pred")
+
+
+def with_intent_classes(frames: dict, cfg: ModelConfig) -> dict:
+    """``intent_pred`` (WOD intent 1..3, 0 where the decoded token is no intent token) from the decoded
+    ``intent_pred_token``, so that a saved frames file is scored without the model config."""
+    if "intent_pred" in frames or "intent_pred_token" not in frames:
+        return frames
     inv = {tid: cls for cls, tid in enumerate(cfg.tokens.intent_token_ids)}
-    model_row = dict(base, pred_xy=frames.get("pred_xy"))    # None for vqa_only: language columns only
-    if "answer_pred" in frames:
-        model_row.update(answer_pred=list(frames["answer_pred"]), answer_ref=list(frames["answer"]))
-        pred_cls = np.asarray([inv.get(int(t), -1) for t in frames["intent_pred_token"]])
-        # WOD intent (1..3) -> class (0..2); unknown (0) is excluded by intent_ignore
-        model_row.update(intent_pred=pred_cls + 1, intent_gt=frames["intent"])
-    rows = {
-        "MindVLA-U1 (ours)": report.compute_metrics(model_row),
-        "constant velocity": report.compute_metrics(dict(base, pred_xy=baselines.constant_velocity(
-            frames["past_states"]))),
-    }
-    logged = dict(base, pred_xy=np.where(frames["has_future"][:, None, None], frames["future_xy"], 0.0))
-    rows["logged future"] = report.compute_metrics(logged)
+    return {**frames, "intent_pred": np.asarray([inv.get(int(t), -1) for t in frames["intent_pred_token"]]) + 1}
+
+
+def metric_inputs(frames: dict, probe_names=(), *, baseline: str | None = None) -> dict:
+    """:func:`mindvla_jax.metrics.report.compute_metrics`' input from per-frame arrays (:func:`predict`'s,
+    with ``intent_pred`` from :func:`with_intent_classes`, or :func:`read_frames`'). ``baseline``: the row of a
+    reference planner (:data:`BASELINES`) on the same frames instead of the model's: its trajectory, no
+    answers. A model row of ``vqa_only`` has no ``pred_xy`` (language columns only)."""
+    base = {k: frames.get(k) for k in ("rater_xy", "rater_scores", "past_states", "future_xy", "has_future",
+                                       "sequence_id", "pose", "time", "cluster")}
+    probe_names = list(probe_names)
+    if frames.get("probes") is not None and probe_names:
+        p = np.asarray(frames["probes"], bool)
+        if p.ndim != 2 or p.shape[1] != len(probe_names):
+            raise ValueError(f"probes has shape {p.shape}, expected [frames, {len(probe_names)}] for {probe_names}")
+        base["probes"] = {name: p[:, j] for j, name in enumerate(probe_names)}
+    if baseline is not None:
+        return dict(base, pred_xy=baseline_prediction(baseline, frames))
+    row = dict(base, pred_xy=frames.get("pred_xy"))
+    if frames.get("answer_pred") is not None:
+        if frames.get("intent_pred") is None:
+            raise ValueError("metric_inputs: answers without intent_pred (see with_intent_classes)")
+        # WOD intent (1..3) against the decoded class + 1; unknown (0) is excluded by intent_ignore
+        row.update(answer_pred=list(frames["answer_pred"]), answer_ref=list(frames["answer"]),
+                   intent_pred=np.asarray(frames["intent_pred"]), intent_gt=frames["intent"])
+    return row
+
+
+def baseline_prediction(name: str, frames: dict) -> np.ndarray:
+    """The trajectory [B, 20, 2] of the reference planner ``name`` (:mod:`mindvla_jax.metrics.baselines`);
+    the logged future is zero where a frame has none (its GT ADE skips those frames)."""
+    if name == "constant_velocity":
+        return baselines.constant_velocity(frames["past_states"])
+    if name == "logged_future":
+        future, has = baselines.logged_future(frames["future_xy"], frames["has_future"])
+        return np.where(has[:, None, None], future, 0.0)
+    raise ValueError(f"unknown baseline {name!r}; choose one of {sorted(BASELINES)}")
+
+
+def score(frames: dict, cfg: ModelConfig | None = None, probe_names=(), *, replicates: int = DEFAULT_REPLICATES,
+          seed: int = 0) -> dict:
+    """Metrics rows for the model and the two baselines from :func:`predict`'s per-frame arrays, each with
+    95 % bootstrap intervals over sequences (``replicates`` draws seeded by ``seed``; 0: no intervals)."""
+    if cfg is not None:
+        frames = with_intent_classes(frames, cfg)
+    kw = {"replicates": replicates, "seed": seed}
+    rows = {MODEL_ROW: report.compute_metrics(metric_inputs(frames, probe_names), **kw)}
+    for name, label in BASELINES.items():
+        rows[label] = report.compute_metrics(metric_inputs(frames, probe_names, baseline=name), **kw)
     return rows
 
 
+def question_rows(frames: dict, question_names: dict | None = None, *, replicates: int = DEFAULT_REPLICATES,
+                  seed: int = 0) -> dict:
+    """BLEU-4 / ROUGE-L per question type of a ``vqa_only`` pass that asked each frame one of its sidecar
+    questions (:func:`evaluate` with ``questions="all"``): {type: row} with ``question``, ``num_frames``,
+    ``num_language``, ``bleu4``, ``rouge_l`` and their ``intervals`` (over sequences, every type's frames
+    resampled together so the rows share one bootstrap). The type is ``question_names[text]`` where known,
+    else the question text."""
+    names = question_names or {}
+    qs = np.asarray(frames["question"]).astype(str)
+    kinds = {}
+    for text in sorted(set(qs.tolist())):
+        kinds[names.get(text, text)] = qs == text
+    doc = report.compute_metrics({"answer_pred": list(frames["answer_pred"]), "answer_ref": list(frames["answer"]),
+                                  "sequence_id": frames["sequence_id"], "cluster": frames.get("cluster"),
+                                  "probes": kinds}, replicates=replicates, seed=seed)
+    text_of = {names.get(t, t): t for t in set(qs.tolist())}
+    keep = ("num_frames", "num_language", "num_no_reference", "bleu4", "rouge_l", "intervals")
+    return {k: {"question": text_of[k], **{f: v for f, v in doc["per_probe"][k].items() if f in keep}}
+            for k in kinds}
+
+
+def save_frames(path, frames: dict, probe_names=(), meta: dict | None = None) -> Path:
+    """Write the per-frame arrays of :data:`FRAME_FIELDS` (strings as str arrays, no pickles), the probe
+    names and ``meta`` (JSON: split, step, settings, data) to ``path`` (npz), so ``mindvla compare`` scores
+    the run again without re-running the model."""
+    out = {}
+    for k in FRAME_FIELDS:
+        if frames.get(k) is None:
+            continue
+        v = np.asarray(frames[k])
+        out[k] = v.astype(str) if v.dtype == object or v.dtype.kind == "U" else v
+    out["probe_names"] = np.asarray(list(probe_names), dtype=str)
+    out["meta_json"] = np.asarray(json.dumps(meta or {}))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **out)
+    return path
+
+
+def load_frames(path) -> tuple[dict, list[str], dict]:
+    """(frames, probe names, meta) of a :func:`save_frames` file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            frames = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable frames file ({e})") from e
+    missing = [k for k in ("frame_name", "sequence_id", "meta_json", "probe_names") if k not in frames]
+    if missing:
+        raise ValueError(f"{path}: frames file lacks {missing}")
+    meta = json.loads(str(frames.pop("meta_json")))
+    return frames, frames.pop("probe_names").tolist(), meta
+
+
+def read_frames(data_dir, data_cfg: DataConfig | None = None, *, max_sequences=None, source=None,
+                seed: int = 0) -> dict:
+    """Every valid frame of ``data_dir`` without a model (what a reference planner needs: past, future,
+    raters, identity, probes, the reference answer), in :func:`predict`'s (sequence, frame index) order.
+    Images are decoded at 8 x 8 from one camera only (the reader validates every record all the same)."""
+    data_cfg = data_cfg or DataConfig()
+    if source is None:
+        source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
+    decode = pipeline.DecodeWindow(pipeline.default_cameras(1), (8, 8), source.probe_names, data_cfg.on_corrupt)
+    prompt = pipeline.EncodePrompt(None, data_cfg.qa_mode)
+    streams = [st for st in eval_streams(source.index, 1) if max_sequences is None or st[0] < max_sequences]
+    if not streams:
+        raise ValueError(f"no sequences to read in {data_dir}")
+    rows: dict[str, list] = {}
+    for q, pos in streams:
+        batch = _load_streams(source, [(q, pos)], len(pos), decode, prompt, seed)
+        keep = np.asarray(batch["valid"][0], bool)
+        for k, v in batch.items():
+            if k != "images":
+                rows.setdefault(k, []).append(np.asarray(v[0])[keep])
+    frames = {k: np.concatenate(v) for k, v in rows.items()}
+    order = np.lexsort((frames["frame_index"], frames["sequence_id"]))
+    return {k: v[order] for k, v in frames.items()}
+
+
+def _write(out: Path, tag: str, doc: dict, table: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"metrics_{tag}.json").write_text(json.dumps(doc, indent=2))
+    (out / f"table_{tag}.txt").write_text(table + "\n")
+
+
 def evaluate(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, out_dir=None, *,
-             meta: dict | None = None, **kw):
-    """Predict, score, print the table; write ``out_dir/metrics_<ordering>_<intent>.json`` (the rows, the
-    resolved settings and ``meta`` -- split, step, ... -- under ``"eval"``, and the frame set of every column
-    under ``"frame_sets"``), the table, and BEV PNGs. Returns (rows, table)."""
+             meta: dict | None = None, replicates: int = DEFAULT_REPLICATES, bootstrap_seed: int = 0,
+             questions: str = "driving", question_names: dict | None = None, **kw):
+    """Predict, score, print the table; write ``out_dir/metrics_<tag>.json`` (tag: ``<ordering>_<intent>``;
+    the rows with their intervals, the resolved settings, the bootstrap and ``meta`` -- split, step, ... --
+    under ``"eval"``, and the frame set of every column under ``"frame_sets"``), the table,
+    ``frames_<tag>.npz`` (:func:`save_frames`, what ``mindvla compare`` reuses) and BEV PNGs.
+
+    ``questions="all"``: a second, ``vqa_only`` pass asks every frame one of its sidecar questions (a seeded
+    draw per frame, ``qa_mode="random"``) and the model row gets ``per_question`` (:func:`question_rows`).
+    Returns (rows, table)."""
+    if questions not in ("driving", "all"):
+        raise ValueError(f"questions must be 'driving' or 'all', got {questions!r}")
     source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
     settings = resolve_settings(cfg, kw.get("ordering", "vqa_first"), kw.get("intent_source"),
                                 kw.get("cfg_scale"), kw.get("steps"))
-    frames = predict(params, cfg, data_dir, data_cfg, prompt_encoder, source=source, **kw)
-    rows = score(frames, cfg, source.probe_names)
+    frames = with_intent_classes(predict(params, cfg, data_dir, data_cfg, prompt_encoder, source=source, **kw), cfg)
+    rows = score(frames, None, source.probe_names, replicates=replicates, seed=bootstrap_seed)
+    if questions == "all":
+        qkw = {k: v for k, v in kw.items() if k in ("seed", "max_sequences")}
+        qframes = predict(params, cfg, data_dir, data_cfg, prompt_encoder, source=source, ordering="vqa_only",
+                          qa_mode="random", **qkw)
+        rows[MODEL_ROW]["per_question"] = question_rows(qframes, question_names, replicates=replicates,
+                                                        seed=bootstrap_seed)
     table = report.format_table(rows)
     if out_dir is not None:
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
         tag = f"{settings['ordering']}_{settings['intent_source'] or 'noaction'}"
         n_seq = len(source.index.sequences)
         info = {**(meta or {}), **settings, "data": describe_data(data_dir), "frame_step_s": data_cfg.frame_step_s,
                 "sequences": n_seq if kw.get("max_sequences") is None else min(n_seq, kw["max_sequences"]),
-                "sequences_in_split": n_seq, "frames": int(len(frames["frame_name"]))}
-        doc = {"eval": info, "frame_sets": dict(report.FRAME_SETS), "rows": rows}
-        (out / f"metrics_{tag}.json").write_text(json.dumps(doc, indent=2))
-        (out / f"table_{tag}.txt").write_text(table + "\n")
+                "sequences_in_split": n_seq, "frames": int(len(frames["frame_name"])), "questions": questions}
+        doc = {"eval": info, "bootstrap": rows[MODEL_ROW].get("bootstrap"), "frame_sets": dict(report.FRAME_SETS),
+               "rows": rows}
+        _write(out, tag, doc, table)
+        save_frames(out / f"frames_{tag}.npz", frames, source.probe_names, info)
         if "pred_xy" in frames:
             from mindvla_jax.metrics.bev import draw_bev
             for j in np.linspace(0, len(frames["pred_xy"]) - 1, num=min(4, len(frames["pred_xy"])), dtype=int):
                 frame = {k: frames[k][j] for k in ("past_states", "future_xy", "rater_xy", "rater_scores")
                          if k in frames}
                 draw_bev(out / f"bev_{tag}_{str(frames['frame_name'][j])}.png", frame, frames["pred_xy"][j])
+    return rows, table
+
+
+def evaluate_baseline(name: str, data_dir, data_cfg: DataConfig | None = None, out_dir=None, *,
+                      meta: dict | None = None, replicates: int = DEFAULT_REPLICATES, bootstrap_seed: int = 0,
+                      max_sequences=None):
+    """Score the reference planner ``name`` (:data:`BASELINES`) on every frame of ``data_dir`` without a
+    model or a checkpoint (:func:`read_frames`); writes ``metrics_baseline.json``, ``table_baseline.txt`` and
+    ``frames_baseline.npz`` to ``out_dir`` like :func:`evaluate`. Returns (rows, table)."""
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; choose one of {sorted(BASELINES)}")
+    data_cfg = data_cfg or DataConfig()
+    source = pipeline.make_source(data_dir, dataclasses.replace(data_cfg, window=1, stride=1))
+    frames = read_frames(data_dir, data_cfg, max_sequences=max_sequences, source=source)
+    frames = dict(frames, pred_xy=baseline_prediction(name, frames))
+    rows = {BASELINES[name]: report.compute_metrics(metric_inputs(frames, source.probe_names),
+                                                    replicates=replicates, seed=bootstrap_seed)}
+    table = report.format_table(rows)
+    if out_dir is not None:
+        out = Path(out_dir)
+        n_seq = len(source.index.sequences)
+        info = {**(meta or {}), "baseline": name, "data": describe_data(data_dir),
+                "sequences": n_seq if max_sequences is None else min(n_seq, max_sequences),
+                "sequences_in_split": n_seq, "frames": int(len(frames["frame_name"]))}
+        doc = {"eval": info, "bootstrap": rows[BASELINES[name]].get("bootstrap"),
+               "frame_sets": dict(report.FRAME_SETS), "rows": rows}
+        _write(out, "baseline", doc, table)
+        save_frames(out / "frames_baseline.npz", frames, source.probe_names, info)
     return rows, table

@@ -431,7 +431,8 @@ def format_table(rows: Mapping[str, Mapping], *, sub_rows: bool = True) -> str:
     Columns: L B/R (BLEU-4 / ROUGE-L), RFS-GT ADE 3/5 s, RFS-matched ADE 3/5 s, RFS (the leaderboard's
     cluster mean) and RFS frame (the plain frame mean), trust-region rate, intent accuracy, each followed by
     its N (the frames it averages over, module doc), and N, every frame. Missing values print as "--".
-    Sub-rows: one per cluster, one for the frames without a cluster, one per probe. A row with ``intervals``
+    Sub-rows: one per cluster, one for the frames without a cluster, one per probe, one per question type
+    (``per_question``, language columns only). A row with ``intervals``
     (:func:`compute_metrics` with ``replicates``) is followed by a line of 95 % half-widths ("+-0.12") under
     its values, so that the value line stays as it was.
     """
@@ -445,6 +446,8 @@ def format_table(rows: Mapping[str, Mapping], *, sub_rows: bool = True) -> str:
                 lines.append(("  no cluster", m["no_cluster"]))
             for p, pm in (m.get("per_probe") or {}).items():
                 lines.append((f"  probe {p}", pm))
+            for q, qm in (m.get("per_question") or {}).items():
+                lines.append((f"  question {q}", qm))
     header = ["Method"] + [c[0] for c in _COLUMNS]
     body = []
     for n, m in lines:
@@ -455,4 +458,11 @@ def format_table(rows: Mapping[str, Mapping], *, sub_rows: bool = True) -> str:
     fmt = lambda r: "  ".join(c.ljust(widths[i]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(r))
     out = [fmt(header), "  ".join("-" * w for w in widths)]
     out += [fmt(r).rstrip() for r in body]
+    boot = next((m["bootstrap"] for m in rows.values() if m.get("bootstrap")), None)
+    if boot:
+        note = (f"95% CI: percentile bootstrap over {boot['num_sequences']} sequences ({boot['replicates']} "
+                f"replicates, seed {boot['seed']}), stratified by cluster")
+        if boot.get("singleton_strata"):
+            note += f"; {boot['singleton_strata']} strata hold one sequence and add no variance"
+        out.append(note)
     return "\n".join(out)
