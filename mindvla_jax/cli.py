@@ -12,6 +12,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("mindvla_jax.commands.train", "train a preset (synth-tiny trains on the embedded synthetic data)"),
     "eval": ("mindvla_jax.commands.eval", "evaluate a trained work directory: RFS, ADE, language, intent"),
+    "compare": ("mindvla_jax.commands.compare",
+                "paired differences of runs (work directories, baseline:NAME) on the same frames, with intervals"),
     "submit": ("mindvla_jax.commands.submit", "predict every frame of a split, write and verify a WOD-E2E submission"),
     "data": ("mindvla_jax.commands.data",
              "synthetic data (`data synth`), frame inspection (`data inspect`), statistics (`data stats`)"),

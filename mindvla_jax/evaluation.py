@@ -343,7 +343,10 @@ def evaluate(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_en
         n_seq = len(source.index.sequences)
         info = {**(meta or {}), **settings, "data": describe_data(data_dir), "frame_step_s": data_cfg.frame_step_s,
                 "sequences": n_seq if kw.get("max_sequences") is None else min(n_seq, kw["max_sequences"]),
-                "sequences_in_split": n_seq, "frames": int(len(frames["frame_name"])), "questions": questions}
+                "sequences_in_split": n_seq, "frames": int(len(frames["frame_name"])), "questions": questions,
+                # the flags as asked (None: the checkpoint's own), what a later comparison matches against
+                "requested": {"cfg_scale": kw.get("cfg_scale"), "euler_steps": kw.get("steps"),
+                              "max_sequences": kw.get("max_sequences")}}
         doc = {"eval": info, "bootstrap": rows[MODEL_ROW].get("bootstrap"), "frame_sets": dict(report.FRAME_SETS),
                "rows": rows}
         _write(out, tag, doc, table)

@@ -466,3 +466,102 @@ def format_table(rows: Mapping[str, Mapping], *, sub_rows: bool = True) -> str:
             note += f"; {boot['singleton_strata']} strata hold one sequence and add no variance"
         out.append(note)
     return "\n".join(out)
+
+
+# ------------------------------------------------------------------------------------- paired comparison
+def row_of(doc: Mapping, key: str) -> Mapping | None:
+    """The sub-dict of a :func:`compute_metrics` result that row ``key`` (:func:`replicate_rows`) names."""
+    if key == "all":
+        return doc
+    if key == "no cluster":
+        return doc.get("no_cluster")
+    kind, _, name = key.partition(" ")
+    return (doc.get({"cluster": "per_cluster", "probe": "per_probe"}.get(kind, "")) or {}).get(name)
+
+
+def compare_runs(inputs: Mapping[str, Mapping[str, Any]], *, replicates: int = B.DEFAULT_REPLICATES, seed: int = 0,
+                 intent_ignore: Sequence = (0,)) -> dict:
+    """Paired differences of every run against the first, on the same frames.
+
+    ``inputs``: {run name: :func:`compute_metrics` input}, every run over the same frames in the same order
+    (the caller checks the frame names, :func:`mindvla_jax.metrics.bootstrap.same_frames`) with the same
+    sequences, clusters and probes (checked here). One resampler (the first run's sequences, stratified by
+    cluster) draws the replicates of every run, so a difference's replicates are the differences of the
+    runs' replicates, and a run compared with itself differs by exactly zero in every replicate.
+
+    Returns ``{"reference", "bootstrap", "num_frames", "rows": {row key: {metric: {"n", "values": {run:
+    interval}, "differences": {run: interval + mde}}}}}``; a metric appears in a row where the reference has
+    it, and a difference where the other run has it too (a ``vqa_only`` run has no trajectory metrics).
+    """
+    names = list(inputs)
+    if not names:
+        raise ValueError("compare_runs: no runs")
+    ref = inputs[names[0]]
+    seq = np.asarray(ref["sequence_id"]).astype(str)
+    for n in names[1:]:
+        other = inputs[n]
+        for key in ("sequence_id", "cluster"):
+            a, b = ref.get(key), other.get(key)
+            if (a is None) != (b is None) or (a is not None and not np.array_equal(np.asarray(a).astype(str),
+                                                                                 np.asarray(b).astype(str))):
+                raise ValueError(f"compare_runs: {n!r} has other {key} values than {names[0]!r} on the same frames")
+        pa, pb = ref.get("probes") or {}, other.get("probes") or {}
+        if set(pa) != set(pb) or any(not np.array_equal(np.asarray(pa[p], bool), np.asarray(pb[p], bool)) for p in pa):
+            raise ValueError(f"compare_runs: {n!r} has other probes than {names[0]!r} on the same frames")
+    rs = make_resampler(seq, ref.get("cluster"), replicates, seed)
+    reps, docs = {}, {}
+    for n in names:
+        stats = frame_statistics(inputs[n], intent_ignore=intent_ignore)
+        reps[n] = replicate_rows(stats, rs)
+        docs[n] = compute_metrics(inputs[n], intent_ignore=intent_ignore)
+    rows: dict[str, dict] = {}
+    for key, ref_row in reps[names[0]].items():
+        out = rows.setdefault(key, {})
+        ref_doc = row_of(docs[names[0]], key) or {}
+        for metric, ref_pr in ref_row.items():
+            n_key = FRAME_SETS.get(metric) or FRAME_SETS.get(metric.replace("_fde_", "_ade_"))
+            entry = {"n": ref_doc.get(n_key), "values": {}, "differences": {}}
+            for n in names:
+                pr = reps[n].get(key, {}).get(metric)
+                if pr is None:
+                    continue
+                entry["values"][n] = B.interval(*pr)
+                if n != names[0]:
+                    entry["differences"][n] = B.paired(rs, pr, ref_pr)
+            out[metric] = entry
+    return _jsonable({"reference": names[0], "runs": names, "bootstrap": bootstrap_info(rs, replicates, seed),
+                      "num_frames": int(len(seq)), "rows": rows})
+
+
+# The metrics a comparison prints and plots (the JSON has every metric of INTERVAL_METRICS).
+COMPARE_METRICS = {"rfs": "RFS (0-10)", "rfs_frame_mean": "RFS frame mean (0-10)",
+                   "trust_region_rate": "trust-region rate (fraction)", "gt_ade_3s": "RFS-GT ADE 3 s (m)",
+                   "gt_ade_5s": "RFS-GT ADE 5 s (m)", "matched_ade_3s": "RFS-matched ADE 3 s (m)",
+                   "matched_ade_5s": "RFS-matched ADE 5 s (m)", "bleu4": "BLEU-4 (0-1)", "rouge_l": "ROUGE-L (0-1)",
+                   "intent_acc": "intent accuracy (fraction)"}
+
+
+def format_comparison(result: Mapping) -> str:
+    """A text table of :func:`compare_runs`: one line per (row, metric, run) with the reference's value, the
+    run's, the paired difference run - reference with its 95 % interval, the MDE and N."""
+    ref = result["reference"]
+    head = ["row", "metric", "run", "N", ref[:24], "run value", "run - ref [95% CI]", "MDE"]
+    body = []
+    for key, metrics in result["rows"].items():
+        for metric in COMPARE_METRICS:
+            e = metrics.get(metric)
+            if not e:
+                continue
+            for run, d in e["differences"].items():
+                f = lambda x, p="": "--" if x is None else f"{x:{p}.3f}"
+                body.append([key, metric, run, "--" if e["n"] is None else str(e["n"]),
+                             f(e["values"][ref]["value"]), f(e["values"][run]["value"]),
+                             f"{f(d['value'], '+')} [{f(d['lo'], '+')}, {f(d['hi'], '+')}]", f(d["mde"])])
+    widths = [max(len(r[i]) for r in [head] + body) for i in range(len(head))]
+    fmt = lambda r: "  ".join(c.ljust(widths[i]) if i < 3 else c.rjust(widths[i]) for i, c in enumerate(r))
+    b = result["bootstrap"]
+    lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r).rstrip() for r in body]
+    lines.append(f"paired over the same {result['num_frames']} frames; 95% CI: percentile bootstrap over "
+                 f"{b['num_sequences']} sequences ({b['replicates']} replicates, seed {b['seed']}), stratified by "
+                 f"cluster; MDE: 95 % two-sided, 80 % power")
+    return "\n".join(lines)
