@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mindvla_jax import evaluation  # noqa: E402
+from mindvla_jax.metrics import bootstrap  # noqa: E402
 from mindvla_jax.metrics.report import _frame_metrics  # noqa: E402
 from mindvla_jax.train import checkpoint, trainer  # noqa: E402
 from mindvla_jax.train.config import get_train_config  # noqa: E402
@@ -97,18 +98,6 @@ def _speed(f):
     return np.linalg.norm(np.asarray(f["past_states"], np.float64)[:, -1, 2:4], axis=-1)
 
 
-def paired(diff: np.ndarray, seq: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """Mean of per-frame paired differences and its 95 % percentile interval, resampling whole sequences."""
-    ids, inv = np.unique(seq, return_inverse=True)
-    sums = np.bincount(inv, weights=diff, minlength=len(ids))
-    counts = np.bincount(inv, minlength=len(ids)).astype(np.float64)
-    rng = np.random.default_rng(seed)
-    draw = rng.integers(0, len(ids), (reps, len(ids)))
-    boot = sums[draw].sum(1) / np.maximum(counts[draw].sum(1), 1)
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return float(diff.mean()), float(lo), float(hi)
-
-
 def compare(frames: dict[str, dict]) -> dict:
     ref = frames["stream"]
     names = list(ref["frame_name"])
@@ -118,6 +107,8 @@ def compare(frames: dict[str, dict]) -> dict:
             raise ValueError(f"variant {v} was evaluated on other frames than stream")
         per[v] = per_frame(f)
     probe_names = list(ref["probe_names"])
+    # one resampler for every variant and subset: the differences are paired replicate by replicate
+    rs = bootstrap.Resampler.make(ref["sequence_id"], None, replicates=bootstrap.DEFAULT_REPLICATES, seed=0)
     out = {}
     for subset in SUBSETS:
         if subset == "all":
@@ -136,8 +127,8 @@ def compare(frames: dict[str, dict]) -> dict:
             for v in frames:
                 row[v] = float(np.mean(per[v][key][m]))
                 if v != "stream":
-                    d, lo, hi = paired(per[v][key][m] - per["stream"][key][m], ref["sequence_id"][m])
-                    row[f"{v} - stream"] = {"mean": d, "ci95": [lo, hi]}
+                    d = bootstrap.paired(rs, rs.mean(per[v][key], m), rs.mean(per["stream"][key], m))
+                    row[f"{v} - stream"] = {"mean": d["value"], "ci95": [d["lo"], d["hi"]], "mde": d["mde"]}
             rows[label] = row
         out[subset] = rows
     return out
