@@ -2,7 +2,7 @@
 
     mindvla compare W1 W2 [baseline:constant_velocity ...] [--split val] [--step N] [--data ROOT]
                     [--ordering vqa_first] [--intent-source ...] [--cfg-scale S] [--euler-steps K]
-                    [--max-sequences N] [--replicates 2000] [--bootstrap-seed 0] [--out DIR]
+                    [--max-sequences N] [--replicates 2000] [--bootstrap-seed 0] [--out DIR] [--no-plot]
 
 Each argument is a work directory or ``baseline:NAME`` (a reference planner, ``constant_velocity`` or
 ``logged_future``). The first is the reference: every other run's metric is reported as run - reference, per
@@ -227,6 +227,7 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--euler-steps", type=int, default=None)
     ap.add_argument("--max-sequences", type=int, default=None)
     ap.add_argument("--out", default=None, help="results folder (default runs/compare/<split>)")
+    ap.add_argument("--no-plot", action="store_true", help="write the JSON and the table only (no compare.png)")
     add_bootstrap_args(ap)
     a = ap.parse_args(argv)
     if len(a.runs) < 2:
@@ -253,7 +254,8 @@ def cli(argv: list[str]) -> int:
     table = report.format_comparison(result)
     (out / "compare.json").write_text(json.dumps(result, indent=2))
     (out / "compare.txt").write_text(table + "\n")
-    draw_forest(out / "compare.png", result)
+    if not a.no_plot:
+        draw_forest(out / "compare.png", result)
     print(table)
-    print(f"results in {out}/compare.json, compare.txt, compare.png")
+    print(f"results in {out}/compare.json, compare.txt" + ("" if a.no_plot else ", compare.png"))
     return 0
