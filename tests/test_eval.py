@@ -50,6 +50,40 @@ def test_every_frame_is_in_exactly_one_stream_and_none_crosses_a_gap():
     assert not any(q == 0 and pos.min() < 4 <= pos.max() for q, pos in streams)
 
 
+def test_baseline_eval_needs_no_work_directory_and_carries_intervals_on_every_row(tmp_path, capsys):
+    from mindvla_jax.commands import eval as eval_cmd
+    from mindvla_jax.data import wod
+    from mindvla_jax.data.labels import FrameLabels, write_labels
+    from mindvla_jax.metrics.report import FRAME_SETS
+
+    root = tmp_path / "wod"
+    (root / "val").mkdir(parents=True)
+    seqs = [make_sequence(f"s{i}", 3, 0.5, start=10.0 * i) for i in range(4)]
+    wod.write_shard(root / "val" / "val.tfrecord-00000-of-00001", [f for s in seqs for f in s])
+    write_labels(root / "val" / "labels.jsonl", {f.name: FrameLabels(cluster="ab"[i % 2], probes={"late": j == 2})
+                                                  for i, s in enumerate(seqs) for j, f in enumerate(s)})
+    out = tmp_path / "bl"
+    for name in ("constant_velocity", "logged_future"):
+        assert eval_cmd.cli(["--baseline", name, "--data", str(root), "--split", "val", "--out", str(out / name),
+                             "--replicates", "200"]) == 0
+    printed = capsys.readouterr().out
+    assert "    95% CI" in printed and "over 4 sequences (200 replicates, seed 0)" in printed
+    doc = json.loads((out / "constant_velocity" / "metrics_baseline.json").read_text())
+    assert doc["eval"]["baseline"] == "constant_velocity" and doc["eval"]["frames"] == 12
+    assert doc["bootstrap"]["replicates"] == 200 and doc["bootstrap"]["num_strata"] == 2
+    row = doc["rows"]["constant velocity"]
+    for sub in [row, *row["per_cluster"].values(), row["per_probe"]["late"]]:
+        trajectory = [k for k in FRAME_SETS if k not in ("bleu4", "rouge_l", "intent_acc")]
+        assert set(trajectory) <= set(sub["intervals"]) and sub["intervals"]["gt_ade_3s"]["value"] == sub["gt_ade_3s"]
+    assert row["per_probe"]["late"]["num_frames"] == 4
+    lf = json.loads((out / "logged_future" / "metrics_baseline.json").read_text())["rows"]["logged future"]
+    assert lf["gt_ade_5s"] == pytest.approx(0.0, abs=1e-6) and lf["intervals"]["gt_ade_5s"]["half_width"] < 1e-6
+    frames, probes, meta = evaluation.load_frames(out / "constant_velocity" / "frames_baseline.npz")
+    assert probes == ["late"] and len(frames["frame_name"]) == 12 and meta["baseline"] == "constant_velocity"
+    assert eval_cmd.cli(["--baseline", "constant_velocity", "--split", "val"]) == 2
+    assert "--baseline needs --data ROOT" in capsys.readouterr().err
+
+
 # -------------------------------------------------------------------------------------------- end to end
 def _tokenizer_for(tokens, out_dir):
     """A word-level tokenizer whose special ids are the ``tiny`` model's own (so the preset runs unchanged)."""
@@ -85,9 +119,10 @@ def _write_data(root):
     val = make_sequence("valA", 5, 0.5, start=3.0) + make_sequence("valB", 4, 0.5, start=50.0)
     val[2] = dataclasses.replace(val[2], intent=0)
     wod.write_shard(root / "val" / "val.tfrecord-00000-of-00001", val)
-    write_labels(root / "val" / "labels.jsonl", {"valA-000": FrameLabels(cluster="cruise"),
+    light = (("What color is the traffic light?", "green light."),)     # a second question type
+    write_labels(root / "val" / "labels.jsonl", {"valA-000": FrameLabels(cluster="cruise", qa=light),
                                                   "valA-001": FrameLabels(cluster="cruise"),
-                                                  "valB-001": FrameLabels(cluster="merge")})
+                                                  "valB-001": FrameLabels(cluster="merge", qa=light)})
     test = make_sequence("teA", 5, 0.25, start=5.0, with_future=False) + \
         make_sequence("teB", 3, 0.25, start=70.0, with_future=False)
     wod.write_shard(root / "test" / "test.tfrecord-00000-of-00002", test[:4])
@@ -125,7 +160,7 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     # test_model, so one compile less here)
     docs = {}
     for ordering in ("vqa_first", "vqa_only", "action_only"):
-        extra = ["--euler-steps", "1"] if ordering == "action_only" else []
+        extra = {"action_only": ["--euler-steps", "1"], "vqa_only": ["--questions", "all"]}.get(ordering, [])
         assert eval_cmd.cli(["--workdir", str(work), "--step", str(step), "--ordering", ordering] + extra) == 0
         out = work / "eval" / "val" / f"step_{step}"
         tag = {"vqa_first": "predicted", "vqa_only": "noaction"}.get(ordering, "none")
@@ -148,6 +183,28 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
         else:   # the UNKNOWN-intent frame has no reference: left out of the language metrics and counted
             assert ours["num_language"] == len(val) - 1 and ours["num_no_reference"] == 1
             assert ours["num_intent"] == len(val) - 1
+    # intervals on every row, the per-frame predictions saved next to them, language per question type
+    ours = docs["vqa_first"]["rows"]["MindVLA-U1 (ours)"]
+    assert docs["vqa_first"]["bootstrap"]["num_sequences"] == 2
+    for sub in [ours, *ours["per_cluster"].values(), ours["no_cluster"]]:
+        assert {"rfs", "gt_ade_3s", "bleu4", "intent_acc"} <= set(sub["intervals"])
+    questions = docs["vqa_only"]["rows"]["MindVLA-U1 (ours)"]["per_question"]
+    assert set(questions) == {"driving", "light"} and questions["light"]["num_frames"] == 2
+    assert sum(q["num_frames"] for q in questions.values()) == len(val)
+    assert all("bleu4" in q["intervals"] for q in questions.values())
+    assert "  question light" in printed
+    # a work directory compared with itself: the saved frames are reused, every difference is exactly zero
+    from mindvla_jax.commands import compare as compare_cmd
+
+    capsys.readouterr()
+    cmp = tmp_path / "cmp"
+    assert compare_cmd.cli([str(work), str(work), "--step", str(step), "--out", str(cmp), "--replicates", "100",
+                            "--no-plot"]) == 0
+    assert capsys.readouterr().out.count("reusing") == 2
+    diffs = [e["differences"]["run (2)"] for row in json.loads((cmp / "compare.json").read_text())["rows"].values()
+             for e in row.values()]
+    assert len(diffs) > 40 and all(d["value"] == 0.0 and d["half_width"] == 0.0 for d in diffs)
+
     assert eval_cmd.cli(["--workdir", str(work), "--ordering", "action_first", "--intent-source", "predicted"]) == 2
     assert "decodes it after the action" in capsys.readouterr().err
 

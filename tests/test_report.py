@@ -144,3 +144,48 @@ def test_a_row_without_trajectories_reports_language_only():
     assert m["bleu4"] == pytest.approx(1.0, abs=1e-9) and m["intent_acc"] == pytest.approx(4 / 6)
     line = next(l for l in report.format_table({"vqa": m}).splitlines() if l.startswith("vqa"))
     assert "1.00/1.00" in line and line.count("--") >= 4
+
+
+def test_every_row_carries_intervals_that_bootstrap_its_own_definition():
+    frames = _frames(16)
+    frames["sequence_id"] = np.repeat(np.arange(8), 2)
+    frames["answer_pred"] = ["the road ahead is clear", "turn left now"] * 8
+    frames["pred_xy"] = frames["pred_xy"] + np.random.default_rng(0).normal(0, 0.3, (16, 1, 2))
+    m = report.compute_metrics(frames, replicates=300, seed=3)
+    json.dumps(m, allow_nan=False)
+    assert m["bootstrap"]["replicates"] == 300 and m["bootstrap"]["seed"] == 3 and m["bootstrap"]["num_sequences"] == 8
+    rows = [m, *m["per_cluster"].values(), *m["per_probe"].values()]
+    for row in rows:
+        assert set(report.FRAME_SETS) <= set(row["intervals"]), sorted(row["intervals"])
+        for key, iv in row["intervals"].items():
+            # the interval is about the row's own number: same value, same frames
+            assert iv["value"] == pytest.approx(row[key], rel=1e-12, abs=1e-15), key
+            assert iv["lo"] <= iv["value"] + 1e-12 and iv["value"] <= iv["hi"] + 1e-12, key
+    assert m["intervals"]["gt_ade_3s"]["half_width"] > 0 and m["intervals"]["bleu4"]["half_width"] >= 0
+    # the same seed draws the same replicates; another seed others
+    again = report.compute_metrics(frames, replicates=300, seed=3)
+    assert again["intervals"]["gt_ade_5s"] == m["intervals"]["gt_ade_5s"]
+    assert report.compute_metrics(frames, replicates=300, seed=4)["intervals"]["gt_ade_5s"] != m["intervals"]["gt_ade_5s"]
+    # the table keeps its value line and adds the half-widths under it
+    lines = report.format_table({"cv": m}).splitlines()
+    i = next(j for j, l in enumerate(lines) if l.startswith("cv "))
+    assert lines[i + 1].startswith("    95% CI") and f"+-{m['intervals']['rfs']['half_width']:.2f}" in lines[i + 1]
+    assert lines[-1].startswith("95% CI: percentile bootstrap over 8 sequences (300 replicates, seed 3)")
+    with pytest.raises(ValueError, match="sequence_id"):
+        report.compute_metrics({**frames, "sequence_id": None}, replicates=10)
+
+
+def test_the_bleu_interval_comes_from_summed_counts_not_sentence_scores():
+    """Corpus BLEU of every replicate is BLEU of the replicate's summed n-gram counts: with one sequence
+    holding the only matching answers, a replicate without it scores ~0, one with it twice scores more."""
+    from mindvla_jax.metrics import bootstrap, language
+
+    hyps = ["turn left at the next junction", "stop", "stop", "stop"]
+    refs = ["turn left at the next junction", "go straight on", "go straight on", "go straight on"]
+    counts = language.bleu_counts(hyps, refs)
+    assert language.bleu_from_counts(counts.sum(0))[3] == pytest.approx(language.bleu4(hyps, refs))
+    rs = bootstrap.Resampler.make(np.arange(4), None, replicates=200, seed=0)
+    point, reps = rs.ratio(lambda t: language.bleu_from_counts(t)[3], counts)
+    for w, r in zip(rs.weights, reps):
+        assert r == pytest.approx(language.bleu_from_counts(w @ counts)[3])
+    assert point == pytest.approx(language.bleu4(hyps, refs)) and reps.min() < 1e-3 < reps.max()
