@@ -17,6 +17,12 @@ action (``vqa_first``) and to unconditional elsewhere (nothing is predicted befo
 asking for ``predicted`` in such an ordering is an error before anything is compiled. Guidance scale and
 Euler steps default to the model's own action config (saved with the checkpoint). Every setting that
 shapes the numbers is written into the metrics JSON next to them.
+
+Every number comes with a 95 % bootstrap interval over sequences (:func:`score`,
+:mod:`mindvla_jax.metrics.report`), and the per-frame predictions are saved beside the metrics
+(:func:`save_frames`) so that a paired comparison of runs on the same frames (``mindvla compare``) needs no
+second pass of the model. The reference planners are scored without any model too
+(:func:`evaluate_baseline`, :func:`read_frames`).
 """
 
 from __future__ import annotations
