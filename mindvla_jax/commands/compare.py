@@ -215,7 +215,7 @@ def draw_forest(path, result: dict) -> Path:
 
 def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="mindvla compare", description="Paired differences of runs (work "
-                                 "directories or baseline:NAME) on the same frames, vs the first, with 95 %% "
+                                 "directories or baseline:NAME) on the same frames, vs the first, with 95 % "
                                  "bootstrap intervals over sequences and the MDE.")
     ap.add_argument("runs", nargs="+", help="work directories or baseline:NAME; the first is the reference")
     ap.add_argument("--split", default="val")

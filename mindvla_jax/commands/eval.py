@@ -73,7 +73,7 @@ def _baseline(a) -> int:
 def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="mindvla eval", description="Evaluate a trained work directory (or a "
                                  "reference planner): RFS, ADE, language (answer words), intent accuracy, with 95 "
-                                 "%% bootstrap intervals over sequences, next to two reference planners.")
+                                 "% bootstrap intervals over sequences, next to two reference planners.")
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--workdir")
     src.add_argument("--baseline", choices=sorted(evaluation.BASELINES),
