@@ -119,7 +119,7 @@ def _write_data(root):
     val = make_sequence("valA", 5, 0.5, start=3.0) + make_sequence("valB", 4, 0.5, start=50.0)
     val[2] = dataclasses.replace(val[2], intent=0)
     wod.write_shard(root / "val" / "val.tfrecord-00000-of-00001", val)
-    light = (("What color is the traffic light?", "green light."),)     # a second question type
+    light = (("What color is the traffic light?", "<|intent_straight|> green light."),)   # a second question type
     write_labels(root / "val" / "labels.jsonl", {"valA-000": FrameLabels(cluster="cruise", qa=light),
                                                   "valA-001": FrameLabels(cluster="cruise"),
                                                   "valB-001": FrameLabels(cluster="merge", qa=light)})

@@ -162,6 +162,14 @@ def test_every_row_carries_intervals_that_bootstrap_its_own_definition():
             assert iv["value"] == pytest.approx(row[key], rel=1e-12, abs=1e-15), key
             assert iv["lo"] <= iv["value"] + 1e-12 and iv["value"] <= iv["hi"] + 1e-12, key
     assert m["intervals"]["gt_ade_3s"]["half_width"] > 0 and m["intervals"]["bleu4"]["half_width"] >= 0
+    # the batched replicates are the shared resampler's own statistics
+    stats = report.frame_statistics(frames)
+    rs = report.make_resampler(frames["sequence_id"], frames["cluster"], 300, 3)
+    reps = report.replicate_rows(stats, rs)
+    per = stats["per"]
+    np.testing.assert_allclose(reps["all"]["rfs"][1], rs.cluster_mean(per["rfs"], stats["clusters"], per["valid"])[1])
+    np.testing.assert_allclose(reps["probe late"]["gt_ade_3s"][1],
+                               rs.mean(per["gt_ade_3s"], per["gt_valid"] & frames["probes"]["late"])[1])
     # the same seed draws the same replicates; another seed others
     again = report.compute_metrics(frames, replicates=300, seed=3)
     assert again["intervals"]["gt_ade_5s"] == m["intervals"]["gt_ade_5s"]

@@ -347,21 +347,47 @@ def _bleu4_of_totals(t: np.ndarray) -> float:
     return L.bleu_from_counts(t)[3]
 
 
+def _means(rs: B.Resampler, items: Mapping[str, tuple]) -> dict:
+    """{name: (point, replicates)} of frame means ``(values, mask)``, exactly :meth:`Resampler.mean` of each,
+    with every numerator and denominator of the row in one replicate product (one matrix product instead of
+    two matrix-vector products per metric: the difference between seconds and minutes on a full split)."""
+    names = list(items)
+    if not names:
+        return {}
+    cols = []
+    for name in names:
+        v, m = items[name]
+        cols += [rs.sums(v, m), rs.sums(np.ones(m.shape), m)]
+    per_seq = np.stack(cols, -1)
+    totals, reps = per_seq.sum(0), rs.replicate(per_seq)
+    out = {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for j, name in enumerate(names):
+            num, den = totals[2 * j], totals[2 * j + 1]
+            out[name] = (float(num / den) if den > 0 else float("nan"), reps[:, 2 * j] / reps[:, 2 * j + 1])
+    return out
+
+
 def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
     """{metric: (point, replicates [R])} of one row (see :func:`replicate_rows`)."""
-    out = {}
-    per, lang = stats["per"], stats["lang"]
+    items, out = {}, {}
+    per, lang, clusters = stats["per"], stats["lang"], stats["clusters"]
+    cluster_keys = []
     if per is not None:
         valid = per["valid"] & mask
         if valid.any():
-            if overall and stats["clusters"] is not None:
-                out["rfs"] = rs.cluster_mean(per["rfs"], stats["clusters"], valid)
+            items["rfs_frame_mean"] = (per["rfs"], valid)
+            if overall and clusters is not None:
+                # the leaderboard's mean of per-cluster means (Resampler.cluster_mean, batched)
+                named = _has_cluster(clusters) & valid
+                for c in sorted(set(clusters[named].tolist()), key=str):
+                    cluster_keys.append(f"\0cluster {c}")
+                    items[cluster_keys[-1]] = (per["rfs"], named & (clusters == c))
             else:
-                out["rfs"] = rs.mean(per["rfs"], valid)
-            out["rfs_frame_mean"] = rs.mean(per["rfs"], valid)
-            out["trust_region_rate"] = rs.mean(per["in_trust_region"].astype(np.float64), valid)
+                items["rfs"] = (per["rfs"], valid)
+            items["trust_region_rate"] = (per["in_trust_region"].astype(np.float64), valid)
             for h in HORIZONS_S:
-                out[f"score_{h}s"] = rs.mean(per[f"score_{h}s"], valid)
+                items[f"score_{h}s"] = (per[f"score_{h}s"], valid)
         for name in ("gt", "top_rater", "matched", "min_rater"):
             if f"{name}_valid" not in per:
                 continue
@@ -370,17 +396,25 @@ def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
                 continue
             for h in HORIZONS_S:
                 for kind in ("ade", "fde"):
-                    out[f"{name}_{kind}_{h}s"] = rs.mean(per[f"{name}_{kind}_{h}s"], m)
+                    items[f"{name}_{kind}_{h}s"] = (per[f"{name}_{kind}_{h}s"], m)
     if "scored" in lang:
         m = lang["scored"] & mask
         if m.any():
             out["bleu4"] = rs.ratio(_bleu4_of_totals, lang["bleu_counts"], m)
-            out["rouge_l"] = rs.mean(lang["rouge_l"], m)
+            items["rouge_l"] = (lang["rouge_l"], m)
     if "intent_known" in lang:
         m = lang["intent_known"] & mask
         if m.any():
-            out["intent_acc"] = rs.mean(lang["intent_correct"], m)
-    return out
+            items["intent_acc"] = (lang["intent_correct"], m)
+    means = _means(rs, items)
+    if cluster_keys:
+        out["rfs"] = (float(np.mean([means[k][0] for k in cluster_keys])),
+                      np.mean(np.stack([means.pop(k)[1] for k in cluster_keys]), axis=0))
+    elif overall and per is not None and clusters is not None and (per["valid"] & mask).any():
+        out["rfs"] = (float("nan"), np.full(rs.weights.shape[0], np.nan))     # no rated frame has a cluster
+    order = [k for k in INTERVAL_METRICS if k in means or k in out]
+    merged = {**means, **out}
+    return {k: merged[k] for k in order}
 
 
 def replicate_rows(stats: Mapping, rs: B.Resampler) -> dict[str, dict[str, tuple[float, np.ndarray]]]:
