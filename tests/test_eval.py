@@ -84,6 +84,22 @@ def test_baseline_eval_needs_no_work_directory_and_carries_intervals_on_every_ro
     assert "--baseline needs --data ROOT" in capsys.readouterr().err
 
 
+def test_language_per_question_type_has_intervals_and_n():
+    qs = np.asarray(["What color is the traffic light?", "Describe the scene."] * 6)
+    ref = np.asarray(["<|intent_straight|> the light ahead is green.", "<|intent_left|> a quiet road here."] * 6)
+    pred = ref.copy()
+    pred[1::4] = "<|intent_left|> a busy junction."        # half the scene answers are wrong
+    frames = {"question": qs, "answer": ref, "answer_pred": pred, "sequence_id": np.repeat(np.arange(4), 3),
+              "cluster": np.repeat(["a", "b"], 6)}
+    rows = evaluation.question_rows(frames, {"What color is the traffic light?": "light"}, replicates=200)
+    assert set(rows) == {"light", "Describe the scene."}
+    light, scene = rows["light"], rows["Describe the scene."]
+    assert light["question"] == qs[0] and light["num_frames"] == 6 and light["num_language"] == 6
+    assert light["bleu4"] == pytest.approx(1.0, abs=1e-6) and light["rouge_l"] == pytest.approx(1.0)
+    assert scene["rouge_l"] < 1.0 and scene["intervals"]["rouge_l"]["value"] == pytest.approx(scene["rouge_l"])
+    assert scene["intervals"]["rouge_l"]["half_width"] > 0 and light["intervals"]["bleu4"]["half_width"] < 1e-6
+
+
 # -------------------------------------------------------------------------------------------- end to end
 def _tokenizer_for(tokens, out_dir):
     """A word-level tokenizer whose special ids are the ``tiny`` model's own (so the preset runs unchanged)."""
