@@ -197,3 +197,15 @@ def test_the_bleu_interval_comes_from_summed_counts_not_sentence_scores():
     for w, r in zip(rs.weights, reps):
         assert r == pytest.approx(language.bleu_from_counts(w @ counts)[3])
     assert point == pytest.approx(language.bleu4(hyps, refs)) and reps.min() < 1e-3 < reps.max()
+
+
+def test_clusters_with_one_sequence_are_pooled_so_intervals_do_not_collapse():
+    seq = np.repeat(["s0", "s1", "s2", "s3", "s4", "s5"], 2)
+    cl = np.repeat(["a", "b", "c", "d", "d", "d"], 2)            # a, b, c: one sequence each; d: three
+    assert report.sequence_strata(seq, cl).tolist() == [report.POOLED] * 6 + ["d"] * 6
+    assert report.sequence_strata(seq[4:], cl[4:]).tolist() == ["c"] * 2 + ["d"] * 6   # one singleton: kept
+    frames = _frames(12)
+    frames.update(sequence_id=seq, cluster=cl, pred_xy=frames["pred_xy"] + np.arange(12)[:, None, None] * 0.1)
+    m = report.compute_metrics(frames, replicates=300)
+    assert m["bootstrap"]["num_strata"] == 2 and m["bootstrap"]["singleton_strata"] == 0
+    assert m["intervals"]["gt_ade_3s"]["half_width"] > 0 and np.isfinite(m["intervals"]["rfs"]["lo"])

@@ -34,12 +34,18 @@ ADEs (``seq_*``) have no interval.
 Strata. The leaderboard's clusters are per sequence on WOD; a label sidecar may still name a cluster on
 some frames of a sequence only. A sequence's stratum is therefore the set of clusters its frames carry
 (``"cruise"``, ``"cruise|"`` for a sequence with clustered and unclustered frames, ``""`` for none), so the
-resampling stays over whole sequences whatever the labels say.
+resampling stays over whole sequences whatever the labels say. A stratum with one sequence cannot be
+resampled within: kept alone it would contribute no variance, and a split with one sequence per cluster
+(the synthetic val split: 6 sequences, 6 clusters) would get zero-width intervals on every metric. Such
+strata are pooled into one (:data:`POOLED`) whenever there are two or more of them; the bootstrap info
+counts the strata and the singletons left. In a replicate that drew no sequence of a pooled cluster, the
+cluster-mean RFS is the mean over the clusters it drew.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -313,9 +319,13 @@ def _row_masks(stats) -> list[tuple[str, np.ndarray]]:
     return rows
 
 
+POOLED = "(clusters with one sequence)"
+
+
 def sequence_strata(sequence_ids, clusters) -> np.ndarray | None:
     """Per-frame stratum of the bootstrap: the sorted set of clusters its sequence's frames carry, joined
-    with "|" (module doc); None without clusters."""
+    with "|"; the strata that hold a single sequence pooled into one (:data:`POOLED`, module doc); None
+    without clusters."""
     if clusters is None:
         return None
     seq = np.asarray(sequence_ids).reshape(-1).astype(str)
@@ -326,6 +336,11 @@ def sequence_strata(sequence_ids, clusters) -> np.ndarray | None:
     for s, c in zip(seq.tolist(), cl.tolist()):
         sets.setdefault(s, set()).add("" if c is None else str(c))
     joined = {s: "|".join(sorted(v, key=lambda x: (x == "", x))) for s, v in sets.items()}
+    size: dict[str, int] = {}
+    for st in joined.values():
+        size[st] = size.get(st, 0) + 1
+    if sum(n == 1 for n in size.values()) > 1:
+        joined = {s: POOLED if size[st] == 1 else st for s, st in joined.items()}
     return np.asarray([joined[s] for s in seq.tolist()], dtype=object)
 
 
@@ -338,7 +353,8 @@ def make_resampler(sequence_ids, clusters=None, replicates: int = B.DEFAULT_REPL
 def bootstrap_info(rs: B.Resampler, replicates: int, seed: int) -> dict:
     """What a reader needs to reproduce or judge an interval (recorded next to the numbers)."""
     return {"replicates": int(replicates), "seed": int(seed), "level": 0.95, "kind": "percentile",
-            "unit": "sequence", "strata": "the set of clusters of the sequence's frames",
+            "unit": "sequence", "strata": "the set of clusters of the sequence's frames; strata of one "
+            "sequence pooled",
             "num_sequences": rs.num_sequences, "num_strata": int(len(np.unique(rs.strata))),
             "singleton_strata": int(rs.singleton_strata)}
 
@@ -408,8 +424,12 @@ def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
             items["intent_acc"] = (lang["intent_correct"], m)
     means = _means(rs, items)
     if cluster_keys:
-        out["rfs"] = (float(np.mean([means[k][0] for k in cluster_keys])),
-                      np.mean(np.stack([means.pop(k)[1] for k in cluster_keys]), axis=0))
+        # a replicate that drew no sequence of a cluster (possible only for pooled strata) averages the
+        # clusters it drew
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out["rfs"] = (float(np.mean([means[k][0] for k in cluster_keys])),
+                          np.nanmean(np.stack([means.pop(k)[1] for k in cluster_keys]), axis=0))
     elif overall and per is not None and clusters is not None and (per["valid"] & mask).any():
         out["rfs"] = (float("nan"), np.full(rs.weights.shape[0], np.nan))     # no rated frame has a cluster
     order = [k for k in INTERVAL_METRICS if k in means or k in out]
