@@ -217,9 +217,10 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     assert compare_cmd.cli([str(work), str(work), "--step", str(step), "--out", str(cmp), "--replicates", "100",
                             "--no-plot"]) == 0
     assert capsys.readouterr().out.count("reusing") == 2
-    diffs = [e["differences"]["run (2)"] for row in json.loads((cmp / "compare.json").read_text())["rows"].values()
-             for e in row.values()]
-    assert len(diffs) > 40 and all(d["value"] == 0.0 and d["half_width"] == 0.0 for d in diffs)
+    entries = [e for row in json.loads((cmp / "compare.json").read_text())["rows"].values() for e in row.values()]
+    assert len(entries) > 40 and all(e["differences"]["run (2)"]["value"] == 0.0 for e in entries)
+    # zero width wherever the row spans two sequences; a one-sequence row (each cluster here) has no interval
+    assert all(e["differences"]["run (2)"]["half_width"] == (0.0 if e["sequences"] >= 2 else None) for e in entries)
 
     assert eval_cmd.cli(["--workdir", str(work), "--ordering", "action_first", "--intent-source", "predicted"]) == 2
     assert "decodes it after the action" in capsys.readouterr().err

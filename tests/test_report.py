@@ -209,3 +209,9 @@ def test_clusters_with_one_sequence_are_pooled_so_intervals_do_not_collapse():
     m = report.compute_metrics(frames, replicates=300)
     assert m["bootstrap"]["num_strata"] == 2 and m["bootstrap"]["singleton_strata"] == 0
     assert m["intervals"]["gt_ade_3s"]["half_width"] > 0 and np.isfinite(m["intervals"]["rfs"]["lo"])
+    # a row of one sequence has a value but no interval (its replicates cannot disagree)
+    a = m["per_cluster"]["a"]
+    assert a["interval_sequences"] == 1 and a["intervals"]["gt_ade_3s"]["value"] == a["gt_ade_3s"]
+    assert a["intervals"]["gt_ade_3s"]["lo"] is None and m["per_cluster"]["d"]["intervals"]["gt_ade_3s"]["lo"] is not None
+    line = report.format_table({"m": m}).splitlines()
+    assert "n/a" in line[line.index(next(l for l in line if l.startswith("  cluster a"))) + 1]

@@ -39,7 +39,10 @@ resampled within: kept alone it would contribute no variance, and a split with o
 (the synthetic val split: 6 sequences, 6 clusters) would get zero-width intervals on every metric. Such
 strata are pooled into one (:data:`POOLED`) whenever there are two or more of them; the bootstrap info
 counts the strata and the singletons left. In a replicate that drew no sequence of a pooled cluster, the
-cluster-mean RFS is the mean over the clusters it drew.
+cluster-mean RFS is the mean over the clusters it drew. A row whose frames lie in fewer than two sequences
+(a cluster of one sequence) keeps its value but gets no bounds (``interval_sequences`` says how many
+sequences a row spans): every replicate would hold that one sequence and agree, and a zero-width interval
+would claim a precision that nothing measured.
 """
 
 from __future__ import annotations
@@ -267,9 +270,10 @@ def compute_metrics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,)
             raise ValueError("compute_metrics: intervals (replicates > 0) need sequence_id [B]: the bootstrap "
                              "resamples whole sequences")
         rs = make_resampler(frames["sequence_id"], clusters, replicates, seed)
-        reps = replicate_rows(stats, rs)
+        reps, n_seq = replicate_rows(stats, rs), row_sequences(stats, rs)
         for key, row in [("all", out)] + list(sub.items()):
-            row["intervals"] = {m: B.interval(*pr) for m, pr in reps[key].items()}
+            row["intervals"] = {m: interval_of(pr, n_seq[key]) for m, pr in reps[key].items()}
+            row["interval_sequences"] = n_seq[key]
         out["bootstrap"] = bootstrap_info(rs, replicates, seed)
     return _jsonable(out)
 
@@ -437,6 +441,22 @@ def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
     return {k: merged[k] for k in order}
 
 
+def row_sequences(stats: Mapping, rs: B.Resampler) -> dict[str, int]:
+    """{row key: number of sequences among the row's frames}: below 2, resampling sequences says nothing
+    about the row's spread (every replicate holds the same one sequence, k times), see :func:`interval_of`."""
+    return {key: int(len(np.unique(rs.seq_index[mask]))) for key, mask in _row_masks(stats)}
+
+
+def interval_of(pr: tuple, sequences: int, paired_with: tuple | None = None, rs: B.Resampler | None = None) -> dict:
+    """:func:`bootstrap.interval` (or :func:`bootstrap.paired` against ``paired_with``) of ``(point,
+    replicates)``; no bounds (NaN, "n/a" in the table) where the row has fewer than two sequences: its
+    replicates would all agree and a zero-width interval would claim a precision nothing measured."""
+    out = B.paired(rs, pr, paired_with) if paired_with is not None else B.interval(*pr)
+    if sequences < 2:
+        out.update({k: float("nan") for k in ("lo", "hi", "half_width", "se", "mde") if k in out})
+    return out
+
+
 def replicate_rows(stats: Mapping, rs: B.Resampler) -> dict[str, dict[str, tuple[float, np.ndarray]]]:
     """{row key: {metric: (point, replicates [R])}} for every row of :func:`compute_metrics` (``all``,
     ``cluster <c>``, ``no cluster``, ``probe <p>``) and every metric of :data:`INTERVAL_METRICS` that the row
@@ -469,13 +489,13 @@ def _cell(metrics: Mapping, keys, digits) -> str:
 
 
 def _half_width_cell(metrics: Mapping, keys, digits) -> str:
-    """The interval line's cell: "+-h" per value (the 95 % half-width), blank for N columns and rows
-    without intervals."""
+    """The interval line's cell: "+-h" per value (the 95 % half-width; "n/a" for a row of one sequence),
+    blank for N columns and rows without intervals."""
     iv = metrics.get("intervals") or {}
     if not digits or not any(k in iv for k in keys):
         return ""
     hw = [(iv.get(k) or {}).get("half_width") for k in keys]
-    return "/".join("+-" + ("--" if h is None or (isinstance(h, float) and math.isnan(h)) else f"{h:.{digits}f}")
+    return "/".join("n/a" if h is None or (isinstance(h, float) and math.isnan(h)) else f"+-{h:.{digits}f}"
                     for h in hw)
 
 
@@ -568,20 +588,22 @@ def compare_runs(inputs: Mapping[str, Mapping[str, Any]], *, replicates: int = B
         stats = frame_statistics(inputs[n], intent_ignore=intent_ignore)
         reps[n] = replicate_rows(stats, rs)
         docs[n] = compute_metrics(inputs[n], intent_ignore=intent_ignore)
+        if n == names[0]:
+            n_seq = row_sequences(stats, rs)
     rows: dict[str, dict] = {}
     for key, ref_row in reps[names[0]].items():
         out = rows.setdefault(key, {})
         ref_doc = row_of(docs[names[0]], key) or {}
         for metric, ref_pr in ref_row.items():
             n_key = FRAME_SETS.get(metric) or FRAME_SETS.get(metric.replace("_fde_", "_ade_"))
-            entry = {"n": ref_doc.get(n_key), "values": {}, "differences": {}}
+            entry = {"n": ref_doc.get(n_key), "sequences": n_seq[key], "values": {}, "differences": {}}
             for n in names:
                 pr = reps[n].get(key, {}).get(metric)
                 if pr is None:
                     continue
-                entry["values"][n] = B.interval(*pr)
+                entry["values"][n] = interval_of(pr, n_seq[key])
                 if n != names[0]:
-                    entry["differences"][n] = B.paired(rs, pr, ref_pr)
+                    entry["differences"][n] = interval_of(pr, n_seq[key], ref_pr, rs)
             out[metric] = entry
     return _jsonable({"reference": names[0], "runs": names, "bootstrap": bootstrap_info(rs, replicates, seed),
                       "num_frames": int(len(seq)), "rows": rows})
