@@ -208,6 +208,7 @@ def test_clusters_with_one_sequence_are_pooled_so_intervals_do_not_collapse():
     frames.update(sequence_id=seq, cluster=cl, pred_xy=frames["pred_xy"] + np.arange(12)[:, None, None] * 0.1)
     m = report.compute_metrics(frames, replicates=300)
     assert m["bootstrap"]["num_strata"] == 2 and m["bootstrap"]["singleton_strata"] == 0
+    assert m["bootstrap"]["pooled_sequences"] == 3
     assert m["intervals"]["gt_ade_3s"]["half_width"] > 0 and np.isfinite(m["intervals"]["rfs"]["lo"])
     # a row of one sequence has a value but no interval (its replicates cannot disagree)
     a = m["per_cluster"]["a"]

@@ -274,7 +274,7 @@ def compute_metrics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,)
         for key, row in [("all", out)] + list(sub.items()):
             row["intervals"] = {m: interval_of(pr, n_seq[key]) for m, pr in reps[key].items()}
             row["interval_sequences"] = n_seq[key]
-        out["bootstrap"] = bootstrap_info(rs, replicates, seed)
+        out["bootstrap"] = bootstrap_info(rs, replicates, seed, frames["sequence_id"], clusters)
     return _jsonable(out)
 
 
@@ -354,9 +354,14 @@ def make_resampler(sequence_ids, clusters=None, replicates: int = B.DEFAULT_REPL
     return B.Resampler.make(sequence_ids, sequence_strata(sequence_ids, clusters), replicates=replicates, seed=seed)
 
 
-def bootstrap_info(rs: B.Resampler, replicates: int, seed: int) -> dict:
-    """What a reader needs to reproduce or judge an interval (recorded next to the numbers)."""
-    return {"replicates": int(replicates), "seed": int(seed), "level": 0.95, "kind": "percentile",
+def bootstrap_info(rs: B.Resampler, replicates: int, seed: int, sequence_ids=None, clusters=None) -> dict:
+    """What a reader needs to reproduce or judge an interval (recorded next to the numbers); with the
+    frames' ``sequence_ids`` and ``clusters``, also how many sequences sit in the pooled stratum."""
+    pooled = 0
+    if sequence_ids is not None and clusters is not None:
+        st = sequence_strata(sequence_ids, clusters)
+        pooled = len(set(np.asarray(sequence_ids).astype(str)[st == POOLED].tolist()))
+    return {"pooled_sequences": pooled, "replicates": int(replicates), "seed": int(seed), "level": 0.95, "kind": "percentile",
             "unit": "sequence", "strata": "the set of clusters of the sequence's frames; strata of one "
             "sequence pooled",
             "num_sequences": rs.num_sequences, "num_strata": int(len(np.unique(rs.strata))),
@@ -535,7 +540,7 @@ def format_table(rows: Mapping[str, Mapping], *, sub_rows: bool = True) -> str:
     boot = next((m["bootstrap"] for m in rows.values() if m.get("bootstrap")), None)
     if boot:
         note = (f"95% CI: percentile bootstrap over {boot['num_sequences']} sequences ({boot['replicates']} "
-                f"replicates, seed {boot['seed']}), stratified by cluster")
+                f"replicates, seed {boot['seed']}), {_strata_note(boot)}")
         if boot.get("singleton_strata"):
             note += f"; {boot['singleton_strata']} strata hold one sequence and add no variance"
         out.append(note)
@@ -605,7 +610,8 @@ def compare_runs(inputs: Mapping[str, Mapping[str, Any]], *, replicates: int = B
                 if n != names[0]:
                     entry["differences"][n] = interval_of(pr, n_seq[key], ref_pr, rs)
             out[metric] = entry
-    return _jsonable({"reference": names[0], "runs": names, "bootstrap": bootstrap_info(rs, replicates, seed),
+    return _jsonable({"reference": names[0], "runs": names,
+                      "bootstrap": bootstrap_info(rs, replicates, seed, seq, ref.get("cluster")),
                       "num_frames": int(len(seq)), "rows": rows})
 
 
@@ -617,11 +623,18 @@ COMPARE_METRICS = {"rfs": "RFS (0-10)", "rfs_frame_mean": "RFS frame mean (0-10)
                    "intent_acc": "intent accuracy (fraction)"}
 
 
+def _strata_note(boot: Mapping) -> str:
+    note = f"{boot['num_strata']} cluster strata"
+    if boot.get("pooled_sequences"):
+        note += f" ({boot['pooled_sequences']} sequences alone in their cluster pooled into one)"
+    return note
+
+
 def format_comparison(result: Mapping) -> str:
     """A text table of :func:`compare_runs`: one line per (row, metric, run) with the reference's value, the
     run's, the paired difference run - reference with its 95 % interval, the MDE and N."""
     ref = result["reference"]
-    head = ["row", "metric", "run", "N", ref[:24], "run value", "run - ref [95% CI]", "MDE"]
+    head = ["row", "metric", "run", "N", ref, "run value", "run - ref [95% CI]", "MDE"]
     body = []
     for key, metrics in result["rows"].items():
         for metric in COMPARE_METRICS:
@@ -638,6 +651,6 @@ def format_comparison(result: Mapping) -> str:
     b = result["bootstrap"]
     lines = [fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r).rstrip() for r in body]
     lines.append(f"paired over the same {result['num_frames']} frames; 95% CI: percentile bootstrap over "
-                 f"{b['num_sequences']} sequences ({b['replicates']} replicates, seed {b['seed']}), stratified by "
-                 f"cluster; MDE: 95 % two-sided, 80 % power")
+                 f"{b['num_sequences']} sequences ({b['replicates']} replicates, seed {b['seed']}), {_strata_note(b)}; "
+                 f"MDE: 95 % two-sided, 80 % power")
     return "\n".join(lines)
