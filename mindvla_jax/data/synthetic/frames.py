@@ -33,21 +33,27 @@ from PIL import Image
 from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.objects import LIGHT_ID, PED_ID, SIGN_ID, Furniture, frame_boxes
-from mindvla_jax.data.synthetic.planner import CORRIDOR, EGO_FRONT, OBSTACLES, Route, replay_seen, rollout, route_for
+from mindvla_jax.data.synthetic.planner import (CORRIDOR, EGO_FRONT, OBSTACLES, Route, ego_step, replay_seen, rollout,
+                                               route_for)
 from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, barrier_boxes, rated_alternatives,
                                                to_waypoints)
 from mindvla_jax.data.synthetic.render import CameraRig
-from mindvla_jax.data.synthetic.road import GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms
+from mindvla_jax.data.synthetic.road import D_ACT, GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms
 from mindvla_jax.data.synthetic.scenario import CLUSTERS, Scenario, build_scenario
 from mindvla_jax.data.synthetic.simulate import STATE_STEPS, SimLog, frame_step, sequence_duration, simulate
 from mindvla_jax.data.synthetic.texture import GroundTexture
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
-D_INTENT = 70.0
-D_CUE_END = 15.0
+D_CUE_START = 140.0       # the navigation cue is shown from here (m, front bumper to the box edge) ...
+D_CUE_END = 100.0         # ... to here, like a navigation prompt well ahead of the turn (> D_ACT)
+D_INTENT = D_CUE_START    # the WOD intent names the choice from the moment the cue announces it
 PROBE_SPLIT_M = 3.0
 READABLE_PX = 3.0
 VISIBLE_PX = 2.0
+MEMORY_GAP_S = 3.0        # a memory probe's cue was last readable at least this long ago
+OCCLUSION_RECENT_S = 3.0  # an occlusion probe's road user was readable at most this long ago
+PAST_TOL_M = 0.25         # a counterfactual past "equals" the logged one: positions within this ...
+PAST_TOL_V = 0.25         # ... and speeds within this (m/s) at every 20 Hz step
 JPEG_QUALITY = 90
 BASE_TIME_US = 1_700_000_000_000_000
 
@@ -75,10 +81,13 @@ class SequenceResult:
     steps: list[int] = field(default_factory=list)
     counterfactual: dict = field(default_factory=dict)    # frame -> {intent: waypoints [20, 2]}
     alternatives: dict = field(default_factory=dict)      # frame -> [Alternative]
+    occluded: dict = field(default_factory=dict)          # frame -> object ids behind the occlusion probe
 
 
 def command(world, s_front: float) -> tuple[int, Intersection | None, bool]:
-    """(WOD intent, the junction it refers to or None, whether the navigation cue is shown)."""
+    """(WOD intent, the junction it refers to or None, whether the navigation cue is shown). The cue of a
+    junction is shown only once the previous box is left (``next_intersection``), so a short approach shows
+    it for less than ``D_CUE_START - D_CUE_END``."""
     it = world.next_intersection(s_front)
     if it is None or s_front < it.s_entry - D_INTENT:
         return GO_STRAIGHT, None, False
@@ -135,7 +144,8 @@ class _Branches:
             if o == it.choice:
                 continue
             if (it.index, o) not in self.cache:
-                self.cache[(it.index, o)] = route_for(self.sc.world, self.sc.world.branch(it, o), branch_at=it)
+                self.cache[(it.index, o)] = route_for(self.sc.world, self.sc.world.branch(it, o), branch_at=it,
+                                                      intent=o)
             out[o] = self.cache[(it.index, o)]
         return out
 
@@ -153,6 +163,56 @@ def _counterfactual(log: SimLog, k: int, routes: dict[int, Route], sc: Scenario,
                         sc.ego_params, log.dt, seen=seen)
         out[o] = to_waypoints(poses[:, :3], pose)
     return out
+
+
+def undecided_until(log: SimLog, sc: Scenario, it: Intersection, routes: dict[int, Route]) -> int:
+    """The last log step up to which the ego's logged motion is what it would have been under *every* option
+    of junction ``it``: each other option's planner, restarted before the cue from the logged state against
+    the logged road users, keeps the logged position within ``PAST_TOL_M`` and speed within ``PAST_TOL_V``.
+
+    Why: a frame whose 16 past states (and lane) equal those of every other option cannot reveal the choice
+    through the ego's motion; only the cue can. Each option is one rollout from before the cue to the box
+    (perception replayed in 5 s chunks), stopped at its first deviation."""
+    front = log.ego[:, 5] + EGO_FRONT
+    k0 = int(np.searchsorted(front, it.s_entry - D_CUE_START - 10.0))
+    k_end = min(int(np.searchsorted(front, it.s_entry)), log.steps - 1)
+    if k0 >= k_end:
+        return k0 - 1
+    until = k_end
+    for r in routes.values():
+        st = log.ego_states[k0].copy()
+        k = k0
+        while k < until:
+            n = min(HORIZON_STEPS, until - k)
+            seen = replay_seen(r.path, log, k, n, st.s)
+            for j in range(n):
+                st = ego_step(st, r, (k + j) * log.dt, log.snapshot(k + j), sc.ego_params, log.dt, seen=seen[j])
+                e = log.ego[k + j + 1]
+                if math.hypot(st.x - e[0], st.y - e[1]) > PAST_TOL_M or abs(st.v - e[3]) > PAST_TOL_V:
+                    until = k + j
+                    break
+            else:
+                k += n
+                continue
+            break
+    return until
+
+
+def _route_user_shows_choice(log: SimLog, k: int, sc: Scenario, it: Intersection) -> bool:
+    """Whether a moving vehicle driving the ego's route is near or past junction ``it`` (from D_ACT before its
+    box to 60 m after it): its turn or its braking for the turn shows the route's choice in the images. At the
+    first box the traffic ahead draws its own option (scenario._vehicles), so only later boxes can have one."""
+    if it.index == 0:
+        return False
+    on_route = [j for j, ag in enumerate(sc.agents) if ag.route is sc.route and ag.kind != "parked"]
+    for j in on_route:
+        if log.veh[k, j, 5] < 0.5:
+            continue
+        sj = sc.world.route.project1(float(log.veh[k, j, 0]), float(log.veh[k, j, 1]), log.ego[k, 5] - 10.0,
+                                     it.s_exit + 80.0)
+        if it.s_entry - D_ACT <= sj + log.veh_size[j, 0] / 2 and sj - log.veh_size[j, 0] / 2 <= it.s_exit + 60.0:
+            return True
+    return False
 
 
 def _spread(futures: dict[int, np.ndarray]) -> float:
@@ -256,11 +316,10 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     with_future = split != "test"
     k0 = frame_step(0)
     out_frames, out_labels, visibility, steps = [], [], [], []
-    cf_all, alt_all = {}, {}
-    nav_seen: set[int] = set()
-    face_seen: dict[int, float] = {}
+    cf_all, alt_all, occ_all = {}, {}, {}
+    seen = _Seen()
     history: list[L.FrameFacts] = []
-    first_seen: dict[int, int] = {}
+    undecided: dict[int, int] = {}
     m = {k: [] for k in ("past", "future", "rater_xy", "rater_scores", "probes", "intent20")}
     for f in range(frames):
         k = frame_step(f)
@@ -270,22 +329,25 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
         boxes = frame_boxes(furniture, log, k, pose[:2])
         images, vis = rig.render(texture, boxes, pose, nav=intent if cue else 0)
         past, future, future_vel = ego_states(log, k)
-        # counterfactual futures under the other options of a pending junction
+        pending = it is not None and s_front < it.s_entry
+        # counterfactual futures under the other options, where the ego's motion so far is the same under all
+        # of them (only there can the probes use them; elsewhere the past already tells the options apart)
         cf = {}
-        if it is not None and s_front < it.s_entry:
-            cf = _counterfactual(log, k, branches.routes(it), sc, future, it.choice)
+        # (a future can only split if it reaches D_ACT: 5 s at the current speed plus 1.5 m/s^2 of acceleration)
+        reach = 5.0 * log.ego[k, 3] + 0.5 * 1.5 * 25.0 + 5.0
+        if pending and it.kind == "cross" and it.s_entry - s_front - D_ACT <= reach:
+            if it.index not in undecided:
+                undecided[it.index] = undecided_until(log, sc, it, branches.routes(it))
+            if k + 1 <= undecided[it.index]:
+                cf = _counterfactual(log, k, branches.routes(it), sc, future, it.choice)
         facts = _facts(log, k, sc, vis, intent, it)
-        probes = _probes(f, log, k, sc, vis, facts, history, it, cf, future, nav_seen, face_seen, first_seen)
+        hidden = _occluded(f, log, k, sc, rig, boxes, pose, vis, seen)
+        probes = _probes(f, log, k, sc, vis, facts, history, it, cf, future, past, seen, hidden)
         history.append(facts)
-        if vis["nav"] and it is not None:
-            nav_seen.add(it.index)
-        for o, px in vis["faces"].items():
-            face_seen[o] = max(face_seen.get(o, 0.0), px)
-            if px >= READABLE_PX:
-                first_seen.setdefault(o, f)
+        seen.update(f, vis, it)
         prefs = []
         if with_future and f % RATED_EVERY == 0:
-            alts = rated_alternatives(k, log, world, sc.route, sc.ego_params, branches.routes(it) if cf else {},
+            alts = rated_alternatives(k, log, world, sc.route, sc.ego_params, branches.routes(it) if pending else {},
                                       barriers, rate_rng)
             prefs = [(to_waypoints(a.poses, pose), float(a.score)) for a in alts]
             if keep_world:
@@ -312,6 +374,8 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
             steps.append(k)
             if cf:
                 cf_all[f] = cf
+            if hidden:
+                occ_all[f] = hidden
     metrics = {k: np.asarray(v) for k, v in m.items()}
     metrics["cluster"] = np.array([cluster] * frames)
     metrics["has_future"] = np.full(frames, with_future)
@@ -319,30 +383,64 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     res = SequenceResult(out_frames, out_labels, metrics, stats)
     if keep_world:
         res.scenario, res.log, res.visibility, res.steps = sc, log, visibility, steps
-        res.counterfactual, res.alternatives = cf_all, alt_all
+        res.counterfactual, res.alternatives, res.occluded = cf_all, alt_all, occ_all
     return res
 
 
-PROBES = ("intent", "memory", "language")
+PROBES = ("intent", "memory", "language", "occlusion")
 
 
-def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, future, nav_seen, face_seen,
-            first_seen) -> dict:
+class _Seen:
+    """What earlier frames showed: the last frame each junction's cue was on screen, each object's readable
+    (>= READABLE_PX) frames, the most pixels of each face so far."""
+
+    def __init__(self):
+        self.nav_last: dict[int, int] = {}
+        self.first: dict[int, int] = {}          # object id -> first frame its face was readable
+        self.face_last: dict[int, int] = {}      # object id -> last frame its face was readable
+        self.obj_last: dict[int, int] = {}       # object id -> last frame it had >= READABLE_PX pixels
+
+    def update(self, f: int, vis: dict, it: Intersection | None) -> None:
+        if vis["nav"] and it is not None:
+            self.nav_last[it.index] = f
+        for o, px in vis["faces"].items():
+            if px >= READABLE_PX:
+                self.first.setdefault(o, f)
+                self.face_last[o] = f
+        total: dict[int, float] = {}
+        for cam, v in vis.items():
+            if isinstance(v, dict) and cam != "faces":
+                for o, px in v.items():
+                    total[o] = total.get(o, 0.0) + px
+        for o, px in total.items():
+            if px >= READABLE_PX:
+                self.obj_last[o] = f
+
+
+def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, future, past, seen: _Seen,
+            hidden: list[int]) -> dict:
     world = sc.world
     e = log.ego[k]
     s_front = e[5] + EGO_FRONT
-    intent_probe = bool(it is not None and it.kind == "cross" and len(cf) == 3 and _spread(cf) > PROBE_SPLIT_M)
-    # memory: the navigation cue of a still-open choice, or the plate of the zone in force
-    memory = False
-    if it is not None and not vis["nav"] and it.index in nav_seen and len(cf) >= 2 and _spread(cf) > PROBE_SPLIT_M:
-        memory = True
+    gap = int(round(MEMORY_GAP_S * 10))
+    # intent / memory of the navigation cue: a crossing ahead (all three options: the junction's kind does
+    # not narrow them), the ego's motion so far the same under every option (cf is only computed then), no
+    # vehicle on the route showing the way, and futures that still split
+    open_choice = bool(it is not None and it.kind == "cross" and len(cf) == 3 and _spread(cf) > PROBE_SPLIT_M
+                       and not _route_user_shows_choice(log, k, sc, it))
+    intent_probe = open_choice
+    memory = open_choice and not vis["nav"] and f - seen.nav_last.get(it.index, f) >= gap
+    # memory of the speed limit: the plate of the zone in force was last readable >= MEMORY_GAP_S ago, the
+    # whole past window is below the next lower limit (so past speeds do not tell the limit) and the future
+    # goes above it (so the remembered limit decides the future)
     z = max(i for i, zone in enumerate(world.zones) if zone.s_start <= s_front)
     zone = world.zones[z]
     if zone.sign_xy is not None and vis["faces"].get(SIGN_ID + z, 0.0) == 0.0 and \
-            face_seen.get(SIGN_ID + z, 0.0) >= READABLE_PX:
+            f - seen.face_last.get(SIGN_ID + z, f) >= gap:
         lower = zone.limit - kmh_to_ms(10)
+        past_speed = np.hypot(past[:, 2], past[:, 3])
         fut_speed = np.linalg.norm(np.diff(np.concatenate([np.zeros((1, 2)), future]), axis=0), axis=1) / 0.25
-        if e[3] < lower and fut_speed.max() > lower + 0.5:
+        if past_speed.max() < lower and fut_speed.max() > lower + 0.5:
             memory = True
     # language: something only the images show now, that changed within the last 2 s
     before = history[f - 20] if f >= 20 else None
@@ -350,16 +448,61 @@ def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, 
     if facts.sign_kmh is not None:
         z = next(i for i, zone in enumerate(world.zones) if zone.limit_kmh == facts.sign_kmh and
                  zone.sign_xy is not None and zone.s_start > s_front - 2.0)
-        language |= f - first_seen.get(SIGN_ID + z, f) < 20
+        language |= f - seen.first.get(SIGN_ID + z, f) < 20
     if facts.light is not None:
         light_obj = next(LIGHT_ID + x.index for x in world.intersections
                          if x.light is not None and -2.0 <= x.s_stop - s_front <= 100.0)
-        language |= before is None or before.light != facts.light or f - first_seen.get(light_obj, f) < 20
+        language |= before is None or before.light != facts.light or f - seen.first.get(light_obj, f) < 20
     if facts.ped_side is not None:
         language |= before is None or before.ped_side is None
     if facts.lead_gap is not None and before is not None and before.lead_gap is None:
         language = True
-    return {"intent": intent_probe, "memory": bool(memory), "language": bool(language)}
+    return {"intent": intent_probe, "memory": bool(memory), "language": bool(language), "occlusion": bool(hidden)}
+
+
+def _occluded(f, log, k, sc: Scenario, rig: CameraRig, boxes, pose, vis, seen: _Seen) -> list[int]:
+    """Road users that matter for the ego's next seconds but are hidden behind another object now, having
+    been readable within ``OCCLUSION_RECENT_S``: a vehicle ahead in the ego's lane (gap <= 50 m), or a walking
+    pedestrian ahead (<= 50 m) inside the ego's lane corridor or reaching it within 2 s.
+
+    "Hidden" is decided by the renderer itself: zero pixels in every camera of this frame's visibility record,
+    while the same box ray-cast alone (same rays) covers >= READABLE_PX pixels in some camera -- in view and
+    large enough, so something in front of it must cover it (not out of view, not too small)."""
+    world = sc.world
+    e = log.ego[k]
+    s_front = e[5] + EGO_FRONT
+    recent = int(round(OCCLUSION_RECENT_S * 10))
+    shown = {o for cam, v in vis.items() if isinstance(v, dict) and cam != "faces" for o in v}
+    cands = []
+    alive = np.nonzero(log.veh[k, :, 5] > 0.5)[0]
+    if len(alive):
+        xy = log.veh[k, alive, :2]
+        near = np.linalg.norm(xy - e[:2], axis=1) < 70.0
+        idx = alive[near]
+        if len(idx):
+            sv, dv = world.route.project(log.veh[k, idx, :2], e[5], e[5] + 70.0)
+            aligned = np.cos(log.veh[k, idx, 2] - world.route.heading_at(sv)) > 0.7
+            gapv = sv - log.veh_size[idx, 0] / 2 - s_front
+            ok = aligned & (np.abs(dv - e[6]) < CORRIDOR) & (gapv > 0.0) & (gapv <= 50.0)
+            cands += [int(log.veh_id[j]) for j in idx[ok]]
+    for j in range(log.ped.shape[1]):
+        p = log.ped[k, j]
+        if not np.any(p[2:]):
+            continue
+        pts = np.stack([p[:2], p[:2] + 2.0 * p[2:]])
+        sp, dp = world.route.project(pts, e[5], e[5] + 60.0)
+        ahead = 0.0 < sp[0] - s_front <= 50.0
+        lo, hi = min(dp), max(dp)
+        if ahead and lo <= e[6] + CORRIDOR and hi >= e[6] - CORRIDOR:
+            cands.append(PED_ID + j)
+    out = []
+    for o in cands:
+        if o in shown or f - seen.obj_last.get(o, -10 ** 9) > recent:
+            continue
+        i = np.nonzero(boxes.oid == o)[0]
+        if len(i) and rig.solo_pixels(boxes, int(i[0]), pose) >= READABLE_PX:
+            out.append(o)
+    return out
 
 
 def _sequence_stats(sc: Scenario, log: SimLog, frames: int, metrics: dict) -> dict:

@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from mindvla_jax.data.synthetic.frames import SPLITS, SequenceResult, generate_sequence
+from mindvla_jax.data.synthetic.frames import PROBES, SPLITS, SequenceResult, generate_sequence
 from mindvla_jax.data.synthetic.render import CAMERA_YAW_DEG, CameraRig
 
 ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
@@ -117,7 +117,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
              "frames_per_sequence": frames_per_sequence, "cameras": cameras, "image_size": list(image_size),
              "supersample": supersample, "workers": workers, "seconds": round(seconds, 2), "shards": shards,
              "clusters": {c: sum(s["cluster"] == c for s in per_seq) for c in sorted({s["cluster"] for s in per_seq})},
-             "probe_frames": {p: sum(s["probes"][p] for s in per_seq) for p in ("intent", "memory", "language")},
+             "probe_frames": {p: sum(s["probes"][p] for s in per_seq) for p in PROBES},
              "rated_frames": sum(s["rated"] for s in per_seq),
              "collisions": sum(s["collisions"] for s in per_seq),
              "red_light_runs": sum(s["red_light_runs"] for s in per_seq),

@@ -25,10 +25,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from mindvla_jax.data.synthetic.road import LANE_WIDTH, STEP, Intersection, Path, World
+from mindvla_jax.data.synthetic.road import D_ACT, EGO_FRONT, LANE_WIDTH, STEP, Intersection, Path, World
 
 EGO_LENGTH, EGO_WIDTH = 4.8, 1.9
-EGO_FRONT = 3.8            # rear axle -> front bumper
 EGO_REAR = 1.0             # rear axle -> rear bumper
 WHEELBASE = 2.8
 A_MIN = -8.0               # emergency braking limit
@@ -114,6 +113,10 @@ class Route:
     limit: Callable[[float], float]
     lane_plan: Callable[[float], int] | None = None
     closures: list[tuple[float, float, float]] = field(default_factory=list)   # (s_start, s_end, d of the lane)
+    # (s_lo, s_hi): caps there (a box's turn, the exit road's curves and limits) are not previewed while the
+    # front bumper is more than D_ACT before s_lo -- the driver acts on its choice at a junction only within
+    # D_ACT of the box, so its speed farther out does not tell which way it goes
+    gates: list[tuple[float, float]] = field(default_factory=list)
     _caps: dict = field(default_factory=dict)
 
     def caps(self, params: DriverParams) -> np.ndarray:
@@ -127,21 +130,29 @@ class Route:
         return self._caps[key]
 
 
-def route_for(world: World, path: Path | None = None, branch_at: Intersection | None = None) -> Route:
-    """The ego's route (or the branch that leaves the route at ``branch_at``)."""
+def route_for(world: World, path: Path | None = None, branch_at: Intersection | None = None,
+              intent: int | None = None) -> Route:
+    """The ego's route, or the branch that leaves the route at ``branch_at`` by option ``intent`` (default:
+    the option whose :meth:`World.branch` path is ``path``); the branch's lane plan is that of its option."""
     path = world.route if path is None else path
     cut = branch_at.index if branch_at is not None else None
     its = [it for it in world.intersections if cut is None or it.index <= cut]
     stops = [(it.s_stop, it, False) for it in its if it.light is not None]
+    gates = [(it.s_entry, it.s_entry + 2.5 * it.half_size + 60.0) for it in its]
     if branch_at is None:
         limit, plan = world.limit_at, world.lane_plan
     else:
+        if intent is None:
+            intent = next((o for o in branch_at.options if world.branch(branch_at, o) is path), None)
+            if intent is None:
+                raise ValueError(f"route_for: the path is not a branch of junction {branch_at.index}; pass intent")
         s_cut = branch_at.s_entry
+        choices = {branch_at.index: intent}
         limit = lambda s: world.limit_at(min(s, s_cut))
-        plan = lambda s: world.lane_plan(s) if s < s_cut else world.lanes - 1
+        plan = lambda s: world.lane_plan(s, choices) if s < s_cut else world.lanes - 1
     closures = [(c.s_start, c.s_end, c.lane * LANE_WIDTH) for c in world.closures
                 if branch_at is None or c.s_end < branch_at.s_entry]
-    return Route(path, stops, limit, plan, closures)
+    return Route(path, stops, limit, plan, closures, gates)
 
 
 @dataclass
@@ -193,6 +204,10 @@ def preview_brake(route: Route, s: float, front: float, v: float, p: DriverParam
         return 0.0, "free"
     c = caps[idx]
     below = c < v - 1e-3
+    for g0, g1 in route.gates:
+        if s + front < g0 - D_ACT:
+            pos = idx * STEP
+            below &= ~((pos >= g0) & (pos <= g1))
     if not np.any(below):
         return 0.0, "free"
     dist = np.maximum(idx[below] * STEP - s - front, 0.3)

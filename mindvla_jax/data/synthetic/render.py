@@ -115,9 +115,7 @@ class CameraRig:
         Boxes are moved into the vehicle frame once, so the precomputed vehicle-frame rays serve every frame."""
         x, y, yaw = pose
         c, s = math.cos(yaw), math.sin(yaw)
-        rel = boxes.centre[:, :2] - np.array([x, y])
-        vb = Boxes(np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], boxes.centre[:, 2]], -1),
-                   boxes.yaw - yaw, boxes.half, boxes.colour, boxes.kind, boxes.extra, boxes.oid)
+        vb = _in_vehicle_frame(boxes, pose)
         sun = np.array([c * SUN[0] + s * SUN[1], -s * SUN[0] + c * SUN[1], SUN[2]])
         images, visible, faces = [], {}, {}
         for ci, cam in enumerate(self.cameras):
@@ -150,6 +148,22 @@ class CameraRig:
         visible["faces"] = faces
         visible["nav"] = bool(nav)
         return np.stack(images), visible
+
+    def solo_pixels(self, boxes: Boxes, i: int, pose: tuple[float, float, float]) -> float:
+        """Pixels box ``i`` of ``boxes`` would cover in the camera that sees most of it if it were the only
+        object (same rays, same resolution). Zero pixels in a frame's visibility record with a positive count
+        here means another object is in front of it: occluded, not out of view or too small to see."""
+        one = Boxes(*(getattr(boxes, f)[i:i + 1] for f in ("centre", "yaw", "half", "colour", "kind", "extra",
+                                                            "oid")))
+        vb = _in_vehicle_frame(one, pose)
+        best = 0.0
+        for ci in range(len(self.cameras)):
+            depth = self.t_ground[ci].copy()
+            owner = np.full(depth.shape, -1, np.int64)
+            colour = np.zeros(depth.shape + (3,), np.float32)
+            self._boxes(self.rot[ci], MOUNT, self.dirs[ci], vb, SUN, colour, depth, owner, np.zeros(depth.shape, bool))
+            best = max(best, float((owner >= 0).sum()) / self.ss ** 2)
+        return best
 
     def _boxes(self, axes, origin, dirs, boxes: Boxes, sun, colour, depth, owner, front) -> None:
         """Ray-cast ``boxes`` into the buffers (all in one frame); ``axes`` has the camera's axes as columns."""
@@ -204,6 +218,15 @@ class CameraRig:
             depth[v0:v1, u0:u1][hit] = tnear[hit]
             owner[v0:v1, u0:u1][hit] = i
             front[v0:v1, u0:u1][hit] = is_front[hit]
+
+
+def _in_vehicle_frame(boxes: Boxes, pose: tuple[float, float, float]) -> Boxes:
+    """``boxes`` moved from the world frame into the frame of the ego at rear-axle ``pose`` (x, y, yaw)."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    rel = boxes.centre[:, :2] - np.array([x, y])
+    return Boxes(np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], boxes.centre[:, 2]], -1),
+                 boxes.yaw - yaw, boxes.half, boxes.colour, boxes.kind, boxes.extra, boxes.oid)
 
 
 def _corners(c, yaw, half) -> np.ndarray:

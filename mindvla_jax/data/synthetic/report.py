@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-PROBES = ("intent", "memory", "language")
+from mindvla_jax.data.synthetic.frames import PROBES
 
 
 def _scores(pred: np.ndarray, m: dict, mask: np.ndarray) -> dict:

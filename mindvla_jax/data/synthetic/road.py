@@ -30,6 +30,12 @@ ARM_LENGTH = 90.0         # drawn length of a side arm
 BRANCH_LENGTH = 160.0     # length of a branch path beyond its box (only for counterfactual rollouts)
 MAX_DRIFT = math.radians(100.0)
 LIMITS_KMH = (30, 40, 50, 60)
+# Within D_ACT m of a box (front bumper to box edge) the driver acts on its choice there: the lane change to
+# the left lane before a left turn, the braking for the turn (and for whatever the chosen exit road holds).
+# Farther out, nothing the ego does depends on the choice, so frames there whose cue has gone can only be
+# decided from memory (frames.py's probes check this with counterfactual rollouts).
+D_ACT = 50.0
+EGO_FRONT = 3.8           # the ego's rear axle -> front bumper (the planner's; the lane plan reads rear-axle s)
 
 GO_STRAIGHT, GO_LEFT, GO_RIGHT = 1, 2, 3
 KINDS = {  # intersection kind -> options (WOD EgoIntent)
@@ -293,12 +299,15 @@ class World:
                 return it
         return None
 
-    def lane_plan(self, s: float) -> int:
-        """The lane the ego wants to be in at ``s``: the right lane, except before a left turn or a closure."""
+    def lane_plan(self, s: float, choices: dict[int, int] | None = None) -> int:
+        """The lane the ego wants to be in at ``s``: the right lane, except within ``D_ACT`` m of a left turn
+        (until 20 m after its box) and around a closure. ``choices`` ({junction index: intent}) replaces the
+        route's choice at those junctions (the lane plan of a branch that takes another option)."""
         if self.lanes == 1:
             return 0
         for it in self.intersections:
-            if it.choice == GO_LEFT and it.s_entry - 75.0 <= s <= it.s_exit + 20.0:
+            choice = it.choice if choices is None else choices.get(it.index, it.choice)
+            if choice == GO_LEFT and it.s_entry - D_ACT - EGO_FRONT <= s <= it.s_exit + 20.0:
                 return 0
         for c in self.closures:
             if c.s_start - 60.0 <= s <= c.s_end + 10.0:
@@ -334,11 +343,10 @@ class RoadStyle:
     """How a cluster shapes the route."""
 
     n_intersections: tuple[int, int] = (1, 2)
-    first_stretch: tuple[float, float] = (70.0, 120.0)
-    stretch: tuple[float, float] = (100.0, 170.0)
+    first_stretch: tuple[float, float] = (150.0, 200.0)
+    stretch: tuple[float, float] = (150.0, 210.0)
     p_cross: float = 0.7
     p_signal: float = 0.6
-    turn_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)   # straight, left, right
 
 
 def build_world(rng: np.random.Generator, lanes: int, length: float, style: RoadStyle,
@@ -374,8 +382,9 @@ def _draw_world(rng, lanes, length, style: RoadStyle, limits, first_sign_s, firs
         kind = str(rng.choice(list(KINDS), p=_kind_probs(style.p_cross)))
         drift = t.heading
         options = [o for o in KINDS[kind] if abs(drift + _TURN[o]) <= MAX_DRIFT]
-        w = np.array([style.turn_weights[o - 1] for o in options], np.float64)
-        choice = int(options[int(rng.choice(len(options), p=w / w.sum()))])
+        # uniform over the options: straight, left and right are equally likely (the T junctions' pairs are
+        # symmetric), so the intent and memory probes are balanced and no prior on the turn can be learned
+        choice = int(options[int(rng.integers(len(options)))])
         centre = t.xy + half * np.array([math.cos(t.heading), math.sin(t.heading)]) + \
             (LANE_WIDTH / 2) * left_normal(t.heading)
         light = None

@@ -6,11 +6,11 @@ traffic, parked cars and, at signalised boxes, cross traffic. Its cluster adds t
 ==========================  ===================================================================================
 cluster                     what it adds
 ==========================  ===================================================================================
-``intersection``            2-3 signalised boxes, mostly crossings, turns preferred
+``intersection``            2-3 signalised boxes, mostly crossings
 ``pedestrian``              2-3 crosswalks, pedestrians stepping out when the ego approaches
 ``cut_in``                  a car changing into the ego's lane from the adjacent lane (2 lanes) and one pulling
                             out from the kerb
-``multi_lane_maneuver``     2 lanes per direction, left turns (lane change to the left lane first)
+``multi_lane_maneuver``     2 lanes per direction, two boxes (a left turn changes to the left lane first)
 ``single_lane_maneuver``    1 lane, curves, a lead vehicle that brakes hard to a standstill (1-2 times)
 ``construction``            2 lanes, the right lane closed by barriers: merge left and back
 ==========================  ===================================================================================
@@ -32,15 +32,17 @@ from mindvla_jax.data.synthetic.road import (ARM_LENGTH, LANE_WIDTH, SHOULDER, S
 CLUSTERS = ("intersection", "pedestrian", "cut_in", "multi_lane_maneuver", "single_lane_maneuver", "construction")
 EGO_START_S = 40.0
 
+# Approaches are long (>= 150 m from box to box): the navigation cue is shown from 140 to 100 m before a box
+# (frames.D_CUE_START / D_CUE_END) and the driver acts on its choice only within road.D_ACT = 50 m, so a cue
+# must fit between the previous box and the next one with room for frames that have to remember it.
 _STYLES = {
-    "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(55.0, 90.0), stretch=(70.0, 120.0),
-                              p_cross=0.85, p_signal=1.0, turn_weights=(1.0, 1.5, 1.5)),
-    "pedestrian": RoadStyle(n_intersections=(1, 2), first_stretch=(70.0, 120.0)),
-    "cut_in": RoadStyle(n_intersections=(1, 2), first_stretch=(70.0, 120.0)),
-    "multi_lane_maneuver": RoadStyle(n_intersections=(2, 2), first_stretch=(70.0, 100.0), p_cross=0.8,
-                                     turn_weights=(0.6, 3.0, 1.0)),
-    "single_lane_maneuver": RoadStyle(n_intersections=(1, 2), first_stretch=(60.0, 110.0)),
-    "construction": RoadStyle(n_intersections=(1, 2), first_stretch=(160.0, 200.0)),
+    "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(150.0, 190.0), stretch=(150.0, 190.0),
+                              p_cross=0.85, p_signal=1.0),
+    "pedestrian": RoadStyle(n_intersections=(1, 2), first_stretch=(150.0, 200.0)),
+    "cut_in": RoadStyle(n_intersections=(1, 2), first_stretch=(150.0, 200.0)),
+    "multi_lane_maneuver": RoadStyle(n_intersections=(2, 2), first_stretch=(150.0, 190.0), p_cross=0.8),
+    "single_lane_maneuver": RoadStyle(n_intersections=(1, 2), first_stretch=(150.0, 200.0)),
+    "construction": RoadStyle(n_intersections=(1, 2), first_stretch=(170.0, 220.0)),
 }
 
 
@@ -110,9 +112,9 @@ def _add_furniture(rng, world: World, cluster: str, v0: float, travel: float) ->
             s = nxt.s_exit + 70.0
 
 
-def _route_agent(aid, kind, route: Route, s, d, v, params, rng, **kw) -> Agent:
+def _route_agent(aid, kind, route: Route, s, d, v, params, rng, p_big: float = 0.15, **kw) -> Agent:
     colour = VEHICLE_COLOURS[int(rng.integers(len(VEHICLE_COLOURS)))]
-    big = rng.uniform() < 0.15 and kind in ("lead", "follower", "parked", "oncoming", "cross")
+    big = rng.uniform() < p_big and kind in ("lead", "follower", "parked", "oncoming", "cross")
     size = dict(length=7.0, width=2.4, height=2.8) if big else {}
     st = MoverState(0.0, 0.0, 0.0, v, 0.0, s, LaneShift(0.0, d, d, 1.0))
     ag = Agent(aid, kind, route, st, colour=colour, params=params, **size, **kw)
@@ -123,12 +125,26 @@ def _route_agent(aid, kind, route: Route, s, d, v, params, rng, **kw) -> Agent:
 def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0: float) -> list[Agent]:
     agents: list[Agent] = []
     nid = lambda: len(agents) + 1
+    # The traffic ahead of the ego (leads, the pull-out, the cut-in) takes its own, independently drawn option
+    # at the first box: were it to follow the ego's route, its turn (or its braking for it) would show the
+    # ego's choice in the images before the ego acts on it. (After the first box it may be on the route again;
+    # frames.py does not make probes of a box such a vehicle approaches.)
+    first = world.intersections[0] if world.intersections else None
+    traffic = route
+    if first is not None:
+        o = int(first.options[int(rng.integers(len(first.options)))])
+        if o != first.choice:
+            traffic = route_for(world, world.branch(first, o), branch_at=first, intent=o)
     right_lane = (world.lanes - 1) * LANE_WIDTH
     park_d = world.half_width - LANE_WIDTH / 2 + SHOULDER / 2
     # leads (the ego's lane at the start) and a follower
-    n_lead = {"single_lane_maneuver": 1, "multi_lane_maneuver": 2}.get(cluster, int(rng.integers(0, 2)))
+    # Two leads where the nearer is often a truck (7 x 2.4 x 2.8 m, taller than the 1.8 m camera): the car in
+    # front of it -- braking in single_lane_maneuver -- or a pedestrian crossing ahead of it is hidden once it
+    # is straight ahead, after having been visible on a curve or beside it (the occlusion probe).
+    n_lead = {"single_lane_maneuver": 2, "multi_lane_maneuver": 2,
+              "pedestrian": int(rng.integers(1, 3))}.get(cluster, int(rng.integers(0, 2)))
     s = EGO_START_S + rng.uniform(30.0, 70.0)
-    for _ in range(n_lead):
+    for n in range(n_lead):
         p = DriverParams(speed_factor=rng.uniform(0.88, 1.05), headway=rng.uniform(1.2, 1.8))
         events = []
         if cluster == "single_lane_maneuver" or rng.uniform() < 0.3:
@@ -136,7 +152,8 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
                 events.append([rng.uniform(5.0, max(6.0, duration - 9.0)), rng.uniform(3.0, 5.0), rng.uniform(1.0, 3.0)])
             events.sort()
         d = world.lane_plan(s) * LANE_WIDTH
-        agents.append(_route_agent(nid(), "lead", route, s, d, v0 * p.speed_factor, p, rng, brake_events=events))
+        agents.append(_route_agent(nid(), "lead", traffic, s, d, v0 * p.speed_factor, p, rng,
+                                   p_big=0.5 if n == 0 and n_lead == 2 else 0.15, brake_events=events))
         s += rng.uniform(30.0, 45.0)
     if rng.uniform() < 0.5:
         p = DriverParams(speed_factor=rng.uniform(1.0, 1.05))
@@ -154,7 +171,7 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
         taken.append(s)
         if k < n_pull:
             p = DriverParams(a_max=2.5, speed_factor=0.7)
-            agents.append(_route_agent(nid(), "pullout", route, s, park_d, 0.0, p, rng,
+            agents.append(_route_agent(nid(), "pullout", traffic, s, park_d, 0.0, p, rng,
                                        trigger=rng.uniform(40.0, 55.0), d_after=right_lane))
         else:
             agents.append(_route_agent(nid(), "parked", route, s, park_d, 0.0, DriverParams(), rng))
@@ -162,7 +179,7 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
     # a car cutting in from the adjacent lane
     if cluster == "cut_in" and world.lanes == 2:
         p = DriverParams(speed_factor=1.12)
-        agents.append(_route_agent(nid(), "cutin", route, EGO_START_S - rng.uniform(5.0, 15.0), 0.0, v0 * 1.1, p,
+        agents.append(_route_agent(nid(), "cutin", traffic, EGO_START_S - rng.uniform(5.0, 15.0), 0.0, v0 * 1.1, p,
                                    rng, trigger=rng.uniform(8.0, 14.0), d_after=right_lane, factor_after=0.75))
     agents += _oncoming(rng, world, duration, nid())
     agents += _cross(rng, world, duration, len(agents) + 1)
