@@ -86,7 +86,7 @@ def test_frames_pass_the_reader(data):
         assert lab.qa[0][0] == DRIVING_QUESTION
         token = INTENT_TOKENS[wod_intent_to_class(f.intent)]
         assert all(a.startswith(token + " ") for _, a in lab.qa)
-        assert lab.cluster in CLUSTERS and set(lab.probes) == {"intent", "memory", "language"}
+        assert lab.cluster in CLUSTERS and set(lab.probes) == {"intent", "memory", "language", "occlusion"}
         assert 0 <= lab.intent20 < 20
         if f.frame_index % 10 == 0:
             assert len(f.preference_trajectories) == 3
@@ -369,7 +369,7 @@ def test_pipeline_reads_the_synthetic_data(data):
     root, _ = data
     tokens = get_model_config("synth-tiny").tokens
     source = make_source(root / "train", DataConfig(window=4, stride=4, cameras=tuple(CAMS)))
-    assert source.probe_names == ("intent", "language", "memory")
+    assert source.probe_names == ("intent", "language", "memory", "occlusion")
     encoder = PromptEncoder(AutoTokenizer.from_pretrained(str(root / "tokenizer")), tokens)
     w = DecodeWindow(CAMS, tokens.image_size, source.probe_names).map(source[0])
     for mode in ("driving", "random"):

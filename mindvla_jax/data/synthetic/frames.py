@@ -4,21 +4,28 @@ Per frame (10 Hz, after a 4 s warm-up that provides the first frame's past):
 
 * states: 16 past (x, y, vx, vy, ax, ay) and 20 future (x, y) at 4 Hz in the frame's ego frame (x forward, y left,
   origin at the rear axle), velocities and accelerations are world vectors rotated into that frame;
-* the WOD intent: the choice of the next junction from ``D_INTENT`` m before its box until leaving it,
-  GO_STRAIGHT elsewhere; the navigation cue (FRONT view arrow) is shown from ``D_INTENT`` to ``D_CUE_END`` m
-  before the box, so on the final approach (and while waiting at its stop line) the turn must be remembered;
+* the WOD intent: the choice of the next junction from ``D_INTENT`` (= ``D_CUE_START``) m before its box until
+  leaving it, GO_STRAIGHT elsewhere; the navigation cue (FRONT view arrow) is shown from ``D_CUE_START`` to
+  ``D_CUE_END`` m before the box, well before the driver acts on the choice (within ``road.D_ACT`` m);
 * three rated trajectories every ``RATED_EVERY`` frames (not on the test split, which also has no future);
-* labels: QA (:mod:`.labels`), the 20-class intent, the cluster and the probes:
+* labels: QA (:mod:`.labels`), the 20-class intent, the cluster and the probes. Each probe names the one piece
+  of information that decides the frame's future, where it is available and where it is checked not to be:
 
-  - ``intent``: a crossing is ahead (all three options), the ego has not entered it, and the planner run under
-    each of the three intents gives futures whose end points are pairwise > ``PROBE_SPLIT_M`` apart;
-  - ``memory``: the decisive cue is absent from every image of this frame (visibility record: zero pixels)
-    but was readable (>= ``READABLE_PX`` pixels) in an earlier frame -- either the navigation cue of a junction
-    whose options still lead to different futures, or the plate of the speed zone in force while the ego is
-    below the next lower limit and its future goes above it (so the remembered limit decides the future);
+  - ``intent``: the choice at a crossing ahead. Available: the cue (now or earlier). Not available: the lane,
+    the 16 past ego states, the road geometry -- every other option's planner, restarted before the cue
+    against the logged road users, reproduces the logged motion up to this frame (:func:`undecided_until`);
+    a crossing has all three options, so the junction's kind does not narrow them; no vehicle on the route
+    near the box shows the way. And the futures under the three options end pairwise > ``PROBE_SPLIT_M`` apart.
+  - ``memory``: (a) the same conditions, with the cue absent now (visibility record) and last on screen at
+    least ``MEMORY_GAP_S`` ago; or (b) the speed limit in force, whose plate was last readable (>=
+    ``READABLE_PX``) at least ``MEMORY_GAP_S`` ago and has zero face pixels now, while all 16 past speeds are
+    below the next lower limit (they do not tell the limit) and the future goes above it.
   - ``language``: an answer depends on something only the images show now and the ego's motion cannot have
     revealed yet: a signal head whose colour changed or that became readable within 2 s, a sign plate that
     became readable within 2 s, a pedestrian crossing or a vehicle ahead that appeared within 2 s.
+  - ``occlusion``: a road user that matters (a vehicle ahead in the ego's lane, a walking pedestrian ahead in
+    or reaching the ego's lane) was readable within ``OCCLUSION_RECENT_S`` and is hidden now: zero pixels in
+    every camera, while the same box ray-cast alone covers >= ``READABLE_PX`` (:func:`_occluded`).
 """
 
 from __future__ import annotations

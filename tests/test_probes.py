@@ -1,0 +1,191 @@
+"""The synthetic world's probes cannot be cheated: classifiers that see only what a model could read without
+the decisive cue -- the current lane, the 16 past ego states and the road geometry -- score at chance on the
+intent and memory probes, while the very same classifiers clearly beat chance on ordinary approach frames
+(so the test can fail). Also: the counterfactual past check behind those probes, the balance of the
+choices, and the occlusion probe's meaning.
+
+Statistics: frames of one sequence share a junction and its label, so they are not independent; accuracy is
+estimated leave-one-sequence-out and its interval is the shared cluster bootstrap over sequences
+(:mod:`mindvla_jax.metrics.bootstrap`), never a binomial over frames.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mindvla_jax.data.synthetic.frames import (MEMORY_GAP_S, PAST_TOL_M, READABLE_PX, _Branches, cluster_of,
+                                               command, generate_sequence, undecided_until)
+from mindvla_jax.data.synthetic.planner import EGO_FRONT
+from mindvla_jax.data.synthetic.render import CameraRig
+from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, GO_STRAIGHT
+from mindvla_jax.metrics.bootstrap import Resampler, interval
+
+FRAMES = 150
+SEQUENCES = 8
+
+
+@pytest.fixture(scope="module")
+def world_runs():
+    """Intersection-cluster sequences (2-3 signalised boxes, mostly crossings) with one small FRONT camera:
+    the probes do not depend on the rig except through pixel counts, and the cue is drawn on FRONT."""
+    rig = CameraRig(["FRONT"], (24, 32), supersample=1)
+    idx = [i for i in range(6 * SEQUENCES) if cluster_of(0, "train", i) == "intersection"][:SEQUENCES]
+    return [generate_sequence(0, "train", i, rig, FRAMES, keep_world=True) for i in idx]
+
+
+def _features(res, f):
+    """What a model sees without the cue: ego lane offset and lanes, the 16 past states, the road geometry
+    (distance to the box, curvature here, the limit in force, whether a signal is ahead and its colour)."""
+    log, world = res.log, res.scenario.world
+    k = res.steps[f]
+    s_front = log.ego[k, 5] + EGO_FRONT
+    _, it, _ = command(world, s_front)
+    light = it.light.state(k * log.dt) if it is not None and it.light is not None else -1
+    past = res.metrics["past"][f]
+    geo = [it.s_entry - s_front if it is not None else 300.0, world.lanes, float(world.route.curvature_at(s_front)),
+           world.limit_at(s_front), float(light >= 0), float(light)]
+    return np.concatenate([[log.ego[k, 6]], past.reshape(-1), geo])
+
+
+def _knn_loso(x, y, seq, k=5):
+    """Leave-one-sequence-out k-nearest-neighbour predictions on standardised features."""
+    pred = np.zeros(len(y), y.dtype)
+    for s in np.unique(seq):
+        tr, te = seq != s, seq == s
+        mu, sd = x[tr].mean(0), x[tr].std(0) + 1e-6
+        a, b = (x[tr] - mu) / sd, (x[te] - mu) / sd
+        d = ((b[:, None, :] - a[None, :, :]) ** 2).sum(-1)
+        nn = np.argsort(d, axis=1)[:, :k]
+        votes = y[tr][nn]
+        pred[te] = [np.bincount(v, minlength=4).argmax() for v in votes]
+    return pred
+
+
+def _centroid_loso(x, y, seq):
+    pred = np.zeros(len(y), y.dtype)
+    for s in np.unique(seq):
+        tr, te = seq != s, seq == s
+        mu, sd = x[tr].mean(0), x[tr].std(0) + 1e-6
+        a, b = (x[tr] - mu) / sd, (x[te] - mu) / sd
+        classes = np.unique(y[tr])
+        cent = np.stack([a[y[tr] == c].mean(0) for c in classes])
+        pred[te] = classes[np.argmin(((b[:, None, :] - cent[None]) ** 2).sum(-1), axis=1)]
+    return pred
+
+
+def _frame_sets(runs):
+    """(features, choice, sequence) of the intent/memory probe frames and of the control frames: non-probe
+    frames within 40 m of a crossing's box, before it, where the driver already acts on its choice."""
+    sets = {"probe": ([], [], []), "control": ([], [], [])}
+    for r in runs:
+        for f, lab in enumerate(r.labels):
+            k = r.steps[f]
+            s_front = r.log.ego[k, 5] + EGO_FRONT
+            _, it, _ = command(r.scenario.world, s_front)
+            if it is None or it.kind != "cross" or s_front >= it.s_entry:
+                continue
+            p = lab["probes"]
+            if p["intent"]:            # every memory probe of the cue is an intent probe too
+                key = "probe"
+            elif it.s_entry - s_front <= 40.0:
+                key = "control"
+            else:
+                continue
+            sets[key][0].append(_features(r, f))
+            sets[key][1].append(it.choice)
+            sets[key][2].append(lab["frame"].rsplit("-", 1)[0])
+    return {k: (np.array(x), np.array(y), np.array(s)) for k, (x, y, s) in sets.items()}
+
+
+def _accuracy(pred, y, seq):
+    res = Resampler.make(seq, replicates=2000, seed=0)
+    point, reps = res.mean((pred == y).astype(float))
+    majority = max(np.mean(y == c) for c in np.unique(y))
+    return interval(point, reps), majority
+
+
+def test_cheat_classifiers_are_at_chance_on_probes_and_not_on_approaches(world_runs):
+    sets = _frame_sets(world_runs)
+    xp, yp, sp = sets["probe"]
+    xc, yc, sc = sets["control"]
+    assert len(yp) >= 30 and len(np.unique(sp)) >= 3, (len(yp), np.unique(sp))
+    assert len(yc) >= 30
+    for name, fit in (("knn", _knn_loso), ("centroid", _centroid_loso)):
+        acc_p, maj_p = _accuracy(fit(xp, yp, sp), yp, sp)
+        acc_c, maj_c = _accuracy(fit(xc, yc, sc), yc, sc)
+        print(name, "probe", acc_p, maj_p, "control", acc_c, maj_c)
+        # probes: not better than always answering the most frequent choice (the 95 % interval over
+        # sequences reaches down to it); controls: clearly better than that
+        assert acc_p["lo"] <= maj_p, (name, acc_p, maj_p)
+        assert acc_c["value"] >= maj_c + 0.15 and acc_c["lo"] > maj_c, (name, acc_c, maj_c)
+
+
+def test_probe_pasts_are_the_same_under_every_option(world_runs):
+    """An intent/memory probe frame lies before the first step where any other option's rollout leaves the
+    logged motion; and at some later step the options do part (the check is not vacuous)."""
+    n = 0
+    for r in world_runs:
+        br = _Branches(r.scenario)
+        front = r.log.ego[:, 5] + EGO_FRONT
+        for it in r.scenario.world.intersections:
+            frames = [f for f, lab in enumerate(r.labels) if lab["probes"]["intent"]
+                      and command(r.scenario.world, front[r.steps[f]])[1] is it]
+            if not frames:
+                continue
+            until = undecided_until(r.log, r.scenario, it, br.routes(it))
+            assert all(r.steps[f] + 1 <= until for f in frames)
+            n += len(frames)
+    assert n > 0
+    assert PAST_TOL_M < 0.5
+
+
+def test_memory_probes_of_the_cue_have_it_only_long_before(world_runs):
+    gap = int(round(MEMORY_GAP_S * 10))
+    n = 0
+    for r in world_runs:
+        for f, lab in enumerate(r.labels):
+            if not (lab["probes"]["memory"] and lab["probes"]["intent"]):
+                continue
+            n += 1
+            assert not r.visibility[f]["nav"]
+            assert any(v["nav"] for v in r.visibility[:f - gap + 1])
+            assert not any(v["nav"] for v in r.visibility[f - gap + 1:f + 1])
+    assert n > 0
+
+
+def test_choices_are_balanced():
+    """At the crossings of many drawn worlds straight, left and right are equally likely (within 4 standard
+    errors of 1/3 each)."""
+    from mindvla_jax.data.synthetic.scenario import build_scenario
+
+    choices = []
+    for i in range(60):
+        sc = build_scenario(np.random.default_rng([5, 0, i, 0]), "intersection", 20.0)
+        choices += [it.choice for it in sc.world.intersections if it.kind == "cross"]
+    c = np.array(choices)
+    frac = np.array([np.mean(c == o) for o in (GO_STRAIGHT, GO_LEFT, GO_RIGHT)])
+    se = np.sqrt(frac * (1 - frac) / len(c))
+    assert np.all(np.abs(frac - 1 / 3) < 4 * se + 1e-9), (frac, len(c))
+
+
+def test_occlusion_probes_hide_a_road_user_seen_just_before(world_runs):
+    from mindvla_jax.data.synthetic.objects import Furniture, frame_boxes
+
+    rig = CameraRig(["FRONT"], (24, 32), supersample=1)
+    n = 0
+    for r in world_runs:
+        for f, ids in r.occluded.items():
+            assert r.labels[f]["probes"]["occlusion"]
+            vis = r.visibility[f]
+            boxes = frame_boxes(Furniture(r.scenario.world), r.log, r.steps[f], tuple(r.log.ego[r.steps[f], :2]))
+            for o in ids:
+                assert all(o not in v for c, v in vis.items() if isinstance(v, dict) and c != "faces")
+                i = int(np.nonzero(boxes.oid == o)[0][0])
+                assert rig.solo_pixels(boxes, i, tuple(r.log.ego[r.steps[f], :3])) >= READABLE_PX
+                earlier = [sum(v.get(o, 0.0) for c, v in r.visibility[g].items() if isinstance(v, dict) and
+                               c != "faces") for g in range(max(0, f - 30), f)]
+                assert max(earlier) >= READABLE_PX
+                n += 1
+    if n == 0:
+        pytest.skip("no occlusion in these sequences (counted per split by the generator)")
