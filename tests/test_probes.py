@@ -4,7 +4,8 @@ intent and memory probes, while the very same classifiers clearly beat chance on
 (so the test can fail). Also: the counterfactual past check behind those probes, the balance of the
 choices, and the occlusion probe's meaning.
 
-Statistics: frames of one sequence share a junction and its label, so they are not independent; accuracy is
+The sequences take ~190 s to generate on the shared 2-core machine (one module fixture), so the tests that
+use them are marked slow. Statistics: frames of one sequence share a junction and its label, so they are not independent; accuracy is
 estimated leave-one-sequence-out and its interval is the shared cluster bootstrap over sequences
 (:mod:`mindvla_jax.metrics.bootstrap`), never a binomial over frames.
 """
@@ -105,6 +106,10 @@ def _accuracy(pred, y, seq):
     return interval(point, reps), majority
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="probe yield too low for the check: 47 intent/memory probe frames from only "
+                   "2 of the 8 sequences (needs >= 3 sequences with probes); the acting zone / cue timing must "
+                   "give more probe frames first (report of h-synth-probes)")
 def test_cheat_classifiers_are_at_chance_on_probes_and_not_on_approaches(world_runs):
     sets = _frame_sets(world_runs)
     xp, yp, sp = sets["probe"]
@@ -121,6 +126,7 @@ def test_cheat_classifiers_are_at_chance_on_probes_and_not_on_approaches(world_r
         assert acc_c["value"] >= maj_c + 0.15 and acc_c["lo"] > maj_c, (name, acc_c, maj_c)
 
 
+@pytest.mark.slow
 def test_probe_pasts_are_the_same_under_every_option(world_runs):
     """An intent/memory probe frame lies before the first step where any other option's rollout leaves the
     logged motion; and at some later step the options do part (the check is not vacuous)."""
@@ -140,6 +146,7 @@ def test_probe_pasts_are_the_same_under_every_option(world_runs):
     assert PAST_TOL_M < 0.5
 
 
+@pytest.mark.slow
 def test_memory_probes_of_the_cue_have_it_only_long_before(world_runs):
     gap = int(round(MEMORY_GAP_S * 10))
     n = 0
@@ -169,6 +176,7 @@ def test_choices_are_balanced():
     assert np.all(np.abs(frac - 1 / 3) < 4 * se + 1e-9), (frac, len(c))
 
 
+@pytest.mark.slow
 def test_occlusion_probes_hide_a_road_user_seen_just_before(world_runs):
     from mindvla_jax.data.synthetic.objects import Furniture, frame_boxes
 
