@@ -4,9 +4,10 @@ Per frame (10 Hz, after a 4 s warm-up that provides the first frame's past):
 
 * states: 16 past (x, y, vx, vy, ax, ay) and 20 future (x, y) at 4 Hz in the frame's ego frame (x forward, y left,
   origin at the rear axle), velocities and accelerations are world vectors rotated into that frame;
-* the WOD intent: the choice of the next junction from ``D_INTENT`` (= ``D_CUE_START``) m before its box until
-  leaving it, GO_STRAIGHT elsewhere; the navigation cue (FRONT view arrow) is shown from ``D_CUE_START`` to
-  ``D_CUE_END`` m before the box, well before the driver acts on the choice (within ``road.D_ACT`` m);
+* the WOD intent: the choice of the next junction from ``it.d_cue_start`` m before its box (when the cue
+  appears) until leaving it, GO_STRAIGHT elsewhere; the navigation cue (FRONT view arrow) is shown from
+  ``it.d_cue_start`` to ``it.d_cue_end`` m before the box, well before the driver acts on the choice (from
+  ``it.d_lane`` / ``it.d_act``; all set from the approach's limit, :meth:`road.Intersection.set_timing`);
 * three rated trajectories every ``RATED_EVERY`` frames (not on the test split, which also has no future);
 * labels: QA (:mod:`.labels`), the 20-class intent, the cluster and the probes. Each probe names the one piece
   of information that decides the frame's future, where it is available and where it is checked not to be:
@@ -45,15 +46,12 @@ from mindvla_jax.data.synthetic.planner import (CORRIDOR, EGO_FRONT, OBSTACLES, 
 from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, barrier_boxes, rated_alternatives,
                                                to_waypoints)
 from mindvla_jax.data.synthetic.render import CameraRig
-from mindvla_jax.data.synthetic.road import D_ACT, GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms
+from mindvla_jax.data.synthetic.road import GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms
 from mindvla_jax.data.synthetic.scenario import CLUSTERS, Scenario, build_scenario
 from mindvla_jax.data.synthetic.simulate import STATE_STEPS, SimLog, frame_step, sequence_duration, simulate
 from mindvla_jax.data.synthetic.texture import GroundTexture
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
-D_CUE_START = 140.0       # the navigation cue is shown from here (m, front bumper to the box edge) ...
-D_CUE_END = 100.0         # ... to here, like a navigation prompt well ahead of the turn (> D_ACT)
-D_INTENT = D_CUE_START    # the WOD intent names the choice from the moment the cue announces it
 PROBE_SPLIT_M = 3.0
 READABLE_PX = 3.0
 VISIBLE_PX = 2.0
@@ -94,11 +92,11 @@ class SequenceResult:
 def command(world, s_front: float) -> tuple[int, Intersection | None, bool]:
     """(WOD intent, the junction it refers to or None, whether the navigation cue is shown). The cue of a
     junction is shown only once the previous box is left (``next_intersection``), so a short approach shows
-    it for less than ``D_CUE_START - D_CUE_END``."""
+    it for less than planned. The intent names the choice from the moment the cue announces it."""
     it = world.next_intersection(s_front)
-    if it is None or s_front < it.s_entry - D_INTENT:
+    if it is None or s_front < it.s_entry - it.d_cue_start:
         return GO_STRAIGHT, None, False
-    return it.choice, it, s_front <= it.s_entry - D_CUE_END
+    return it.choice, it, s_front <= it.s_entry - it.d_cue_end
 
 
 def _to_frame(xy: np.ndarray, pose) -> np.ndarray:
@@ -181,7 +179,7 @@ def undecided_until(log: SimLog, sc: Scenario, it: Intersection, routes: dict[in
     through the ego's motion; only the cue can. Each option is one rollout from before the cue to the box
     (perception replayed in 5 s chunks), stopped at its first deviation."""
     front = log.ego[:, 5] + EGO_FRONT
-    k0 = int(np.searchsorted(front, it.s_entry - D_CUE_START - 10.0))
+    k0 = int(np.searchsorted(front, it.s_entry - it.d_cue_start - 10.0))
     k_end = min(int(np.searchsorted(front, it.s_entry)), log.steps - 1)
     if k0 >= k_end:
         return k0 - 1
@@ -206,7 +204,7 @@ def undecided_until(log: SimLog, sc: Scenario, it: Intersection, routes: dict[in
 
 
 def _route_user_shows_choice(log: SimLog, k: int, sc: Scenario, it: Intersection) -> bool:
-    """Whether a moving vehicle driving the ego's route is near or past junction ``it`` (from D_ACT before its
+    """Whether a moving vehicle driving the ego's route is near or past junction ``it`` (from d_act before its
     box to 60 m after it): its turn or its braking for the turn shows the route's choice in the images. At the
     first box the traffic ahead draws its own option (scenario._vehicles), so only later boxes can have one."""
     if it.index == 0:
@@ -217,7 +215,7 @@ def _route_user_shows_choice(log: SimLog, k: int, sc: Scenario, it: Intersection
             continue
         sj = sc.world.route.project1(float(log.veh[k, j, 0]), float(log.veh[k, j, 1]), log.ego[k, 5] - 10.0,
                                      it.s_exit + 80.0)
-        if it.s_entry - D_ACT <= sj + log.veh_size[j, 0] / 2 and sj - log.veh_size[j, 0] / 2 <= it.s_exit + 60.0:
+        if it.s_entry - it.d_act <= sj + log.veh_size[j, 0] / 2 and sj - log.veh_size[j, 0] / 2 <= it.s_exit + 60.0:
             return True
     return False
 
@@ -340,9 +338,9 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
         # counterfactual futures under the other options, where the ego's motion so far is the same under all
         # of them (only there can the probes use them; elsewhere the past already tells the options apart)
         cf = {}
-        # (a future can only split if it reaches D_ACT: 5 s at the current speed plus 1.5 m/s^2 of acceleration)
+        # (a future can only split if it reaches d_act: 5 s at the current speed plus 1.5 m/s^2 of acceleration)
         reach = 5.0 * log.ego[k, 3] + 0.5 * 1.5 * 25.0 + 5.0
-        if pending and it.kind == "cross" and it.s_entry - s_front - D_ACT <= reach:
+        if pending and it.kind == "cross" and it.s_entry - s_front - it.d_act <= reach:
             if it.index not in undecided:
                 undecided[it.index] = undecided_until(log, sc, it, branches.routes(it))
             if k + 1 <= undecided[it.index]:

@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from mindvla_jax.data.synthetic.road import D_ACT, EGO_FRONT, LANE_WIDTH, STEP, Intersection, Path, World
+from mindvla_jax.data.synthetic.road import EGO_FRONT, LANE_WIDTH, STEP, Intersection, Path, World
 
 EGO_LENGTH, EGO_WIDTH = 4.8, 1.9
 EGO_REAR = 1.0             # rear axle -> rear bumper
@@ -113,10 +113,10 @@ class Route:
     limit: Callable[[float], float]
     lane_plan: Callable[[float], int] | None = None
     closures: list[tuple[float, float, float]] = field(default_factory=list)   # (s_start, s_end, d of the lane)
-    # (s_lo, s_hi): caps there (a box's turn, the exit road's curves and limits) are not previewed while the
-    # front bumper is more than D_ACT before s_lo -- the driver acts on its choice at a junction only within
-    # D_ACT of the box, so its speed farther out does not tell which way it goes
-    gates: list[tuple[float, float]] = field(default_factory=list)
+    # (s_lo, s_hi, d_act): caps there (a box's turn, the exit road's curves and limits) are not previewed while
+    # the front bumper is more than d_act before s_lo -- the driver acts on its choice at a junction only from
+    # its d_act on, so its speed farther out does not tell which way it goes
+    gates: list[tuple[float, float, float]] = field(default_factory=list)
     _caps: dict = field(default_factory=dict)
 
     def caps(self, params: DriverParams) -> np.ndarray:
@@ -138,7 +138,7 @@ def route_for(world: World, path: Path | None = None, branch_at: Intersection | 
     cut = branch_at.index if branch_at is not None else None
     its = [it for it in world.intersections if cut is None or it.index <= cut]
     stops = [(it.s_stop, it, False) for it in its if it.light is not None]
-    gates = [(it.s_entry, it.s_entry + 2.5 * it.half_size + 60.0) for it in its]
+    gates = [(it.s_entry, it.s_entry + 2.5 * it.half_size + 60.0, it.d_act) for it in its]
     if branch_at is None:
         limit, plan = world.limit_at, world.lane_plan
     else:
@@ -204,8 +204,8 @@ def preview_brake(route: Route, s: float, front: float, v: float, p: DriverParam
         return 0.0, "free"
     c = caps[idx]
     below = c < v - 1e-3
-    for g0, g1 in route.gates:
-        if s + front < g0 - D_ACT:
+    for g0, g1, d_act in route.gates:
+        if s + front < g0 - d_act:
             pos = idx * STEP
             below &= ~((pos >= g0) & (pos <= g1))
     if not np.any(below):

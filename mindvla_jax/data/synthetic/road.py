@@ -30,11 +30,14 @@ ARM_LENGTH = 90.0         # drawn length of a side arm
 BRANCH_LENGTH = 160.0     # length of a branch path beyond its box (only for counterfactual rollouts)
 MAX_DRIFT = math.radians(100.0)
 LIMITS_KMH = (30, 40, 50, 60)
-# Within D_ACT m of a box (front bumper to box edge) the driver acts on its choice there: the lane change to
-# the left lane before a left turn, the braking for the turn (and for whatever the chosen exit road holds).
-# Farther out, nothing the ego does depends on the choice, so frames there whose cue has gone can only be
-# decided from memory (frames.py's probes check this with counterfactual rollouts).
-D_ACT = 50.0
+# When the driver acts on its choice at a junction, and when the navigation cue is shown, in seconds at the
+# approach's speed limit v (Intersection.d_* hold the distances, front bumper to the box edge, in m):
+# - the braking for the turn and for the exit road's caps starts ACT_S * v before the box (>= 25 m),
+# - the lane change to the left lane before a left turn LANE_S * v + 5 m before it (needs ~2.5 v m),
+# - the cue is shown from (CUE_END_S + CUE_S) * v to CUE_END_S * v before the box.
+# So there are frames, 3 s after the cue has gone, whose motion so far is the same whatever the choice while
+# their 5 s future already depends on it; frames.py finds them with counterfactual rollouts.
+ACT_S, LANE_S, CUE_END_S, CUE_S = 2.4, 3.5, 7.5, 2.5
 EGO_FRONT = 3.8           # the ego's rear axle -> front bumper (the planner's; the lane plan reads rear-axle s)
 
 GO_STRAIGHT, GO_LEFT, GO_RIGHT = 1, 2, 3
@@ -226,6 +229,17 @@ class Intersection:
     s_exit: float
     light: LightCycle | None
     op_index: int                # turtle ops before the box (for branch paths)
+    d_act: float = 25.0          # the driver acts on the choice from here (m before the box, front bumper)
+    d_lane: float = 25.0         # the lane change before a left turn starts here
+    d_cue_end: float = 60.0      # the navigation cue is shown from d_cue_start to d_cue_end
+    d_cue_start: float = 90.0
+
+    def set_timing(self, v_limit: float) -> None:
+        """Distances of the driver's acting and of the cue from the approach's speed limit (m/s)."""
+        self.d_act = max(25.0, ACT_S * v_limit)
+        self.d_lane = max(self.d_act, LANE_S * v_limit + 5.0)
+        self.d_cue_end = CUE_END_S * v_limit
+        self.d_cue_start = self.d_cue_end + max(30.0, CUE_S * v_limit)
 
     @property
     def options(self) -> tuple[int, ...]:
@@ -300,14 +314,14 @@ class World:
         return None
 
     def lane_plan(self, s: float, choices: dict[int, int] | None = None) -> int:
-        """The lane the ego wants to be in at ``s``: the right lane, except within ``D_ACT`` m of a left turn
+        """The lane the ego wants to be in at ``s``: the right lane, except from ``d_lane`` m before a left turn
         (until 20 m after its box) and around a closure. ``choices`` ({junction index: intent}) replaces the
         route's choice at those junctions (the lane plan of a branch that takes another option)."""
         if self.lanes == 1:
             return 0
         for it in self.intersections:
             choice = it.choice if choices is None else choices.get(it.index, it.choice)
-            if choice == GO_LEFT and it.s_entry - D_ACT - EGO_FRONT <= s <= it.s_exit + 20.0:
+            if choice == GO_LEFT and it.s_entry - it.d_lane - EGO_FRONT <= s <= it.s_exit + 20.0:
                 return 0
         for c in self.closures:
             if c.s_start - 60.0 <= s <= c.s_end + 10.0:
@@ -343,8 +357,8 @@ class RoadStyle:
     """How a cluster shapes the route."""
 
     n_intersections: tuple[int, int] = (1, 2)
-    first_stretch: tuple[float, float] = (150.0, 200.0)
-    stretch: tuple[float, float] = (150.0, 210.0)
+    first_stretch: tuple[float, float] = (60.0, 110.0)
+    stretch: tuple[float, float] = (110.0, 170.0)
     p_cross: float = 0.7
     p_signal: float = 0.6
 
@@ -402,6 +416,8 @@ def _draw_world(rng, lanes, length, style: RoadStyle, limits, first_sign_s, firs
     route = t.path()
     world = World(lanes=lanes, route=route, ops=t.ops, intersections=intersections, stretches=stretches, zones=[])
     world.zones = _draw_zones(rng, world, limits, first_sign_s)
+    for it in intersections:
+        it.set_timing(world.limit_at(it.s_entry - 1.0))
     return world
 
 

@@ -32,17 +32,17 @@ from mindvla_jax.data.synthetic.road import (ARM_LENGTH, LANE_WIDTH, SHOULDER, S
 CLUSTERS = ("intersection", "pedestrian", "cut_in", "multi_lane_maneuver", "single_lane_maneuver", "construction")
 EGO_START_S = 40.0
 
-# Approaches are long (>= 150 m from box to box): the navigation cue is shown from 140 to 100 m before a box
-# (frames.D_CUE_START / D_CUE_END) and the driver acts on its choice only within road.D_ACT = 50 m, so a cue
-# must fit between the previous box and the next one with room for frames that have to remember it.
+# Approaches are long (>= 110 m from box to box, the first box >= 60 m after the first frame): the navigation cue is shown from 10 s to 7.5 s (at the limit)
+# before a box and the driver acts on its choice only from 3.5 s / 2.4 s before it (road.Intersection.set_timing),
+# so a cue must fit between the previous box and the next one with room for frames that have to remember it.
 _STYLES = {
-    "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(150.0, 190.0), stretch=(150.0, 190.0),
+    "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(60.0, 100.0), stretch=(110.0, 150.0),
                               p_cross=0.85, p_signal=1.0),
-    "pedestrian": RoadStyle(n_intersections=(1, 2), first_stretch=(150.0, 200.0)),
-    "cut_in": RoadStyle(n_intersections=(1, 2), first_stretch=(150.0, 200.0)),
-    "multi_lane_maneuver": RoadStyle(n_intersections=(2, 2), first_stretch=(150.0, 190.0), p_cross=0.8),
-    "single_lane_maneuver": RoadStyle(n_intersections=(1, 2), first_stretch=(150.0, 200.0)),
-    "construction": RoadStyle(n_intersections=(1, 2), first_stretch=(170.0, 220.0)),
+    "pedestrian": RoadStyle(n_intersections=(1, 2), first_stretch=(60.0, 110.0)),
+    "cut_in": RoadStyle(n_intersections=(1, 2), first_stretch=(60.0, 110.0)),
+    "multi_lane_maneuver": RoadStyle(n_intersections=(2, 2), first_stretch=(60.0, 100.0), p_cross=0.8),
+    "single_lane_maneuver": RoadStyle(n_intersections=(1, 2), first_stretch=(60.0, 110.0)),
+    "construction": RoadStyle(n_intersections=(1, 2), first_stretch=(160.0, 200.0)),
 }
 
 
