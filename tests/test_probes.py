@@ -107,9 +107,10 @@ def _accuracy(pred, y, seq):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="probe yield too low for the check: 47 intent/memory probe frames from only "
-                   "2 of the 8 sequences (needs >= 3 sequences with probes); the acting zone / cue timing must "
-                   "give more probe frames first (report of h-synth-probes)")
+@pytest.mark.xfail(strict=True, reason="underpowered: 8 intersection sequences hold too few crossings; the probe "
+                   "frames' majority-class rate is 0.79 and the control k-NN (0.54) does not beat the control's "
+                   "(0.81), so the test cannot yet tell cheating from chance; needs more junctions per test "
+                   "(report of h-synth-probes)")
 def test_cheat_classifiers_are_at_chance_on_probes_and_not_on_approaches(world_runs):
     sets = _frame_sets(world_runs)
     xp, yp, sp = sets["probe"]

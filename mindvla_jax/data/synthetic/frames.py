@@ -16,7 +16,8 @@ Per frame (10 Hz, after a 4 s warm-up that provides the first frame's past):
     the 16 past ego states, the road geometry -- every other option's planner, restarted before the cue
     against the logged road users, reproduces the logged motion up to this frame (:func:`undecided_until`);
     a crossing has all three options, so the junction's kind does not narrow them; no vehicle on the route
-    near the box shows the way. And the futures under the three options end pairwise > ``PROBE_SPLIT_M`` apart.
+    near the box shows the way. And the futures under the three options do not all end within ``PROBE_SPLIT_M``
+    of each other (:func:`_spread`), so the choice decides the future.
   - ``memory``: (a) the same conditions, with the cue absent now (visibility record) and last on screen at
     least ``MEMORY_GAP_S`` ago; or (b) the speed limit in force, whose plate was last readable (>=
     ``READABLE_PX``) at least ``MEMORY_GAP_S`` ago and has zero face pixels now, while all 16 past speeds are
@@ -221,11 +222,13 @@ def _route_user_shows_choice(log: SimLog, k: int, sc: Scenario, it: Intersection
 
 
 def _spread(futures: dict[int, np.ndarray]) -> float:
-    """Smallest pairwise distance between the end points of the futures."""
+    """Largest pairwise distance between the end points of the futures: above PROBE_SPLIT_M the cue decides
+    where the ego is in 5 s (some option leads elsewhere). A function of the set of options' futures, not of
+    which one was logged, so selecting frames by it says nothing about the choice."""
     ends = [f[-1] for f in futures.values()]
     if len(ends) < 2:
         return 0.0
-    return min(float(np.linalg.norm(a - b)) for i, a in enumerate(ends) for b in ends[i + 1:])
+    return max(float(np.linalg.norm(a - b)) for i, a in enumerate(ends) for b in ends[i + 1:])
 
 
 def _lead(log: SimLog, k: int, sc: Scenario) -> tuple[float | None, bool]:
