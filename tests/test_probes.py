@@ -4,7 +4,7 @@ intent and memory probes, while the very same classifiers clearly beat chance on
 (so the test can fail). Also: the counterfactual past check behind those probes, the balance of the
 choices, and the occlusion probe's meaning.
 
-The sequences take ~190 s to generate on the shared 2-core machine (one module fixture), so the tests that
+The sequences take ~180 s to generate on the shared 2-core machine (one module fixture), so the tests that
 use them are marked slow. Statistics: frames of one sequence share a junction and its label, so they are not independent; accuracy is
 estimated leave-one-sequence-out and its interval is the shared cluster bootstrap over sequences
 (:mod:`mindvla_jax.metrics.bootstrap`), never a binomial over frames.
@@ -23,30 +23,36 @@ from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, GO_STRAIGHT
 from mindvla_jax.metrics.bootstrap import Resampler, interval
 
 FRAMES = 150
-SEQUENCES = 8
+SEQUENCES = 16
 
 
 @pytest.fixture(scope="module")
 def world_runs():
     """Intersection-cluster sequences (2-3 signalised boxes, mostly crossings) with one small FRONT camera:
-    the probes do not depend on the rig except through pixel counts, and the cue is drawn on FRONT."""
+    the probes do not depend on the rig except through pixel counts, and the cue is drawn on FRONT. The test
+    split skips the rated trajectories (not needed here); its probes are computed all the same."""
     rig = CameraRig(["FRONT"], (24, 32), supersample=1)
-    idx = [i for i in range(6 * SEQUENCES) if cluster_of(0, "train", i) == "intersection"][:SEQUENCES]
-    return [generate_sequence(0, "train", i, rig, FRAMES, keep_world=True) for i in idx]
+    idx = [i for i in range(6 * SEQUENCES) if cluster_of(0, "test", i) == "intersection"][:SEQUENCES]
+    return [generate_sequence(0, "test", i, rig, FRAMES, keep_world=True) for i in idx]
 
 
 def _features(res, f):
-    """What a model sees without the cue: ego lane offset and lanes, the 16 past states, the road geometry
-    (distance to the box, curvature here, the limit in force, whether a signal is ahead and its colour)."""
+    """What a model sees without the cue, summarised so that a small classifier can use it: the lane (ego
+    offset from lane 0, lanes), the ego's motion from its 16 past states (speed now and 1, 2, 3.75 s ago,
+    longitudinal and lateral acceleration now and its mean over the last second, lateral drift over the
+    window) and the road geometry (distance to the box, curvature here, the limit, signal ahead and colour)."""
     log, world = res.log, res.scenario.world
     k = res.steps[f]
     s_front = log.ego[k, 5] + EGO_FRONT
     _, it, _ = command(world, s_front)
     light = it.light.state(k * log.dt) if it is not None and it.light is not None else -1
     past = res.metrics["past"][f]
+    speed = np.hypot(past[:, 2], past[:, 3])
+    motion = [speed[-1], speed[-5], speed[-9], speed[0], past[-1, 4], past[-1, 5], past[-4:, 4].mean(),
+              past[-4:, 5].mean(), past[0, 1]]
     geo = [it.s_entry - s_front if it is not None else 300.0, world.lanes, float(world.route.curvature_at(s_front)),
            world.limit_at(s_front), float(light >= 0), float(light)]
-    return np.concatenate([[log.ego[k, 6]], past.reshape(-1), geo])
+    return np.array([log.ego[k, 6], *motion, *geo])
 
 
 def _knn_loso(x, y, seq, k=5):
@@ -99,32 +105,34 @@ def _frame_sets(runs):
     return {k: (np.array(x), np.array(y), np.array(s)) for k, (x, y, s) in sets.items()}
 
 
-def _accuracy(pred, y, seq):
-    res = Resampler.make(seq, replicates=2000, seed=0)
-    point, reps = res.mean((pred == y).astype(float))
-    majority = max(np.mean(y == c) for c in np.unique(y))
-    return interval(point, reps), majority
+def _balanced_accuracy(pred, y, seq):
+    """Mean per-choice recall (chance is 1 / number of choices whatever their frequencies, which differ from
+    fold to fold) with its 95 % cluster-bootstrap interval over sequences."""
+    classes = np.unique(y)
+    per_frame = np.concatenate([np.stack([(pred == y) & (y == c), y == c], -1) for c in classes], -1).astype(float)
+    stat = lambda t: float(np.mean([t[2 * i] / t[2 * i + 1] if t[2 * i + 1] > 0 else np.nan
+                                    for i in range(len(classes))]))
+    point, reps = Resampler.make(seq, replicates=2000, seed=0).ratio(stat, per_frame)
+    return interval(point, reps), 1.0 / len(classes)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="underpowered: 8 intersection sequences hold too few crossings; the probe "
-                   "frames' majority-class rate is 0.79 and the control k-NN (0.54) does not beat the control's "
-                   "(0.81), so the test cannot yet tell cheating from chance; needs more junctions per test "
-                   "(report of h-synth-probes)")
 def test_cheat_classifiers_are_at_chance_on_probes_and_not_on_approaches(world_runs):
     sets = _frame_sets(world_runs)
     xp, yp, sp = sets["probe"]
     xc, yc, sc = sets["control"]
+    print("probe frames", len(yp), "sequences", len(np.unique(sp)), "choices", np.bincount(yp, minlength=4)[1:],
+          "control frames", len(yc), "sequences", len(np.unique(sc)), "choices", np.bincount(yc, minlength=4)[1:])
     assert len(yp) >= 30 and len(np.unique(sp)) >= 3, (len(yp), np.unique(sp))
     assert len(yc) >= 30
     for name, fit in (("knn", _knn_loso), ("centroid", _centroid_loso)):
-        acc_p, maj_p = _accuracy(fit(xp, yp, sp), yp, sp)
-        acc_c, maj_c = _accuracy(fit(xc, yc, sc), yc, sc)
-        print(name, "probe", acc_p, maj_p, "control", acc_c, maj_c)
-        # probes: not better than always answering the most frequent choice (the 95 % interval over
-        # sequences reaches down to it); controls: clearly better than that
-        assert acc_p["lo"] <= maj_p, (name, acc_p, maj_p)
-        assert acc_c["value"] >= maj_c + 0.15 and acc_c["lo"] > maj_c, (name, acc_c, maj_c)
+        acc_p, chance = _balanced_accuracy(fit(xp, yp, sp), yp, sp)
+        acc_c, chance_c = _balanced_accuracy(fit(xc, yc, sc), yc, sc)
+        print(name, "probe", acc_p, chance, "control", acc_c, chance_c)
+        # probes: no better than chance (the 95 % interval over sequences reaches down to it); controls:
+        # clearly better (the whole interval above chance), so these features and classifiers can cheat
+        assert acc_p["lo"] <= chance, (name, acc_p)
+        assert acc_c["lo"] > chance_c and acc_c["value"] >= chance_c + 0.15, (name, acc_c)
 
 
 @pytest.mark.slow
