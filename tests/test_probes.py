@@ -5,9 +5,9 @@ intent and memory probes, while the very same classifiers clearly beat chance on
 choices, and the occlusion probe's meaning.
 
 The sequences take ~180 s to generate on the shared 2-core machine (one module fixture), so the tests that
-use them are marked slow. Statistics: frames of one sequence share a junction and its label, so they are not independent; accuracy is
-estimated leave-one-sequence-out and its interval is the shared cluster bootstrap over sequences
-(:mod:`mindvla_jax.metrics.bootstrap`), never a binomial over frames.
+use them are marked slow. Statistics: frames of one sequence share a junction and its label, so they are not
+independent; accuracy is estimated leave-one-sequence-out and its interval is the shared cluster bootstrap
+over sequences (:mod:`mindvla_jax.metrics.bootstrap`), never a binomial over frames.
 """
 
 from __future__ import annotations

@@ -147,7 +147,7 @@ def test_generated_stats_record_clean_driving(data):
     assert stats["collisions"] == 0 and stats["red_light_runs"] == 0 and stats["max_over_limit"] <= 1e-6
 
 
-def _probe_sequence(rig, max_frames=230):
+def _probe_sequence(rig, max_frames=150):
     """A train sequence of the intersection cluster that drives through a crossing: the first seed whose first
     box is a crossing the ego enters within ``max_frames`` frames (found by simulating only)."""
     for seed in range(60):
