@@ -325,7 +325,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     k0 = frame_step(0)
     out_frames, out_labels, visibility, steps = [], [], [], []
     cf_all, alt_all, occ_all = {}, {}, {}
-    seen = _Seen()
+    seen = _Sightings()
     history: list[L.FrameFacts] = []
     undecided: dict[int, int] = {}
     m = {k: [] for k in ("past", "future", "rater_xy", "rater_scores", "probes", "intent20")}
@@ -398,7 +398,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
 PROBES = ("intent", "memory", "language", "occlusion")
 
 
-class _Seen:
+class _Sightings:
     """What earlier frames showed: the last frame each junction's cue was on screen, each object's readable
     (>= READABLE_PX) frames, the most pixels of each face so far."""
 
@@ -425,7 +425,7 @@ class _Seen:
                 self.obj_last[o] = f
 
 
-def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, future, past, seen: _Seen,
+def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, future, past, seen: _Sightings,
             hidden: list[int]) -> dict:
     world = sc.world
     e = log.ego[k]
@@ -468,7 +468,7 @@ def _probes(f, log, k, sc: Scenario, vis, facts: L.FrameFacts, history, it, cf, 
     return {"intent": intent_probe, "memory": bool(memory), "language": bool(language), "occlusion": bool(hidden)}
 
 
-def _occluded(f, log, k, sc: Scenario, rig: CameraRig, boxes, pose, vis, seen: _Seen) -> list[int]:
+def _occluded(f, log, k, sc: Scenario, rig: CameraRig, boxes, pose, vis, seen: _Sightings) -> list[int]:
     """Road users that matter for the ego's next seconds but are hidden behind another object now, having
     been readable within ``OCCLUSION_RECENT_S``: a vehicle ahead in the ego's lane (gap <= 50 m), or a walking
     pedestrian ahead (<= 50 m) inside the ego's lane corridor or reaching it within 2 s.

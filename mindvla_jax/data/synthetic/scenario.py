@@ -32,9 +32,10 @@ from mindvla_jax.data.synthetic.road import (ARM_LENGTH, LANE_WIDTH, SHOULDER, S
 CLUSTERS = ("intersection", "pedestrian", "cut_in", "multi_lane_maneuver", "single_lane_maneuver", "construction")
 EGO_START_S = 40.0
 
-# Approaches are long (>= 110 m from box to box, the first box >= 60 m after the first frame): the navigation cue is shown from 10 s to 7.5 s (at the limit)
-# before a box and the driver acts on its choice only from 3.5 s / 2.4 s before it (road.Intersection.set_timing),
-# so a cue must fit between the previous box and the next one with room for frames that have to remember it.
+# Approaches are long enough for the navigation cue (>= 110 m from box to box, the first box >= 60 m after the
+# first frame): the cue is shown from 10 s to 7.5 s (at the limit) before a box and the driver acts on its
+# choice only from 3.5 s / 2.4 s before it (road.Intersection.set_timing), so a cue fits between the previous
+# box and the next one with room for frames that have to remember it.
 _STYLES = {
     "intersection": RoadStyle(n_intersections=(2, 3), first_stretch=(60.0, 100.0), stretch=(110.0, 150.0),
                               p_cross=0.85, p_signal=1.0),
