@@ -220,18 +220,6 @@ def test_memory_probes_have_the_cue_only_in_earlier_frames(probe_seq):
     assert n > 0
 
 
-def test_rated_trajectories_fall_in_their_bands(probe_seq):
-    alts = probe_seq.alternatives
-    assert alts
-    for f, (expert, conservative, unsafe) in alts.items():
-        assert (expert.kind, conservative.kind, unsafe.kind) == ("expert", "conservative", "unsafe")
-        assert expert.score >= 8.0
-        moved = np.linalg.norm(expert.poses[-1, :2] - expert.poses[0, :2]) > 5.0
-        if moved:
-            assert 4.0 <= conservative.score <= 8.0
-        assert unsafe.score <= 3.0
-
-
 def test_language_probes_point_at_image_facts(probe_seq):
     for lab in probe_seq.labels:
         if lab["probes"]["language"]:

@@ -29,7 +29,7 @@ def _image_size(text: str) -> tuple[int, int]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from mindvla_jax.data.synthetic.generate import ALL_CAMERAS, DEFAULT_FRAMES, DEFAULT_SEQUENCES
+    from mindvla_jax.data.synthetic.generate import ALL_CAMERAS, DEFAULT_FRAMES, DEFAULT_RATED_EVERY, DEFAULT_SEQUENCES
 
     p = argparse.ArgumentParser(prog="mindvla data", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,8 +44,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--cameras", nargs="+", default=list(ALL_CAMERAS), metavar="CAMERA",
                    help=f"WOD cameras to render (default all 8: {' '.join(ALL_CAMERAS)})")
     s.add_argument("--image-size", type=_image_size, default=(48, 64), metavar="HxW")
-    s.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
-                   help=f"frames per sequence at 10 Hz (default {DEFAULT_FRAMES} = 20 s, like WOD-E2E)")
+    s.add_argument("--frames", type=int, default=None,
+                   help=f"frames per sequence at 10 Hz (default per split {DEFAULT_FRAMES}; 200 = 20 s, like WOD-E2E)")
+    s.add_argument("--rated-every", type=int, default=None,
+                   help=f"every N-th frame carries rated trajectories (default per split {DEFAULT_RATED_EVERY})")
     s.add_argument("--short", action="store_true", help="preset: 60 frames (6 s) per sequence")
     s.add_argument("--sequences-per-shard", type=int, default=4)
     s.add_argument("--supersample", type=int, default=2, help="rays per pixel side (anti-aliasing)")
@@ -183,13 +185,14 @@ def cli(argv: list[str] | None = None) -> int:
         try:
             stats = generate(args.out, args.sequences, args.seed, args.split, args.cameras, args.image_size,
                              frames, args.sequences_per_shard, args.workers, args.supersample, report=True,
-                             progress=lambda i, n: print(f"\rsequence {i}/{n}", end="", file=sys.stderr, flush=True))
+                             progress=lambda i, n: print(f"\rsequence {i}/{n}", end="", file=sys.stderr, flush=True),
+                             rated_every=args.rated_every)
         except ValueError as e:
             print(f"\nmindvla data synth: {e}", file=sys.stderr)
             return 2
         print(file=sys.stderr)
-        summary = {k: stats[k] for k in ("split", "sequences", "frames", "seconds", "rated_frames", "probe_frames",
-                                         "clusters", "collisions", "red_light_runs")}
+        summary = {k: stats[k] for k in ("split", "sequences", "frames", "seconds", "cpu_seconds_per_sequence",
+                                         "rated_frames", "probe_frames", "clusters", "collisions", "red_light_runs")}
         print(json.dumps(summary))
         if args.report:
             print(format_report(stats["report"]))

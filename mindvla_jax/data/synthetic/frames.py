@@ -7,7 +7,7 @@ Per frame (10 Hz, after a 4 s warm-up that provides the first frame's past):
 * the WOD intent: the choice of the next junction from ``D_INTENT`` m before its box until leaving it,
   GO_STRAIGHT elsewhere; the navigation cue (FRONT view arrow) is shown from ``D_INTENT`` to ``D_CUE_END`` m
   before the box, so on the final approach (and while waiting at its stop line) the turn must be remembered;
-* three rated trajectories every ``RATED_EVERY`` frames (not on the test split, which also has no future);
+* three rated trajectories every ``rated_every`` frames (not on the test split, which also has no future);
 * labels: QA (:mod:`.labels`), the 20-class intent, the cluster and the probes:
 
   - ``intent``: a crossing is ahead (all three options), the ego has not entered it, and the planner run under
@@ -34,6 +34,7 @@ from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.objects import LIGHT_ID, PED_ID, SIGN_ID, Furniture, frame_boxes
 from mindvla_jax.data.synthetic.planner import CORRIDOR, EGO_FRONT, OBSTACLES, Route, replay_seen, rollout, route_for
+from mindvla_jax.data.synthetic.rating import KINDS as RATED_KINDS
 from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, barrier_boxes, rated_alternatives,
                                                to_waypoints)
 from mindvla_jax.data.synthetic.render import CameraRig
@@ -235,12 +236,15 @@ def _facts(log: SimLog, k: int, sc: Scenario, vis: dict, intent: int, it: Inters
 
 
 def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames: int,
-                      keep_world: bool = False) -> SequenceResult:
-    """Simulate, render and label sequence ``index`` of ``split`` (deterministic in (seed, split, index))."""
+                      keep_world: bool = False, rated_every: int = RATED_EVERY) -> SequenceResult:
+    """Simulate, render and label sequence ``index`` of ``split`` (deterministic in (seed, split, index));
+    every ``rated_every``-th frame carries rated trajectories (not on the test split)."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
     if frames < 1:
         raise ValueError(f"frames per sequence must be >= 1, got {frames}")
+    if rated_every < 1:
+        raise ValueError(f"rated_every must be >= 1, got {rated_every}")
     key = [seed, SPLITS[split], index]
     cluster = cluster_of(seed, split, index)
     sc = build_scenario(np.random.default_rng(key + [0]), cluster, sequence_duration(frames))
@@ -261,7 +265,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     face_seen: dict[int, float] = {}
     history: list[L.FrameFacts] = []
     first_seen: dict[int, int] = {}
-    m = {k: [] for k in ("past", "future", "rater_xy", "rater_scores", "probes", "intent20")}
+    m = {k: [] for k in ("past", "future", "rater_xy", "rater_scores", "rater_kind", "probes", "intent20")}
     for f in range(frames):
         k = frame_step(f)
         pose = tuple(float(v) for v in log.ego[k, :3])
@@ -283,11 +287,12 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
             face_seen[o] = max(face_seen.get(o, 0.0), px)
             if px >= READABLE_PX:
                 first_seen.setdefault(o, f)
-        prefs = []
-        if with_future and f % RATED_EVERY == 0:
+        prefs, kinds = [], [-1] * 3
+        if with_future and f % rated_every == 0:
             alts = rated_alternatives(k, log, world, sc.route, sc.ego_params, branches.routes(it) if cf else {},
                                       barriers, rate_rng)
             prefs = [(to_waypoints(a.poses, pose), float(a.score)) for a in alts]
+            kinds = [RATED_KINDS.index(a.kind) for a in alts]
             if keep_world:
                 alt_all[f] = alts
         name = f"{seq}-{f}"
@@ -305,6 +310,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
         m["future"].append(future)
         m["rater_xy"].append(np.stack([p[0] for p in prefs]) if prefs else np.zeros((3, NUM_FUTURE, 2)))
         m["rater_scores"].append(np.array([p[1] for p in prefs]) if prefs else -np.ones(3))
+        m["rater_kind"].append(kinds)
         m["probes"].append([probes[p] for p in PROBES])
         m["intent20"].append(label.get("intent20", -1))
         if keep_world:

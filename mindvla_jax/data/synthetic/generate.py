@@ -28,29 +28,39 @@ from mindvla_jax.data.synthetic.frames import SPLITS, SequenceResult, generate_s
 from mindvla_jax.data.synthetic.render import CAMERA_YAW_DEG, CameraRig
 
 ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
-DEFAULT_SEQUENCES = {"train": 24, "val": 6, "test": 6}
-DEFAULT_FRAMES = 200
+# Split sizes (docs/synthetic.md, "Split sizes and power"). Train keeps 20 s sequences (the main job streams
+# whole sequences). Val and test are many shorter sequences, densely rated: the unit of the bootstrap is the
+# sequence, so the interval of a benchmark number shrinks with the number of sequences, not of frames.
+DEFAULT_SEQUENCES = {"train": 24, "val": 60, "test": 60}
+DEFAULT_FRAMES = {"train": 200, "val": 100, "test": 100}
+DEFAULT_RATED_EVERY = {"train": 10, "val": 4, "test": 4}
 
 _RIG: CameraRig | None = None
 _ARGS: dict = {}
 
 
-def _init_worker(cameras, image_size, supersample, seed, split, frames) -> None:
+def _init_worker(cameras, image_size, supersample, seed, split, frames, rated_every) -> None:
     global _RIG, _ARGS
     _RIG = CameraRig(list(cameras), tuple(image_size), supersample)
-    _ARGS = dict(seed=seed, split=split, frames=frames)
+    _ARGS = dict(seed=seed, split=split, frames=frames, rated_every=rated_every)
 
 
 def _run(index: int) -> SequenceResult:
-    return generate_sequence(_ARGS["seed"], _ARGS["split"], index, _RIG, _ARGS["frames"])
+    t0 = time.process_time()
+    res = generate_sequence(_ARGS["seed"], _ARGS["split"], index, _RIG, _ARGS["frames"],
+                            rated_every=_ARGS["rated_every"])
+    res.stats["cpu_seconds"] = round(time.process_time() - t0, 3)
+    return res
 
 
 def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int = 0, split: str = "train",
              cameras: Sequence[str] = ALL_CAMERAS, image_size: tuple[int, int] = (48, 64),
-             frames_per_sequence: int = DEFAULT_FRAMES, sequences_per_shard: int = 4, workers: int | None = None,
+             frames_per_sequence: int | None = None, sequences_per_shard: int = 4, workers: int | None = None,
              supersample: int = 2, report: bool = True,
-             progress: Callable[[int, int], None] | None = None) -> dict:
-    """Generate ``sequences`` sequences (default: 24 train / 6 val / 6 test) of ``split`` into ``out_dir``.
+             progress: Callable[[int, int], None] | None = None, rated_every: int | None = None) -> dict:
+    """Generate ``sequences`` sequences of ``frames_per_sequence`` frames, rated every ``rated_every``-th, of
+    ``split`` into ``out_dir``; None takes the split's default (:data:`DEFAULT_SEQUENCES`,
+    :data:`DEFAULT_FRAMES`, :data:`DEFAULT_RATED_EVERY`).
 
     Returns the statistics (also written to ``<split>/stats.json``), with the reference report under
     ``"report"`` when ``report`` is set (also written to ``<split>/report.json``)."""
@@ -61,6 +71,10 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     if split not in SPLITS:
         raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
     n = DEFAULT_SEQUENCES[split] if sequences is None else int(sequences)
+    frames_per_sequence = DEFAULT_FRAMES[split] if frames_per_sequence is None else int(frames_per_sequence)
+    rated_every = DEFAULT_RATED_EVERY[split] if rated_every is None else int(rated_every)
+    if rated_every < 1:
+        raise ValueError(f"rated_every must be >= 1, got {rated_every}")
     if n < 1:
         raise ValueError(f"sequences must be >= 1, got {n}")
     if sequences_per_shard < 1:
@@ -81,7 +95,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     workers = min(n, os.cpu_count() or 1, 2) if workers is None else max(1, int(workers))
     n_shards = (n + sequences_per_shard - 1) // sequences_per_shard
     t0 = time.perf_counter()
-    init = (cameras, tuple(image_size), supersample, seed, split, frames_per_sequence)
+    init = (cameras, tuple(image_size), supersample, seed, split, frames_per_sequence, rated_every)
     labels, per_seq, metrics, shards = {}, [], [], []
     pending: list = []
 
@@ -114,8 +128,10 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     seconds = time.perf_counter() - t0
     merged = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
     stats = {"split": split, "seed": seed, "sequences": n, "frames": int(len(merged["has_future"])),
-             "frames_per_sequence": frames_per_sequence, "cameras": cameras, "image_size": list(image_size),
-             "supersample": supersample, "workers": workers, "seconds": round(seconds, 2), "shards": shards,
+             "frames_per_sequence": frames_per_sequence, "rated_every": rated_every, "cameras": cameras, "image_size": list(image_size),
+             "supersample": supersample, "workers": workers, "seconds": round(seconds, 2),
+             "cpu_seconds": round(sum(s["cpu_seconds"] for s in per_seq), 2),
+             "cpu_seconds_per_sequence": round(sum(s["cpu_seconds"] for s in per_seq) / n, 3), "shards": shards,
              "clusters": {c: sum(s["cluster"] == c for s in per_seq) for c in sorted({s["cluster"] for s in per_seq})},
              "probe_frames": {p: sum(s["probes"][p] for s in per_seq) for p in ("intent", "memory", "language")},
              "rated_frames": sum(s["rated"] for s in per_seq),
@@ -125,6 +141,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
              "per_sequence": per_seq}
     if report:
         from mindvla_jax.data.synthetic.report import reference_report
+        merged["sequence"] = np.concatenate([np.full(len(m["has_future"]), i) for i, m in enumerate(metrics)])
         rep = reference_report(merged)
         (out / "report.json").write_text(json.dumps(rep, indent=1))
     # stats.json is written last: its presence marks a complete split (the trainer relies on it)
