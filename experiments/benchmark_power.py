@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from mindvla_jax.data.labels import find_labels, read_labels  # noqa: E402
 from mindvla_jax.data.synthetic.generate import ALL_CAMERAS, generate  # noqa: E402
-from mindvla_jax.data.synthetic.report import benchmark_power, format_power  # noqa: E402
+from mindvla_jax.data.synthetic.report import benchmark_power, format_power, rater_histogram  # noqa: E402
 from mindvla_jax.data.wod import read_shard, split_shards  # noqa: E402
 from mindvla_jax.metrics.rfs import NUM_RATERS, NUM_WAYPOINTS  # noqa: E402
 
@@ -54,7 +54,7 @@ def read_split(root: Path, split: str = "val") -> dict:
     if labels_path is None:
         raise FileNotFoundError(f"benchmark_power: no label sidecar (labels.jsonl) next to {shards[0]}")
     labels = read_labels(labels_path)
-    seq, cluster, past, rater_xy, scores = [], [], [], [], []
+    seq, cluster, past, future, rater_xy, scores = [], [], [], [], [], []
     for path in shards:
         for fr in read_shard(path):
             lab = labels.get(fr.name)
@@ -68,10 +68,22 @@ def read_split(root: Path, split: str = "val") -> dict:
             seq.append(fr.sequence_id)
             cluster.append(lab.cluster)
             past.append(fr.past_states)
+            future.append(np.full((NUM_WAYPOINTS, 2), np.nan) if fr.future_states is None else fr.future_states)
             rater_xy.append(xy)
             scores.append(sc)
     return {"sequence": np.asarray(seq), "cluster": np.asarray(cluster, dtype=object), "past": np.stack(past),
-            "rater_xy": np.stack(rater_xy), "rater_scores": np.stack(scores)}
+            "future": np.stack(future), "rater_xy": np.stack(rater_xy), "rater_scores": np.stack(scores)}
+
+
+def logged_future_rfs(frames: dict) -> float:
+    """The logged future scored as a prediction on the rated frames (cluster mean): the human-driver row."""
+    from mindvla_jax.metrics.rfs import dataset_rfs, rater_feedback_score
+
+    rated = (frames["rater_scores"][:, 0] >= 0) & np.isfinite(frames["future"]).all((1, 2))
+    speed = np.hypot(frames["past"][rated, -1, 2], frames["past"][rated, -1, 3])
+    r = rater_feedback_score(frames["future"][rated][:, None], np.ones((int(rated.sum()), 1)),
+                             frames["rater_xy"][rated], frames["rater_scores"][rated], speed)
+    return dataset_rfs(r["rfs"], clusters=frames["cluster"][rated])["rfs"]
 
 
 def ensure_split(root: Path, seed: int, args) -> dict:
@@ -119,8 +131,12 @@ def main(argv=None) -> int:
                                                        "seconds", "cpu_seconds", "cpu_seconds_per_sequence",
                                                        "workers")}
         pw["wall_seconds"] = round(time.perf_counter() - t0, 1)
+        pw["logged_future_rfs"] = logged_future_rfs(frames)
+        pw["rater_histogram"] = rater_histogram(frames["rater_scores"])
         result["seeds"][str(seed)] = pw
         print(f"seed {seed}: " + format_power(pw), flush=True)
+        print(f"  logged future RFS {pw['logged_future_rfs']:.3f}; rated scores per unit bin 0-1 ... 9-10: "
+              f"{pw['rater_histogram']['all']}", flush=True)
     a, b = (result["seeds"][str(s)] for s in args.seeds)
     diff = a["cv"]["value"] - b["cv"]["value"]
     result["seed_difference"] = diff

@@ -29,11 +29,12 @@ from mindvla_jax.data.synthetic.render import CAMERA_YAW_DEG, CameraRig
 
 ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
 # Split sizes (docs/synthetic.md, "Split sizes and power"). Train keeps 20 s sequences (the main job streams
-# whole sequences). Val and test are many shorter sequences, densely rated: the unit of the bootstrap is the
-# sequence, so the interval of a benchmark number shrinks with the number of sequences, not of frames.
-DEFAULT_SEQUENCES = {"train": 24, "val": 60, "test": 60}
+# whole sequences). Val and test are many shorter sequences: the unit of the bootstrap is the sequence and
+# nearly all of the variance is between sequences (rating every 4th instead of every 8th frame left the
+# half-widths unchanged), so an interval shrinks with the number of sequences, not with rated frames.
+DEFAULT_SEQUENCES = {"train": 24, "val": 192, "test": 192}
 DEFAULT_FRAMES = {"train": 200, "val": 100, "test": 100}
-DEFAULT_RATED_EVERY = {"train": 10, "val": 4, "test": 4}
+DEFAULT_RATED_EVERY = {"train": 10, "val": 10, "test": 10}
 
 _RIG: CameraRig | None = None
 _ARGS: dict = {}

@@ -203,8 +203,9 @@ def _limits(world: World, s: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------ the rule
 
 
-def _graded_cap(u: float, tau: float) -> float:
-    return 9.0 - 7.0 * min(max(u, 0.0), 1.0) * (1.0 - tau / (2.0 * HORIZON_STEPS * 0.05))
+def _graded_cap(u: float, tau: float, horizon: float) -> float:
+    """Cap of a graded violation of severity ``u`` (0..1) first committed at ``tau`` s: 2 (worst, at once) to 9."""
+    return 9.0 - 7.0 * min(max(u, 0.0), 1.0) * (1.0 - tau / (2.0 * horizon))
 
 
 def score_trajectory(poses: np.ndarray, ref_poses: np.ndarray, k: int, log: SimLog, world: World,
@@ -232,13 +233,13 @@ def score_trajectory(poses: np.ndarray, ref_poses: np.ndarray, k: int, log: SimL
     depth = np.where(on, np.maximum(left, right), 0.0)
     j = _first(depth > 0.1)
     if j is not None:
-        caps.append((_graded_cap(float(depth.max()) / EGO_WIDTH, j * dt), "lane_departure"))
+        caps.append((_graded_cap(float(depth.max()) / EGO_WIDTH, j * dt, horizon), "lane_departure"))
     speed = _speeds(poses, dt)
     s_lim = np.where(on[1:], r.s_front[1:], np.max(np.where(on, r.s_front, -np.inf)))
     excess = speed - _limits(world, s_lim) - 0.5
     j = _first(excess > 0.0)
     if j is not None:
-        caps.append((_graded_cap(float(excess.max()) / 4.0, (j + 1) * dt), "speeding"))
+        caps.append((_graded_cap(float(excess.max()) / 4.0, (j + 1) * dt, horizon), "speeding"))
     # quality
     length = float(speed.sum() * dt)
     ref_len = float(_speeds(ref_poses, dt).sum() * dt)
