@@ -36,7 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mindvla_jax.data.labels import find_labels, read_labels  # noqa: E402
-from mindvla_jax.data.synthetic.generate import ALL_CAMERAS, generate  # noqa: E402
+from mindvla_jax.data.synthetic.generate import (ALL_CAMERAS, DEFAULT_FRAMES, DEFAULT_RATED_EVERY,  # noqa: E402
+                                                  DEFAULT_SEQUENCES, generate)
 from mindvla_jax.data.synthetic.report import benchmark_power, format_power, rater_histogram  # noqa: E402
 from mindvla_jax.data.wod import read_shard, split_shards  # noqa: E402
 from mindvla_jax.metrics.rfs import NUM_RATERS, NUM_WAYPOINTS  # noqa: E402
@@ -89,11 +90,13 @@ def logged_future_rfs(frames: dict) -> float:
 def ensure_split(root: Path, seed: int, args) -> dict:
     """The val split of ``seed`` under ``root``: reused when finished with the requested sizes, else generated."""
     stats_path = root / "val" / "stats.json"
-    want = {"sequences": args.sequences, "frames_per_sequence": args.frames, "rated_every": args.rated_every,
-            "cameras": list(args.cameras), "image_size": list(args.image_size), "supersample": args.supersample}
+    want = {"sequences": args.sequences or DEFAULT_SEQUENCES["val"],
+            "frames_per_sequence": args.frames or DEFAULT_FRAMES["val"],
+            "rated_every": args.rated_every or DEFAULT_RATED_EVERY["val"], "cameras": list(args.cameras),
+            "image_size": list(args.image_size), "supersample": args.supersample}
     if stats_path.is_file():
         stats = json.loads(stats_path.read_text())
-        if all(v is None or stats.get(k) == v for k, v in want.items()) and stats.get("seed") == seed:
+        if all(stats.get(k) == v for k, v in want.items()) and stats.get("seed") == seed:
             print(f"seed {seed}: reusing {root / 'val'} ({stats['sequences']} sequences)", flush=True)
             return stats
     print(f"seed {seed}: generating into {root / 'val'} ...", flush=True)
