@@ -80,15 +80,29 @@ def make_stream_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_sc
     return streaming.make_deployed_step(cfg, ordering, intent_source, cfg_scale, steps)
 
 
-def eval_streams(index, frame_step: int) -> list[tuple[int, np.ndarray]]:
+EVAL_FRAMES = ("all", "rated")
+
+
+def eval_streams(index, frame_step: int, frames: str = "all") -> list[tuple[int, np.ndarray]]:
     """Every (sequence number, positions) stream of ``index`` at ``frame_step``: one per offset in
     ``[0, frame_step)`` of each gap-free run (``index.runs``; a sequence without missing frames is one run),
     so every frame is evaluated once, each with a memory history at the spacing the model was trained with
-    (frames ``frame_step`` apart) carried from its stream's first frame and never across missing frames."""
+    (frames ``frame_step`` apart) carried from its stream's first frame and never across missing frames.
+
+    ``frames="rated"`` keeps only the streams that hold a rated frame (``SequenceInfo.rated``). RFS is
+    scored on rated frames only, so this gives the same RFS frame set at a fraction of the cost where the
+    ratings fall on few offsets (the synthetic world rates every 10th frame: at a 1 s spacing that is one
+    stream in ten); the other columns then average over the frames of those streams (their N says so)."""
+    if frames not in EVAL_FRAMES:
+        raise ValueError(f"frames must be one of {EVAL_FRAMES}, got {frames!r}")
     out = []
     for q, a, b in index.runs:
+        rated = getattr(index.sequences[q], "rated", None)
         for off in range(min(frame_step, b - a)):
-            out.append((q, np.arange(a + off, b, frame_step)))
+            pos = np.arange(a + off, b, frame_step)
+            if frames == "rated" and (rated is None or not np.asarray(rated)[pos].any()):
+                continue
+            out.append((q, pos))
     return out
 
 
