@@ -7,6 +7,8 @@ and raises ``ConfigError`` with the field name and the offending value.
 Presets (``get_model_config(name)``):
   * ``tiny``       -- unit tests; compiles in seconds.
   * ``synth-tiny`` -- the CPU main job on the embedded synthetic driving data.
+  * ``synth-tiny-ego`` -- the ego-only baseline (``planner="ego_mlp"``): an MLP from the 16 past ego states to
+                      the 20 future waypoints, no vision, language or memory (:mod:`mindvla_jax.model.ego`).
   * ``qwen3vl-2b`` -- the paper's dimensions (Qwen3-VL-2B text and vision sizes, 128 memory tokens, 20x6
                       action, action FFN width 1024, 4 action heads), the stock Qwen3-VL tokenizer's intent ids
                       and 128 answer slots; ``mindvla train --init-from`` takes text and vision sizes and token
@@ -21,9 +23,30 @@ from dataclasses import dataclass, field, replace
 ORDERINGS = ("vqa_first", "vqa_only", "action_first", "action_only")
 INTENT_SOURCES = ("none", "trajectory", "gt", "predicted")
 MEMORY_MODES = ("stream", "detached", "no_memory", "single_frame")
+# What predicts the trajectory: "vla" the unified backbone (vision, language, memory, flow-matching action
+# head); "ego_mlp" the ego-only baseline, an MLP over the past ego states (mindvla_jax.model.ego).
+PLANNERS = ("vla", "ego_mlp")
 # Modality letters used by the MoT grouping, as in the paper's "(V, L) + (M, S, A)":
 #   M memory, V vision, S ego-state, L language (question and answer), A action.
 MODALITIES = "MVSLA"
+
+
+def runnable_orderings(planner: str, trained: tuple[str, ...] = ORDERINGS) -> tuple[str, ...]:
+    """The orderings a model trained under ``trained`` can be evaluated under: one with an answer needs a
+    language head that some trained ordering taught (any but ``action_only``), one with an action an action
+    head some trained ordering taught (any but ``vqa_only``). A VA model (``action_only`` alone) runs
+    ``action_only`` only; the ego-only planner has no answer at all."""
+    if planner == "ego_mlp":
+        return ("action_only",)
+    language = any(o != "action_only" for o in trained)
+    action = any(o != "vqa_only" for o in trained)
+    return tuple(o for o in ORDERINGS if (o == "action_only" or language) and (o == "vqa_only" or action))
+
+
+def default_ordering(planner: str, trained: tuple[str, ...] = ORDERINGS) -> str:
+    """``vqa_first`` (the paper's main setting) where the model can run it, else the first one it can."""
+    ok = runnable_orderings(planner, trained)
+    return "vqa_first" if "vqa_first" in ok else ok[0]
 
 
 class ConfigError(ValueError):
@@ -177,6 +200,19 @@ class ActionConfig:
 
 
 @dataclass(frozen=True)
+class EgoConfig:
+    """The ego-only baseline planner (``ModelConfig.planner = "ego_mlp"``, :mod:`mindvla_jax.model.ego`): an MLP
+    of ``hidden`` SiLU layers from the 16 past ego states (positions, velocities, accelerations in the ego
+    frame, 96 numbers) to the normalised 20 x 6 action, regressed with the action head's per-channel L2."""
+
+    hidden: tuple[int, ...] = (256, 256)
+
+    def validate(self) -> None:
+        _check(len(self.hidden) >= 1 and all(h > 0 for h in self.hidden), "ego.hidden",
+               f"needs at least one positive width, got {self.hidden}")
+
+
+@dataclass(frozen=True)
 class MemoryConfig:
     """Streaming memory channel and propagation transformer (paper appendix, DESIGN.md section 3)."""
 
@@ -288,6 +324,10 @@ class ModelConfig:
     action: ActionConfig = field(default_factory=ActionConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     tokens: TokenConfig = field(default_factory=TokenConfig)
+    # "vla" (the model) or "ego_mlp" (the ego-only baseline; its text/vision/mot sections are not built, the
+    # token and action sections still shape its data and targets). See PLANNERS.
+    planner: str = "vla"
+    ego: EgoConfig = field(default_factory=EgoConfig)
     # Compute dtype for activations and matmuls; parameters stay in `param_dtype` (fp32 master weights).
     dtype: str = "float32"
     param_dtype: str = "float32"
@@ -309,6 +349,10 @@ class ModelConfig:
         self.action.validate()
         self.memory.validate(self.text.hidden_size)
         self.tokens.validate(self.vision)
+        self.ego.validate()
+        _check(self.planner in PLANNERS, "planner", f"one of {PLANNERS}, got {self.planner!r}")
+        _check(self.planner != "ego_mlp" or not self.memory.enabled, "memory.enabled",
+               "the ego-only planner (planner='ego_mlp') has no streaming memory; set memory.enabled False")
         _check(self.vision.out_hidden_size == self.text.hidden_size, "vision.out_hidden_size",
                f"must equal text.hidden_size={self.text.hidden_size}, got {self.vision.out_hidden_size}")
         _check(self.dtype in ("float32", "bfloat16"), "dtype", f"float32 or bfloat16, got {self.dtype!r}")
@@ -392,7 +436,17 @@ def _qwen3vl_2b() -> ModelConfig:
     )
 
 
-MODEL_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "qwen3vl-2b": _qwen3vl_2b}
+def _synth_tiny_ego() -> ModelConfig:
+    # The synth-tiny token and action sections (so its data, targets and statistics are synth-tiny's exactly),
+    # with the ego-only MLP as the planner. Two layers of 256 (~0.12 M parameters): small, as the input is 96
+    # numbers (docs/training.md "Baselines").
+    base = _synth_tiny()
+    return base.replace(planner="ego_mlp", ego=EgoConfig(hidden=(256, 256)),
+                        memory=replace(base.memory, enabled=False))
+
+
+MODEL_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-ego": _synth_tiny_ego,
+                 "qwen3vl-2b": _qwen3vl_2b}
 
 
 def get_preset(presets: dict, name: str, kind: str, **overrides):
@@ -442,7 +496,7 @@ def from_dict(cls, d: dict):
         sub = names[k].type
         sub_cls = {"TextConfig": TextConfig, "VisionConfig": VisionConfig, "MoTConfig": MoTConfig,
                    "ActionConfig": ActionConfig, "MemoryConfig": MemoryConfig,
-                   "TokenConfig": TokenConfig}.get(sub if isinstance(sub, str) else getattr(sub, "__name__", ""))
+                   "TokenConfig": TokenConfig, "EgoConfig": EgoConfig}.get(sub if isinstance(sub, str) else getattr(sub, "__name__", ""))
         if sub_cls is not None and isinstance(v, dict):
             v = from_dict(sub_cls, v)
         elif isinstance(v, list):

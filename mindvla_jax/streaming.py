@@ -13,6 +13,11 @@ training, evaluation and the benchmarks use what it builds:
   decoding, Intent-CFG Euler steps) as the ``frame_fn`` of :func:`mindvla_jax.memory.stream_step`.
 
 Both run the same :func:`mindvla_jax.memory.stream_step`: one read-forward-write loop.
+
+The planner (``cfg.planner``) is chosen here and nowhere below: ``"vla"`` is the model above; ``"ego_mlp"``,
+the ego-only baseline (:mod:`mindvla_jax.model.ego`, no memory, so ``single_frame`` streaming), supplies
+its own parameters, frame loss and prediction to the same three functions, so the trainer, the checkpoints
+and the evaluator serve both unchanged.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import jax.numpy as jnp
 from mindvla_jax import memory as mem
 from mindvla_jax import nn
 from mindvla_jax.config import ModelConfig
+from mindvla_jax.model import ego
 from mindvla_jax.model import model as M
 from mindvla_jax.model import sampling
 
@@ -33,7 +39,10 @@ SUM_KEYS = ("ar_sum", "ar_count", "fm_sum", "fm_count")
 
 def init_params(key, cfg: ModelConfig):
     """(params, logical axes) of the whole model: the frame model plus, when the memory is enabled, the
-    streaming memory's modulation MLP and propagation transformer under ``"memory"``."""
+    streaming memory's modulation MLP and propagation transformer under ``"memory"``. The ego-only
+    planner's tree is its MLP and the statistics."""
+    if cfg.planner == "ego_mlp":
+        return nn.unbox(ego.init_boxed(key, cfg))
     k_model, k_mem = jax.random.split(key)
     boxed = M.init_boxed(k_model, cfg)
     if cfg.memory.enabled:
@@ -54,7 +63,11 @@ def training_frame_fn(params, cfg: ModelConfig, ordering: str):
     """The model's frame loss as a ``frame_fn``: ``loss`` (the frame's mean, for monitoring), the sums and
     counts of :data:`SUM_KEYS`, and the backbone outputs the memory writes. A frame's noise comes from its
     per-row keys ``frame["rng"]`` [B] when it has them (training: a sample's randomness is then the same in any
-    microbatch, device or ordering slice), else from the scan's key."""
+    microbatch, device or ordering slice), else from the scan's key. The ego-only planner's frame loss
+    is deterministic and writes no memory (it streams ``single_frame``)."""
+    if cfg.planner == "ego_mlp":
+        return lambda memory_tokens, frame, key: ego.frame_loss_sums(
+            params, cfg, _frame_inputs({k: v for k, v in frame.items() if k != "rng"}))
 
     def frame_fn(memory_tokens, frame, key):
         rng = frame.get("rng", key)
@@ -83,10 +96,14 @@ def make_deployed_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_
                        answer: str | None = None):
     """The deployed frame step, jitted: ``step(params, channel, frame, rng) -> (channel, out)`` reads the
     channel, samples with the cached sampler (the answer decoded, except in ``action_only``), and writes
-    the frame's context back. ``out`` holds the sampler's outputs (``trajectory``, ``intent``, answer ids)."""
+    the frame's context back. ``out`` holds the sampler's outputs (``trajectory``, ``intent``, answer ids).
+    The ego-only planner predicts from the frame's past states alone (``trajectory`` and ``action`` only;
+    its settings are checked by :func:`mindvla_jax.evaluation.resolve_settings`)."""
     answer = answer or ("decode" if ordering != "action_only" else "given")
 
     def frame_fn(memory_tokens, frame, key, params):
+        if cfg.planner == "ego_mlp":
+            return ego.sample(params, cfg, frame)
         return sampling.sample(params, cfg, frame, memory_tokens, key, ordering=ordering,
                                intent_source=intent_source, cfg_scale=cfg_scale, steps=steps, answer=answer)
 

@@ -77,7 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--method-link", default="")
     g.add_argument("--public-model-names", default="", help="comma-separated, e.g. Qwen3-VL-2B-Instruct")
     s = ap.add_argument_group("sampling (defaults: the checkpoint's action config)")
-    s.add_argument("--ordering", default="vqa_first", choices=[o for o in ORDERINGS if o != "vqa_only"])
+    s.add_argument("--ordering", default=None, choices=[o for o in ORDERINGS if o != "vqa_only"],
+                   help="default: vqa_first where the model can run it (action_only for a VA model or the "
+                        "ego-only planner)")
     s.add_argument("--intent-source", default=None, choices=[i for i in INTENT_SOURCES if i != "trajectory"],
                    help="default: predicted for vqa_first, none otherwise (test frames have no future to derive "
                         "an intent from)")
@@ -111,15 +113,18 @@ def cli(argv: list[str]) -> int:
         info = dataclasses.replace(info, num_model_parameters=S.format_num_parameters(parameter_count(loaded.params)))
     try:
         settings = evaluation.resolve_settings(loaded.model_cfg, a.ordering, a.intent_source, a.cfg_scale,
-                                               a.euler_steps)
+                                               a.euler_steps, loaded.train_cfg.orderings)
+        if not settings["predicts_action"]:
+            raise ValueError(f"{a.workdir} was trained without an action ordering: it has no trajectory to submit")
     except ValueError as e:
         return fail(e)
     data_cfg = dataclasses.replace(loaded.data_cfg, window=1, stride=1, on_corrupt="raise")
     source = pipeline.make_source(data_dir, data_cfg)
     expected = [n for seq in source.index.sequences for n in seq.names]
     frames = evaluation.predict(loaded.params, loaded.model_cfg, data_dir, data_cfg, loaded.prompt_encoder,
-                                ordering=a.ordering, intent_source=a.intent_source, cfg_scale=a.cfg_scale,
-                                steps=a.euler_steps, seed=a.seed, source=source)
+                                ordering=settings["ordering"], intent_source=a.intent_source, cfg_scale=a.cfg_scale,
+                                steps=a.euler_steps, seed=a.seed, source=source,
+                                trained_orderings=loaded.train_cfg.orderings)
     names = [str(n) for n in frames["frame_name"]]
     try:
         S.check_coverage(expected, names)            # before anything is written

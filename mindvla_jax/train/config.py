@@ -9,6 +9,9 @@ Presets (``get_train_config(name)``):
   * ``tiny``           -- tests: the ``tiny`` model on an in-memory random source, a few steps.
   * ``synth-tiny``     -- the CPU main job: ``synth-tiny`` model on the embedded synthetic driving data,
                           generated into ``cache_dir`` on first use.
+  * ``synth-tiny-ego`` -- baseline: the ego-only MLP (``synth-tiny-ego`` model) on the same data and schedule.
+  * ``synth-tiny-va``  -- baseline: a VA model, the ``synth-tiny`` model trained with ``action_only`` alone (no
+                          answer segment, so no language loss), evaluated with ``action_only``.
   * ``wod-qwen3vl-2b`` -- the paper's setting: Qwen3-VL-2B on WOD-E2E TFRecord shards, 8 devices, bf16.
 """
 
@@ -17,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, replace
 
-from mindvla_jax.config import ORDERINGS, ConfigError, DataConfig, ModelConfig, get_model_config, get_preset
+from mindvla_jax.config import (INTENT_SOURCES, ORDERINGS, ConfigError, DataConfig, ModelConfig, get_model_config,
+                                get_preset, runnable_orderings)
 
 DATA_KINDS = ("random", "synthetic", "wod")
 SHARDING_MODES = ("fsdp", "zero2")
@@ -122,6 +126,19 @@ class TrainConfig:
         _check(self.sharding in SHARDING_MODES, "sharding", f"one of {SHARDING_MODES}, got {self.sharding!r}")
         _check(self.frame_step_s > 0, "frame_step_s", f"must be positive seconds, got {self.frame_step_s}")
         _check(self.on_corrupt in ("raise", "skip"), "on_corrupt", f"'raise' or 'skip', got {self.on_corrupt!r}")
+        _check(self.eval_intent_source in INTENT_SOURCES, "eval_intent_source",
+               f"one of {INTENT_SOURCES}, got {self.eval_intent_source!r}")
+        planner = self.model_config().planner
+        if planner == "ego_mlp":
+            _check(self.orderings == ("action_only",), "orderings",
+                   f"the ego-only planner has no answer segment and trains as ('action_only',), got {self.orderings}")
+            _check(self.eval_intent_source == "none", "eval_intent_source",
+                   f"the ego-only planner takes no intent; 'none', got {self.eval_intent_source!r}")
+        if self.eval_sequences and self.data != "random":  # an evaluation will run: say now if it cannot
+            ok = runnable_orderings(planner, self.orderings)
+            _check(self.eval_ordering in ok, "eval_ordering",
+                   f"a model trained with orderings {self.orderings} (planner {planner!r}) evaluates under {ok}, "
+                   f"got {self.eval_ordering!r}")
 
     @property
     def frames_per_step(self) -> int:
@@ -242,7 +259,24 @@ def _wod_qwen3vl_2b() -> TrainConfig:
                        eval_sequences=64, mesh="fsdp=8", sharding="zero2")
 
 
-TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "wod-qwen3vl-2b": _wod_qwen3vl_2b}
+def _synth_tiny_ego() -> TrainConfig:
+    # The ego-only baseline on synth-tiny's data stream, schedule and statistics (same rows, windows, frame
+    # spacing, steps, lr): only the planner differs. It has one "ordering", action_only (no answer).
+    return _synth_tiny().replace(name="synth-tiny-ego", model="synth-tiny-ego", orderings=("action_only",),
+                                 eval_ordering="action_only", eval_intent_source="none")
+
+
+def _synth_tiny_va() -> TrainConfig:
+    # A VA model: synth-tiny's model and recipe, every sample in action_only (memory, vision, ego state and
+    # question in; no answer segment, so no language loss and no answer-conditioned action). 8 rows split
+    # over one ordering, so it sees 4x the action samples of synth-tiny per step (synth-tiny: 2 per ordering).
+    # Evaluated unconditionally (intent none), as synth-tiny's action_only row is.
+    return _synth_tiny().replace(name="synth-tiny-va", orderings=("action_only",), eval_ordering="action_only",
+                                 eval_intent_source="none")
+
+
+TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-ego": _synth_tiny_ego,
+                 "synth-tiny-va": _synth_tiny_va, "wod-qwen3vl-2b": _wod_qwen3vl_2b}
 
 
 def get_train_config(name: str, **overrides) -> TrainConfig:

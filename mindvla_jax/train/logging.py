@@ -80,7 +80,8 @@ class RunLogger:
         rec.update({k: _scalar(v) for k, v in sorted(metrics.items())})
         if step_time:
             rec["step_time_s"] = step_time
-            rec["tokens_per_s"] = self.tokens_per_step / step_time
+            if self.tokens_per_step:  # none for a planner without a backbone (the ego-only MLP)
+                rec["tokens_per_s"] = self.tokens_per_step / step_time
         if skips is not None:
             rec["skips"] = skips
         if not self.primary:
@@ -103,7 +104,8 @@ class RunLogger:
                 post["lr"] = f"{rec['lr']:.2e}"
             if step_time:
                 post["step"] = f"{step_time:.3f}s"
-                post["tok/s"] = f"{rec['tokens_per_s']:.0f}"
+                if "tokens_per_s" in rec:
+                    post["tok/s"] = f"{rec['tokens_per_s']:.0f}"
             if skips and skips["total"]:
                 post["skipped"] = skips["total"]
             self.bar.set_postfix(post, refresh=False)

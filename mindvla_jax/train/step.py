@@ -270,6 +270,9 @@ def step_rng(base_rng, step: int) -> np.ndarray:
 
 
 def tokens_per_step(cfg: ModelConfig, tcfg: TrainConfig) -> int:
-    """Backbone tokens processed by one optimizer step (for the tokens/s readout)."""
+    """Backbone tokens processed by one optimizer step (for the tokens/s readout); 0 for the ego-only planner,
+    which runs no backbone."""
+    if cfg.planner == "ego_mlp":
+        return 0
     per = sum(n * tokens.build_layout(cfg, o).length for o, n in zip(tcfg.orderings, tcfg.ordering_sizes()))
     return per * tcfg.frames_per_step * tcfg.microbatches
