@@ -39,6 +39,10 @@ def cli(argv: list[str]) -> int:
         print(f"mindvla export: {e}", file=sys.stderr)
         return 2
     cfg, params = loaded.model_cfg, loaded.params
+    if cfg.planner != "vla":
+        print(f"mindvla export: {a.workdir} holds the {cfg.planner!r} planner, which has no backbone to export",
+              file=sys.stderr)
+        return 2
     dense_cfg, dense = hf.dense_view(cfg, params)
     tok = loaded.prompt_encoder.tokenizer if loaded.prompt_encoder is not None else None
     hf.save(a.out, dense_cfg, dense, tokenizer=tok, dtype=a.dtype)

@@ -235,6 +235,9 @@ def cli(argv: list[str]) -> int:
     else:
         maybe_initialize_distributed()  # before the init-from resolution writes into the work directory
     try:
+        if args.init_from and tcfg.model_config().planner != "vla":
+            raise ConfigError(f"--init-from loads a Qwen3-VL backbone; the {tcfg.model_config().planner!r} planner "
+                              f"of preset {tcfg.name!r} has none")
         user_set = _backbone_fields(preset.model_config(), tcfg.model_config())
         tcfg, init_params = resolve_init_from(tcfg, args.init_from, workdir, user_set, write=not args.dry_run)
         if not args.dry_run:
