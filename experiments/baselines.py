@@ -11,6 +11,9 @@ variance). One training seed per run: the interval covers evaluation sampling, n
 
     python experiments/baselines.py --ref runs/synth-tiny --run runs/synth-tiny-ego [--run runs/synth-tiny-va]
                                     [--cache runs/baselines-cache] [--ref-ordering action_only]
+    python experiments/baselines.py --ref runs/synth-tiny --run runs/synth-tiny:action_only   # one model, two orderings
+
+``--run DIR:ORDERING`` evaluates that run under that ordering instead of its default.
 
 Meant to be replaced by ``mindvla compare`` (issue 14) once that reads per-frame outputs.
 """
@@ -91,16 +94,17 @@ def main(argv=None) -> int:
     cache = Path(a.cache)
     ref, ref_settings = predictions(Path(a.ref), cache, a.ref_ordering)
     runs, settings = {}, {"reference": ref_settings}
-    for wd in a.run:
-        f, s = predictions(Path(wd), cache, None)
-        name = f"{s['model_row']} ({Path(wd).name})"
+    for spec in a.run:
+        wd, _, ordering = spec.partition(":")
+        f, s = predictions(Path(wd), cache, ordering or None)
+        name = f"{s['model_row']} ({Path(wd).name}, {s['ordering']})"
         runs[name], settings[name] = f, s
     results = compare(ref, runs)
     n_seq = len(np.unique(ref["sequence_id"]))
     print(f"reference: {ref_settings['model_row']} {a.ref} step {ref_settings['step']}, {ref_settings['ordering']}"
           f" / intent {ref_settings['intent_source']}; {len(ref['frame_name'])} frames, {n_seq} sequences")
     for name, rows in results.items():
-        print(f"{name}, {settings[name]['ordering']}:")
+        print(f"{name}:")
         for label, r in rows.items():
             d = r["run - reference"]
             print(f"  {label:<18} N={r['frames']:>5}  run {r['run']:.3f}  reference {r['reference']:.3f}  "
