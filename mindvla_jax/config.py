@@ -496,7 +496,8 @@ def from_dict(cls, d: dict):
         sub = names[k].type
         sub_cls = {"TextConfig": TextConfig, "VisionConfig": VisionConfig, "MoTConfig": MoTConfig,
                    "ActionConfig": ActionConfig, "MemoryConfig": MemoryConfig,
-                   "TokenConfig": TokenConfig, "EgoConfig": EgoConfig}.get(sub if isinstance(sub, str) else getattr(sub, "__name__", ""))
+                   "TokenConfig": TokenConfig, "EgoConfig": EgoConfig}.get(
+                       sub if isinstance(sub, str) else getattr(sub, "__name__", ""))
         if sub_cls is not None and isinstance(v, dict):
             v = from_dict(sub_cls, v)
         elif isinstance(v, list):

@@ -109,8 +109,9 @@ def test_va_orderings_count_no_answer_token():
 
 @pytest.mark.slow
 def test_va_step_has_no_language_term():
-    """(~60-90 s on 2 loaded CPU cores: one compile of the tiny model's gradient.) The VA step's gradient does not depend on the answer tokens at all (no answer segment, so no language
-    loss): a VA preset whose orderings kept any answer would fail here."""
+    """The VA step's gradient does not depend on the answer tokens at all (no answer segment, so no language
+    loss): a VA preset whose orderings kept any answer would fail here. Slow: one compile of the tiny
+    model's gradient, 65-95 s on the 2 shared CPU cores."""
     from mindvla_jax import memory as mem
     from mindvla_jax.train import state as S
     from mindvla_jax.train import step as ST

@@ -6,9 +6,9 @@ evaluator, which do not import each other).
 
 Without ``--step`` the latest checkpoint is evaluated. Without ``--ordering`` the model's default one
 (``vqa_first``; ``action_only`` for a VA model trained with ``action_only`` alone and for the ego-only
-planner); an ordering the trained model cannot run is an error naming the ones it can. Guidance scale and Euler steps default to the
-checkpoint's own action config (the model config saved with it), so an evaluation reproduces the trained
-setting unless a flag says otherwise; the intent source defaults per ordering
+planner); an ordering the trained model cannot run is an error naming the ones it can. Guidance scale and
+Euler steps default to the checkpoint's own action config (the model config saved with it), so an
+evaluation reproduces the trained setting unless a flag says otherwise; the intent source defaults per ordering
 (:func:`mindvla_jax.evaluation.resolve_settings`). ``--data`` reads ``ROOT/<split>/`` instead of the data
 recorded in the work directory. Results go to ``WORKDIR/eval/<split>/step_<step>/``: ``metrics_<ordering>_
 <intent>.json`` (the rows, every setting, the frame set of every column), the table, BEV images.
