@@ -137,7 +137,7 @@ def test_va_step_has_no_language_term():
 
 
 # ----------------------------------------------------------------------------- the ego-only planner
-def test_ego_planner_trains_checkpoints_and_resumes(tmp_path):
+def test_ego_planner_trains_checkpoints_and_resumes(tmp_path, capsys):
     from mindvla_jax.train import trainer
     from mindvla_jax.train.logging import read_jsonl
 
@@ -155,6 +155,15 @@ def test_ego_planner_trains_checkpoints_and_resumes(tmp_path):
 
     params = load_for_eval(tmp_path / "a").params
     assert set(params) == {"ego", "action_stats"} and float(params["action_stats"]["std"][0]) != 1.0
+    # no backbone to export, nor to initialise from a Hugging Face checkpoint: said, not a KeyError
+    from mindvla_jax.commands import export as export_cmd
+    from mindvla_jax.commands import train as train_cmd
+
+    assert export_cmd.cli(["--workdir", str(tmp_path / "a"), "--out", str(tmp_path / "hf")]) == 2
+    assert train_cmd.cli(["--config", "synth-tiny-ego", "--workdir", str(tmp_path / "c"),
+                          "--init-from", str(tmp_path / "no-such-hf-dir")]) == 2
+    err = capsys.readouterr().err
+    assert "'ego_mlp' planner, which has no backbone" in err and "--init-from loads a Qwen3-VL backbone" in err
     # stopped after 8 steps and resumed: the same numbers as the straight run
     trainer.train(tcfg, tmp_path / "b", mesh_spec="fsdp=1", devices=dev, progress=False, stop_after=8)
     b = trainer.train(tcfg, tmp_path / "b", mesh_spec="fsdp=1", devices=dev, progress=False)
