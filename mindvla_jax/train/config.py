@@ -268,9 +268,9 @@ def _synth_tiny_ego() -> TrainConfig:
 
 def _synth_tiny_va() -> TrainConfig:
     # A VA model: synth-tiny's model and recipe, every sample in action_only (memory, vision, ego state and
-    # question in; no answer segment, so no language loss and no answer-conditioned action). 8 rows split
-    # over one ordering, so it sees 4x the action samples of synth-tiny per step (synth-tiny: 2 per ordering).
-    # Evaluated unconditionally (intent none), as synth-tiny's action_only row is.
+    # question in; no answer segment, so no language loss and no answer-conditioned action). All 8 rows train
+    # the action (synth-tiny: 6, vqa_only has none). Evaluated unconditionally (intent none), as synth-tiny's
+    # action_only row is.
     return _synth_tiny().replace(name="synth-tiny-va", orderings=("action_only",), eval_ordering="action_only",
                                  eval_intent_source="none")
 
