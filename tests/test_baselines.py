@@ -111,7 +111,7 @@ def test_va_orderings_count_no_answer_token():
 def test_va_step_has_no_language_term():
     """The VA step's gradient does not depend on the answer tokens at all (no answer segment, so no language
     loss): a VA preset whose orderings kept any answer would fail here. Slow: one compile of the tiny
-    model's gradient, 65-95 s on the 2 shared CPU cores."""
+    model's gradient: 33 s on a quiet machine, 65-95 s with the 2 cores shared."""
     from mindvla_jax import memory as mem
     from mindvla_jax.train import state as S
     from mindvla_jax.train import step as ST
