@@ -76,7 +76,8 @@ def saved_frames_match(meta: dict, a, step: int) -> str | None:
     if a.intent_source is not None and meta.get("intent_source") != a.intent_source:
         return f"intent source {meta.get('intent_source')!r} != {a.intent_source!r}"
     req = meta.get("requested") or {}
-    for k, v in (("cfg_scale", a.cfg_scale), ("euler_steps", a.euler_steps), ("max_sequences", a.max_sequences)):
+    for k, v in (("cfg_scale", a.cfg_scale), ("euler_steps", a.euler_steps), ("max_sequences", a.max_sequences),
+                 ("frames", a.frames)):
         if req.get(k) != v:
             return f"{k} {req.get(k)!r} != {v!r}"
     if a.data and meta.get("data") != describe_data(split_shards(a.data, a.split)):
@@ -87,6 +88,10 @@ def saved_frames_match(meta: dict, a, step: int) -> str | None:
 def workdir_frames(workdir: str, a) -> tuple[dict, list, dict]:
     """(frames, probe names, meta) of a work directory: the saved file if it matches, else a fresh eval."""
     step = a.step if a.step is not None else latest_step(workdir)
+    if a.ordering is None:      # the run's own default (a VA or ego-only baseline runs action_only)
+        model_cfg, train_cfg, _ = ckpt.load_run_configs(workdir, step)
+        a = argparse.Namespace(**{**vars(a), "ordering": evaluation.resolve_settings(
+            model_cfg, None, a.intent_source, a.cfg_scale, a.euler_steps, tuple(train_cfg.orderings))["ordering"]})
     path = Path(workdir) / "eval" / a.split / f"step_{step}" / f"frames_{_tag(a.ordering, a.intent_source)}.npz"
     why = "none saved"
     if path.is_file():
@@ -101,7 +106,8 @@ def workdir_frames(workdir: str, a) -> tuple[dict, list, dict]:
     args = ["--workdir", workdir, "--split", a.split, "--step", str(step), "--ordering", a.ordering,
             "--replicates", str(a.replicates), "--bootstrap-seed", str(a.bootstrap_seed)]
     for flag, v in (("--data", a.data), ("--intent-source", a.intent_source), ("--cfg-scale", a.cfg_scale),
-                    ("--euler-steps", a.euler_steps), ("--max-sequences", a.max_sequences)):
+                    ("--euler-steps", a.euler_steps), ("--max-sequences", a.max_sequences),
+                    ("--frames", a.frames)):
         if v is not None:
             args += [flag, str(v)]
     if eval_cmd.cli(args) != 0:
@@ -221,8 +227,11 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--split", default="val")
     ap.add_argument("--step", type=int, default=None, help="checkpoint step of every work directory (default: each one's latest)")
     ap.add_argument("--data", default=None, help="data root holding ROOT/<split>/ (default: each work directory's data)")
-    ap.add_argument("--ordering", default="vqa_first", choices=ORDERINGS)
+    ap.add_argument("--ordering", default=None, choices=ORDERINGS,
+                    help="default: each run's own (vqa_first where it can run it, else action_only)")
     ap.add_argument("--intent-source", default=None, choices=INTENT_SOURCES)
+    ap.add_argument("--frames", default="all", choices=("all", "rated"),
+                    help="rated: only the streams holding a rated frame (what the main job evaluates)")
     ap.add_argument("--cfg-scale", type=float, default=None)
     ap.add_argument("--euler-steps", type=int, default=None)
     ap.add_argument("--max-sequences", type=int, default=None)

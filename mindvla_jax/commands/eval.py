@@ -6,9 +6,11 @@ the checkpoint reader and the evaluator, which do not import each other).
                  [--questions driving|all] [--replicates 2000] [--bootstrap-seed 0]
     mindvla eval --baseline constant_velocity --data ROOT [--split val] [--out DIR]
 
-Without ``--step`` the latest checkpoint is evaluated. Guidance scale and Euler steps default to the
-checkpoint's own action config (the model config saved with it), so an evaluation reproduces the trained
-setting unless a flag says otherwise; the intent source defaults per ordering
+Without ``--step`` the latest checkpoint is evaluated. Without ``--ordering`` the model's default one
+(``vqa_first``; ``action_only`` for a VA model trained with ``action_only`` alone and for the ego-only
+planner); an ordering the trained model cannot run is an error naming the ones it can. Guidance scale and
+Euler steps default to the checkpoint's own action config (the model config saved with it), so an
+evaluation reproduces the trained setting unless a flag says otherwise; the intent source defaults per ordering
 (:func:`mindvla_jax.evaluation.resolve_settings`). ``--data`` reads ``ROOT/<split>/`` instead of the data
 recorded in the work directory. Results go to ``WORKDIR/eval/<split>/step_<step>/``: ``metrics_<ordering>_
 <intent>.json`` (the rows with 95 % bootstrap intervals over sequences, every setting, the frame set of every
@@ -82,12 +84,16 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--step", type=int, default=None, help="checkpoint step to evaluate (default: the latest)")
     ap.add_argument("--data", default=None, help="data root holding ROOT/<split>/ (default: the work directory's data)")
     ap.add_argument("--out", default=None, help="--baseline only: results folder (default runs/baselines/<name>/<split>)")
-    ap.add_argument("--ordering", default="vqa_first", choices=ORDERINGS)
+    ap.add_argument("--ordering", default=None, choices=ORDERINGS,
+                    help="default: vqa_first where the model can run it, else action_only (VA, ego-only)")
     ap.add_argument("--intent-source", default=None, choices=INTENT_SOURCES,
                     help="intent that conditions the action (default: predicted for vqa_first, none otherwise)")
     ap.add_argument("--cfg-scale", type=float, default=None, help="Intent-CFG guidance (default: the checkpoint's)")
     ap.add_argument("--euler-steps", type=int, default=None, help="Euler steps (default: the checkpoint's)")
     ap.add_argument("--max-sequences", type=int, default=None, help="evaluate only the first N sequences")
+    ap.add_argument("--frames", default="all", choices=("all", "rated"),
+                    help="rated: only the streams that hold a rated frame (the RFS frames; every other column "
+                         "then averages over those streams' frames)")
     ap.add_argument("--questions", default="driving", choices=("driving", "all"),
                     help="all: also ask every frame one of its sidecar questions (vqa_only) and report language "
                          "per question type")
@@ -111,7 +117,9 @@ def run(a) -> int:
         print(f"mindvla eval: {e}", file=sys.stderr)
         return 2
     try:
-        evaluation.resolve_settings(loaded.model_cfg, a.ordering, a.intent_source, a.cfg_scale, a.euler_steps)
+        trained = tuple(loaded.train_cfg.orderings)
+        ordering = evaluation.resolve_settings(loaded.model_cfg, a.ordering, a.intent_source, a.cfg_scale,
+                                               a.euler_steps, trained)["ordering"]
         data_dir = split_shards(a.data, a.split) if a.data else loaded.data_dir
     except (ValueError, FileNotFoundError) as e:
         print(f"mindvla eval: {e}", file=sys.stderr)
@@ -123,11 +131,12 @@ def run(a) -> int:
     meta = {"workdir": os.path.abspath(a.workdir), "split": a.split, "step": int(loaded.step),
             "max_sequences": a.max_sequences}
     rows, table = evaluation.evaluate(loaded.params, loaded.model_cfg, data_dir, loaded.data_cfg,
-                                      loaded.prompt_encoder, out_dir=out_dir, meta=meta, ordering=a.ordering,
+                                      loaded.prompt_encoder, out_dir=out_dir, meta=meta, ordering=ordering,
+                                      trained_orderings=trained,
                                       intent_source=a.intent_source, cfg_scale=a.cfg_scale, steps=a.euler_steps,
-                                      max_sequences=a.max_sequences, replicates=a.replicates,
+                                      max_sequences=a.max_sequences, frames=a.frames, replicates=a.replicates,
                                       bootstrap_seed=a.bootstrap_seed, questions=a.questions,
                                       question_names=question_names() if a.questions == "all" else None)
-    print(f"split {a.split}, step {loaded.step}, ordering {a.ordering}; results in {out_dir}")
+    print(f"split {a.split}, step {loaded.step}, ordering {ordering}; results in {out_dir}")
     print(table)
     return 0

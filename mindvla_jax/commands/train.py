@@ -51,7 +51,7 @@ def make_evaluator(cfg, tcfg: TrainConfig, workdir: Path):
             tcfg.data_config(tcfg.eval_split), prompt_encoder(tokenizer_dir(tcfg), cfg),
             out_dir=workdir / "eval" / f"step_{step}", ordering=tcfg.eval_ordering,
             intent_source=tcfg.eval_intent_source, max_sequences=tcfg.eval_sequences,
-            meta={"split": tcfg.eval_split, "step": int(step)})
+            trained_orderings=tcfg.orderings, meta={"split": tcfg.eval_split, "step": int(step)})
         return rows
 
     return evaluate
@@ -235,6 +235,9 @@ def cli(argv: list[str]) -> int:
     else:
         maybe_initialize_distributed()  # before the init-from resolution writes into the work directory
     try:
+        if args.init_from and tcfg.model_config().planner != "vla":
+            raise ConfigError(f"--init-from loads a Qwen3-VL backbone; the {tcfg.model_config().planner!r} planner "
+                              f"of preset {tcfg.name!r} has none")
         user_set = _backbone_fields(preset.model_config(), tcfg.model_config())
         tcfg, init_params = resolve_init_from(tcfg, args.init_from, workdir, user_set, write=not args.dry_run)
         if not args.dry_run:

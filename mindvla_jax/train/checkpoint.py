@@ -633,6 +633,26 @@ class EvalBundle:
     assets: dict
 
 
+def load_run_configs(workdir: str | Path, step: int | None = None):
+    """(model config, train config, step) saved with the latest (or ``step``) checkpoint of ``workdir``,
+    without reading any parameter (what a command needs to resolve a run's defaults, e.g. its ordering)."""
+    from mindvla_jax import config as C
+    from mindvla_jax.train import config as TC
+
+    directory = Path(workdir) / "checkpoints"
+    if not directory.is_dir():
+        raise FileNotFoundError(f"no checkpoints in {directory} (train first: mindvla train --workdir {workdir})")
+    ckpt = Checkpointer(directory, async_save=False)
+    try:
+        step = ckpt.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no complete checkpoint in {directory}")
+        conf = ckpt.restore_assets(step)["config.json"]
+    finally:
+        ckpt.close()
+    return C.from_dict(C.ModelConfig, conf["model"]), TC.from_dict(conf["train"]), int(step)
+
+
 def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = None) -> EvalBundle:
     """Parameters (only), configs, data location and tokenizer of the latest (or ``step``) checkpoint of
     ``workdir``, on the local devices (replicated). A damaged step raises CheckpointCorruptError (no fallback:
