@@ -78,7 +78,7 @@ def saved_frames_match(meta: dict, a, step: int) -> str | None:
     req = meta.get("requested") or {}
     for k, v in (("cfg_scale", a.cfg_scale), ("euler_steps", a.euler_steps), ("max_sequences", a.max_sequences),
                  ("frames", a.frames)):
-        if req.get(k) != v:
+        if req.get(k, "all" if k == "frames" else None) != v:   # files from before --frames read "all"
             return f"{k} {req.get(k)!r} != {v!r}"
     if a.data and meta.get("data") != describe_data(split_shards(a.data, a.split)):
         return "other data"
@@ -89,9 +89,15 @@ def workdir_frames(workdir: str, a) -> tuple[dict, list, dict]:
     """(frames, probe names, meta) of a work directory: the saved file if it matches, else a fresh eval."""
     step = a.step if a.step is not None else latest_step(workdir)
     if a.ordering is None:      # the run's own default (a VA or ego-only baseline runs action_only)
-        model_cfg, train_cfg, _ = ckpt.load_run_configs(workdir, step)
-        a = argparse.Namespace(**{**vars(a), "ordering": evaluation.resolve_settings(
-            model_cfg, None, a.intent_source, a.cfg_scale, a.euler_steps, tuple(train_cfg.orderings))["ordering"]})
+        from mindvla_jax.train import checkpoint as ckpt
+
+        try:
+            model_cfg, train_cfg, _ = ckpt.load_run_configs(workdir, step)
+            ordering = evaluation.resolve_settings(model_cfg, None, a.intent_source, a.cfg_scale, a.euler_steps,
+                                                   tuple(train_cfg.orderings))["ordering"]
+        except FileNotFoundError:   # saved frames without their checkpoint: the VLA's default
+            ordering = "vqa_first"
+        a = argparse.Namespace(**{**vars(a), "ordering": ordering})
     path = Path(workdir) / "eval" / a.split / f"step_{step}" / f"frames_{_tag(a.ordering, a.intent_source)}.npz"
     why = "none saved"
     if path.is_file():

@@ -50,7 +50,7 @@ def make_evaluator(cfg, tcfg: TrainConfig, workdir: Path):
             state["params"], cfg, split_data(data_root(tcfg), tcfg.eval_split),
             tcfg.data_config(tcfg.eval_split), prompt_encoder(tokenizer_dir(tcfg), cfg),
             out_dir=workdir / "eval" / f"step_{step}", ordering=tcfg.eval_ordering,
-            intent_source=tcfg.eval_intent_source, max_sequences=tcfg.eval_sequences,
+            intent_source=tcfg.eval_intent_source, max_sequences=tcfg.eval_sequences, frames=tcfg.eval_frames,
             trained_orderings=tcfg.orderings, meta={"split": tcfg.eval_split, "step": int(step)})
         return rows
 

@@ -41,7 +41,8 @@ class TrainConfig:
     data: str = "random"              # "random" (in-memory, tests) | "synthetic" | "wod"
     data_dir: str = ""                # TFRecord shards (wod) or the synthetic cache (synthetic, if cache_dir empty)
     cache_dir: str = ""               # synthetic: generated here on first use
-    synth_sequences: int = 0          # synthetic: number of driving sequences to generate (0 = generator default)
+    synth_sequences: int = 0          # synthetic: train sequences to generate (0 = generator default)
+    synth_eval_sequences: int = 0     # synthetic: eval-split sequences to generate (0 = generator default, 192)
     eval_split: str = "val"
     frame_step_s: float = 0.5         # seconds between the frames a stream reads (training and evaluation)
     qa_mode: str = "driving"
@@ -85,6 +86,7 @@ class TrainConfig:
     async_checkpointing: bool = True
     eval_every: int = 0               # 0 = only after training
     eval_sequences: int = 2           # whole eval sequences streamed per evaluation; 0 = no evaluation
+    eval_frames: str = "all"          # "rated": only the eval streams holding a rated frame (evaluation.eval_streams)
     eval_ordering: str = "vqa_first"
     eval_intent_source: str = "predicted"
     mesh: str = ""                    # default mesh, e.g. "fsdp=8" (the CLI's --mesh overrides)
@@ -108,6 +110,9 @@ class TrainConfig:
             _check(getattr(self, f) > 0, f, f"must be positive, got {getattr(self, f)}")
         _check(self.checkpoint_every >= 0 and self.eval_every >= 0 and self.eval_sequences >= 0,
                "checkpoint_every", "checkpoint_every, eval_every and eval_sequences must be >= 0 (0 = off)")
+        _check(self.eval_frames in ("all", "rated"), "eval_frames", f"'all' or 'rated', got {self.eval_frames!r}")
+        _check(self.synth_sequences >= 0 and self.synth_eval_sequences >= 0, "synth_sequences",
+               "synth_sequences and synth_eval_sequences must be >= 0 (0 = the generator's default)")
         _check(self.eval_ordering in ORDERINGS, "eval_ordering", f"one of {ORDERINGS}, got {self.eval_ordering!r}")
         _check(self.batch_size % self.microbatches == 0, "microbatches",
                f"batch_size={self.batch_size} is not divisible by microbatches={self.microbatches}")
@@ -245,10 +250,13 @@ def _synth_tiny() -> TrainConfig:
     # 2 frames 1 s apart per step (the cost of the former 2-frame window), the channel carried from window
     # to window: it is full from the second window on, spans 2 s of direct history, and a cue seen earlier
     # reaches later frames only by being re-written, which the carried state lets training learn.
+    # The main job's budget (20 minutes from a fresh clone, docs/training.md "Main job budget"): 8 cameras
+    # cost 1.26x a step, so 1500 steps; the val split it generates and evaluates is 48 sequences (of the
+    # benchmark's 192), streamed only where a frame is rated (480 RFS frames, one stream in ten at 1 s).
     return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
-                       batch_size=8, window=2, frame_step_s=1.0, steps=2000, lr=1e-3, warmup_steps=100,
-                       qa_mode="mixed",
-                       stats_windows=256, log_every=10, checkpoint_every=250, eval_every=0, eval_sequences=8)
+                       batch_size=8, window=2, frame_step_s=1.0, steps=1500, lr=1e-3, warmup_steps=100,
+                       qa_mode="mixed", synth_eval_sequences=48, eval_frames="rated",
+                       stats_windows=256, log_every=10, checkpoint_every=250, eval_every=0, eval_sequences=48)
 
 
 def _wod_qwen3vl_2b() -> TrainConfig:
@@ -267,16 +275,17 @@ def _synth_tiny_ego() -> TrainConfig:
     # The ego-only baseline on synth-tiny's data stream, schedule and statistics (same rows, windows, frame
     # spacing, steps, lr): only the planner differs. It has one "ordering", action_only (no answer).
     return _synth_tiny().replace(name="synth-tiny-ego", model="synth-tiny-ego", orderings=("action_only",),
-                                 eval_ordering="action_only", eval_intent_source="none")
+                                 eval_ordering="action_only", eval_intent_source="none", qa_mode="driving")
 
 
 def _synth_tiny_va() -> TrainConfig:
     # A VA model: synth-tiny's model and recipe, every sample in action_only (memory, vision, ego state and
     # question in; no answer segment, so no language loss and no answer-conditioned action). All 8 rows train
     # the action (synth-tiny: 6, vqa_only has none). Evaluated unconditionally (intent none), as synth-tiny's
-    # action_only row is.
+    # action_only row is. It reads the driving question only: with no answer there is nothing a grounded
+    # question would train.
     return _synth_tiny().replace(name="synth-tiny-va", orderings=("action_only",), eval_ordering="action_only",
-                                 eval_intent_source="none")
+                                 eval_intent_source="none", qa_mode="driving")
 
 
 TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-ego": _synth_tiny_ego,

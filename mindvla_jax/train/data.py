@@ -21,23 +21,51 @@ def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
 
     root = synthetic_dir(tcfg)
     splits = ("train", tcfg.eval_split)
-    if any(not (root / sp / "stats.json").is_file() for sp in splits):
+    stale = {sp: _stale(tcfg, root / sp / "stats.json", sp) for sp in splits}
+    if any(stale.values()):
         if jax.process_index() == 0:
             from mindvla_jax.data.pipeline import default_cameras
             from mindvla_jax.data.synthetic.generate import generate
 
             tk = tcfg.model_config().tokens
             for sp in splits:
-                if (root / sp / "stats.json").is_file():
+                if not stale[sp]:
                     continue
-                print(f"generating synthetic {sp} data into {root / sp} (once) ...", flush=True)
-                generate(root, sequences=tcfg.synth_sequences or None, seed=tcfg.seed, split=sp,
+                print(f"generating synthetic {sp} data into {root / sp} ({stale[sp]}) ...", flush=True)
+                n = tcfg.synth_sequences if sp == "train" else tcfg.synth_eval_sequences
+                generate(root, sequences=n or None, seed=tcfg.seed, split=sp,
                          cameras=default_cameras(tk.num_views), image_size=tuple(tk.image_size))
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 
             multihost_utils.sync_global_devices("synthetic data")
     return root
+
+
+def _stale(tcfg: TrainConfig, stats_path: Path, split: str) -> str | None:
+    """Why the cached split must be (re)generated, or None when it matches what this run asks for: the
+    generator version, the seed, the model's cameras and image size, and the sequence count when set."""
+    import json
+
+    from mindvla_jax.data.pipeline import default_cameras
+    from mindvla_jax.data.synthetic.generate import GENERATOR_VERSION
+
+    if not stats_path.is_file():
+        return "once"
+    try:
+        st = json.loads(stats_path.read_text())
+    except (OSError, ValueError) as e:
+        return f"unreadable {stats_path.name}: {e}"
+    tk = tcfg.model_config().tokens
+    want = {"generator_version": GENERATOR_VERSION, "seed": tcfg.seed,
+            "cameras": list(default_cameras(tk.num_views)), "image_size": list(tk.image_size)}
+    n = tcfg.synth_sequences if split == "train" else tcfg.synth_eval_sequences
+    if n:
+        want["sequences"] = n
+    for k, v in want.items():
+        if st.get(k) != v:
+            return f"the cache has {k} {st.get(k)!r}, this run needs {v!r}: regenerating"
+    return None
 
 
 def data_root(tcfg: TrainConfig) -> Path | None:

@@ -32,6 +32,9 @@ ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
 # whole sequences). Val and test are many shorter sequences: the unit of the bootstrap is the sequence and
 # nearly all of the variance is between sequences (rating every 4th instead of every 8th frame left the
 # half-widths unchanged), so an interval shrinks with the number of sequences, not with rated frames.
+# Bumped whenever the world, the raters or the probes change what a seed generates, so that a cache written
+# by an older generator is regenerated rather than silently trained on (mindvla_jax.train.data).
+GENERATOR_VERSION = 2
 DEFAULT_SEQUENCES = {"train": 24, "val": 192, "test": 192}
 DEFAULT_FRAMES = {"train": 200, "val": 100, "test": 100}
 DEFAULT_RATED_EVERY = {"train": 10, "val": 10, "test": 10}
@@ -128,7 +131,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     write_labels(out / "labels.jsonl", labels)
     seconds = time.perf_counter() - t0
     merged = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
-    stats = {"split": split, "seed": seed, "sequences": n, "frames": int(len(merged["has_future"])),
+    stats = {"split": split, "generator_version": GENERATOR_VERSION, "seed": seed, "sequences": n, "frames": int(len(merged["has_future"])),
              "frames_per_sequence": frames_per_sequence, "rated_every": rated_every, "cameras": cameras, "image_size": list(image_size),
              "supersample": supersample, "workers": workers, "seconds": round(seconds, 2),
              "cpu_seconds": round(sum(s["cpu_seconds"] for s in per_seq), 2),
