@@ -50,6 +50,21 @@ def test_every_frame_is_in_exactly_one_stream_and_none_crosses_a_gap():
     assert not any(q == 0 and pos.min() < 4 <= pos.max() for q, pos in streams)
 
 
+def test_rated_streams_hold_every_rated_frame_and_only_streams_with_one():
+    rated = np.zeros(30, bool)
+    rated[::10] = True                                     # the synthetic world: every 10th frame
+    rated[17] = True
+    seqs = [types.SimpleNamespace(names=[f"s-{i}" for i in range(30)], rated=rated)]
+    index = types.SimpleNamespace(sequences=seqs, runs=[(0, 0, 30)])
+    streams = evaluation.eval_streams(index, frame_step=10, frames="rated")
+    assert sorted(int(pos[0]) for _, pos in streams) == [0, 7]             # offsets 0 and 7 of ten
+    covered = {int(i) for _, pos in streams for i in pos}
+    assert set(np.flatnonzero(rated)) <= covered
+    assert len(evaluation.eval_streams(index, frame_step=10)) == 10
+    with pytest.raises(ValueError, match="frames must be one of"):
+        evaluation.eval_streams(index, 10, frames="some")
+
+
 def test_baseline_eval_needs_no_work_directory_and_carries_intervals_on_every_row(tmp_path, capsys):
     from mindvla_jax.commands import eval as eval_cmd
     from mindvla_jax.data import wod

@@ -565,3 +565,26 @@ def test_damaged_checkpoint_eval_names_it_and_resume_falls_back(tmp_path, capsys
     assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
     for a, b in zip(recs, ref):
         assert rel(a["loss"], b["loss"]) < 1e-6 and rel(a["grad_norm"], b["grad_norm"]) < 1e-6
+
+
+def test_a_synthetic_cache_from_another_generator_or_rig_is_regenerated(tmp_path):
+    import json
+
+    from mindvla_jax.data.pipeline import default_cameras
+    from mindvla_jax.data.synthetic.generate import GENERATOR_VERSION
+    from mindvla_jax.train.config import get_train_config
+    from mindvla_jax.train.data import _stale
+
+    tcfg = get_train_config("synth-tiny").replace(cache_dir=str(tmp_path))
+    tk = tcfg.model_config().tokens
+    path = tmp_path / "val" / "stats.json"
+    assert _stale(tcfg, path, "val") == "once"
+    path.parent.mkdir()
+    good = {"generator_version": GENERATOR_VERSION, "seed": tcfg.seed, "cameras": list(default_cameras(tk.num_views)),
+            "image_size": list(tk.image_size), "sequences": tcfg.synth_eval_sequences}
+    path.write_text(json.dumps(good))
+    assert _stale(tcfg, path, "val") is None
+    for key, old in (("generator_version", GENERATOR_VERSION - 1), ("cameras", ["FRONT"]), ("image_size", [48, 64]),
+                     ("sequences", 6)):
+        path.write_text(json.dumps({**good, key: old}))
+        assert key in _stale(tcfg, path, "val")
