@@ -659,24 +659,15 @@ def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = No
     evaluating another step than the one asked for would mislead)."""
     from jax.sharding import NamedSharding, PartitionSpec as P
 
-    from mindvla_jax import config as C
     from mindvla_jax.sharding import make_mesh
-    from mindvla_jax.train import config as TC
     from mindvla_jax.train import data as D
     from mindvla_jax.train import state as S
 
     directory = Path(workdir) / "checkpoints"
-    if not directory.is_dir():
-        raise FileNotFoundError(f"no checkpoints in {directory} (train first: mindvla train --workdir {workdir})")
+    model_cfg, train_cfg, step = load_run_configs(workdir, step)
     ckpt = Checkpointer(directory, async_save=False)
     try:
-        step = ckpt.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"no complete checkpoint in {directory}")
         assets = ckpt.restore_assets(step)
-        conf = assets["config.json"]
-        model_cfg = C.from_dict(C.ModelConfig, conf["model"])
-        train_cfg = TC.from_dict(conf["train"])
         rep = NamedSharding(make_mesh(devices=jax.local_devices()[:1]), P())
         abstract = jax.eval_shape(lambda k: S.init_params(k, model_cfg)[0], jax.random.PRNGKey(0))
         target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=rep), abstract)
