@@ -206,3 +206,27 @@ def test_occlusion_probes_hide_a_road_user_seen_just_before(world_runs):
                 n += 1
     if n == 0:
         pytest.skip("no occlusion in these sequences (counted per split by the generator)")
+
+
+def test_a_car_behind_a_truck_is_occluded_not_out_of_view():
+    """The occlusion rule's two renderer facts on a hand-built scene: the hidden car has no pixel in the
+    visibility record, yet ray-cast alone with the same rays it covers enough pixels to be read; moved out
+    from behind the truck it is seen."""
+    import types
+
+    from mindvla_jax.data.synthetic.render import VEHICLE, Boxes
+
+    rig = CameraRig(["FRONT"], (24, 32), supersample=1)
+    grey = types.SimpleNamespace(lookup=lambda xy: np.full(xy.shape[:-1] + (3,), 90.0, np.float32))
+
+    def scene(car_y):
+        return Boxes(centre=np.array([[12.0, 0.0, 1.6], [18.0, car_y, 0.75]]), yaw=np.zeros(2),
+                     half=np.array([[3.5, 1.3, 1.6], [2.2, 0.9, 0.75]]),
+                     colour=np.array([[200, 200, 200], [200, 30, 30]], np.float32),
+                     kind=np.array([VEHICLE, VEHICLE]), extra=np.zeros(2), oid=np.array([101, 102]))
+
+    _, vis = rig.render(grey, scene(0.0), (0.0, 0.0, 0.0))
+    assert 101 in vis["FRONT"] and 102 not in vis["FRONT"]
+    assert rig.solo_pixels(scene(0.0), 1, (0.0, 0.0, 0.0)) >= READABLE_PX
+    _, vis = rig.render(grey, scene(3.5), (0.0, 0.0, 0.0))
+    assert vis["FRONT"].get(102, 0.0) >= READABLE_PX
