@@ -204,8 +204,12 @@ def test_occlusion_probes_hide_a_road_user_seen_just_before(world_runs):
                                c != "faces") for g in range(max(0, f - 30), f)]
                 assert max(earlier) >= READABLE_PX
                 n += 1
-    if n == 0:
-        pytest.skip("no occlusion in these sequences (counted per split by the generator)")
+    # every frame's label agrees with the rule's record, the frames without an occluded road user included
+    # (this small rig rarely has one: a car 50 m ahead is under a pixel at 24x32; the hand-built scene below
+    # checks the renderer facts the rule rests on, and the default rig counts them per split)
+    for r in world_runs:
+        for f, lab in enumerate(r.labels):
+            assert lab["probes"]["occlusion"] == bool(r.occluded.get(f)), (r.labels[f]["frame"], n)
 
 
 def test_a_car_behind_a_truck_is_occluded_not_out_of_view():
