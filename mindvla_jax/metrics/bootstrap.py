@@ -98,12 +98,28 @@ class Resampler:
 
     def mean(self, values, mask=None) -> tuple[float, np.ndarray]:
         """Point mean over the frame set and its replicates ``[R]`` (NaN where a replicate has no frame)."""
-        m = np.ones(self.seq_index.shape, bool) if mask is None else np.asarray(mask, bool).reshape(-1)
-        num, den = self.sums(values, m), self.sums(np.ones(m.shape), m)
-        point = float(num.sum() / den.sum()) if den.sum() > 0 else float("nan")
+        return self.means({"mean": (values, mask)})["mean"]
+
+    def means(self, items) -> dict:
+        """:meth:`mean` of every ``{name: (values, mask)}`` at once: all numerators and denominators go
+        through one replicate product (one matrix product instead of two matrix-vector products per metric,
+        seconds instead of minutes for every metric of a full split)."""
+        names = list(items)
+        if not names:
+            return {}
+        cols = []
+        for name in names:
+            v, mask = items[name]
+            m = np.ones(self.seq_index.shape, bool) if mask is None else np.asarray(mask, bool).reshape(-1)
+            cols += [self.sums(v, m), self.sums(np.ones(m.shape), m)]
+        per_seq = np.stack(cols, -1)
+        totals, reps = per_seq.sum(0), self.replicate(per_seq)
+        out = {}
         with np.errstate(invalid="ignore", divide="ignore"):
-            reps = self.replicate(num) / self.replicate(den)
-        return point, reps
+            for j, name in enumerate(names):
+                num, den = totals[2 * j], totals[2 * j + 1]
+                out[name] = (float(num / den) if den > 0 else float("nan"), reps[:, 2 * j] / reps[:, 2 * j + 1])
+        return out
 
     def cluster_mean(self, values, clusters, mask=None) -> tuple[float, np.ndarray]:
         """The leaderboard's mean of per-cluster means over the frame set, and its replicates. Frames without

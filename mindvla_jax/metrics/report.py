@@ -372,27 +372,6 @@ def _bleu4_of_totals(t: np.ndarray) -> float:
     return L.bleu_from_counts(t)[3]
 
 
-def _means(rs: B.Resampler, items: Mapping[str, tuple]) -> dict:
-    """{name: (point, replicates)} of frame means ``(values, mask)``, exactly :meth:`Resampler.mean` of each,
-    with every numerator and denominator of the row in one replicate product (one matrix product instead of
-    two matrix-vector products per metric: the difference between seconds and minutes on a full split)."""
-    names = list(items)
-    if not names:
-        return {}
-    cols = []
-    for name in names:
-        v, m = items[name]
-        cols += [rs.sums(v, m), rs.sums(np.ones(m.shape), m)]
-    per_seq = np.stack(cols, -1)
-    totals, reps = per_seq.sum(0), rs.replicate(per_seq)
-    out = {}
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for j, name in enumerate(names):
-            num, den = totals[2 * j], totals[2 * j + 1]
-            out[name] = (float(num / den) if den > 0 else float("nan"), reps[:, 2 * j] / reps[:, 2 * j + 1])
-    return out
-
-
 def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
     """{metric: (point, replicates [R])} of one row (see :func:`replicate_rows`)."""
     items, out = {}, {}
@@ -403,7 +382,7 @@ def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
         if valid.any():
             items["rfs_frame_mean"] = (per["rfs"], valid)
             if overall and clusters is not None:
-                # the leaderboard's mean of per-cluster means (Resampler.cluster_mean, batched)
+                # the leaderboard's mean of per-cluster means (Resampler.cluster_mean, batched in rs.means)
                 named = _has_cluster(clusters) & valid
                 for c in sorted(set(clusters[named].tolist()), key=str):
                     cluster_keys.append(f"\0cluster {c}")
@@ -431,7 +410,7 @@ def _row_replicates(stats, rs: B.Resampler, mask, overall: bool) -> dict:
         m = lang["intent_known"] & mask
         if m.any():
             items["intent_acc"] = (lang["intent_correct"], m)
-    means = _means(rs, items)
+    means = rs.means(items)
     if cluster_keys:
         # a replicate that drew no sequence of a cluster (possible only for pooled strata) averages the
         # clusters it drew
