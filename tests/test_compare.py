@@ -41,11 +41,12 @@ def _frames(b=24, shift=0.0):
             "answer_pred": words[(np.arange(b) // 2) % 3], "intent_pred": np.tile([1, 2, 2], b // 3)}
 
 
-def _workdir(root, name, frames):
+def _workdir(root, name, frames, ordering="vqa_first", intent_source="predicted"):
     w = root / name
-    meta = {"split": "val", "step": STEP, "ordering": "vqa_first", "intent_source": "predicted",
+    meta = {"split": "val", "step": STEP, "ordering": ordering, "intent_source": intent_source,
             "requested": {"cfg_scale": None, "euler_steps": None, "max_sequences": None}}
-    evaluation.save_frames(w / "eval" / "val" / f"step_{STEP}" / f"frames_{TAG}.npz", frames, ["late"], meta)
+    tag = f"{ordering}_{intent_source}"
+    evaluation.save_frames(w / "eval" / "val" / f"step_{STEP}" / f"frames_{tag}.npz", frames, ["late"], meta)
     return str(w)
 
 
@@ -80,6 +81,22 @@ def test_a_real_difference_is_found_and_baselines_use_the_workdirs_frames(tmp_pa
     assert "bleu4" not in doc["rows"]["all"] or "baseline:logged_future" not in doc["rows"]["all"]["bleu4"]["differences"]
     assert doc["runs_info"]["baseline:logged_future"]["kind"] == "baseline"
     assert "run - ref [95% CI]" in (out / "compare.txt").read_text() and not (out / "compare.png").exists()
+
+
+def test_one_checkpoint_under_two_orderings_is_compared_by_spec(tmp_path, capsys):
+    # W:ORDERING reads that ordering's saved frames; the bare W the default's (vqa_first)
+    f = _frames()
+    w = _workdir(tmp_path, "a", f)
+    _workdir(tmp_path, "a", {**f, "pred_xy": f["pred_xy"] + [0.0, 0.5]}, ordering="action_only", intent_source="none")
+    out = tmp_path / "cmp"
+    assert compare_cmd.cli([w, f"{w}:action_only", "--step", str(STEP), "--out", str(out), "--replicates", "200",
+                            "--no-plot"]) == 0
+    doc = json.loads((out / "compare.json").read_text())
+    assert doc["runs"] == ["a", "a:action_only"]
+    assert doc["runs_info"]["a:action_only"]["eval"]["ordering"] == "action_only"
+    assert doc["rows"]["all"]["gt_ade_5s"]["differences"]["a:action_only"]["lo"] > 0.0
+    assert compare_cmd.cli([w, f"{w}:sideways", "--step", str(STEP), "--out", str(out)]) == 2
+    assert "not a work directory" in capsys.readouterr().err
 
 
 def test_compare_refuses_different_frames_naming_the_first(tmp_path, capsys):

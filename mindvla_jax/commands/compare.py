@@ -4,8 +4,11 @@
                     [--ordering vqa_first] [--intent-source ...] [--cfg-scale S] [--euler-steps K]
                     [--max-sequences N] [--replicates 2000] [--bootstrap-seed 0] [--out DIR] [--no-plot]
 
-Each argument is a work directory or ``baseline:NAME`` (a reference planner, ``constant_velocity`` or
-``logged_future``). The first is the reference: every other run's metric is reported as run - reference, per
+Each argument is a work directory, ``W:ORDERING`` (that work directory under that attention ordering, e.g.
+``runs/synth-tiny:action_only`` beside ``runs/synth-tiny`` compares one checkpoint's two paths), or
+``baseline:NAME`` (a reference planner, ``constant_velocity`` or ``logged_future``). A run without an ordering
+takes ``--ordering``, else its own default (``vqa_first`` where it can run it; ``action_only`` for a VA or
+ego-only baseline). The first is the reference: every other run's metric is reported as run - reference, per
 metric and per row (all frames, each cluster, the frames without one, each probe), with a 95 % interval from
 the cluster-stratified bootstrap over sequences, paired (the same replicate draws for every run), and the
 minimum detectable effect (:func:`mindvla_jax.metrics.report.compare_runs`).
@@ -121,8 +124,21 @@ def workdir_frames(workdir: str, a) -> tuple[dict, list, dict]:
     return evaluation.load_frames(path)
 
 
+def split_spec(spec: str) -> tuple[str, str | None]:
+    """``W:ORDERING`` -> (W, ORDERING); a spec without a known ordering after its last colon -> (spec, None)."""
+    head, sep, tail = spec.rpartition(":")
+    if sep and head and tail in ORDERINGS:
+        return head, tail
+    return spec, None
+
+
 def _label(spec: str, used: set) -> str:
-    name = spec if spec.startswith(BASELINE_PREFIX) else os.path.basename(os.path.normpath(spec)) or spec
+    if spec.startswith(BASELINE_PREFIX):
+        name = spec
+    else:
+        workdir, ordering = split_spec(spec)
+        name = os.path.basename(os.path.normpath(workdir)) or workdir
+        name += f":{ordering}" if ordering else ""
     label, k = name, 2
     while label in used:
         label, k = f"{name} ({k})", k + 1
@@ -141,9 +157,12 @@ def collect(specs: list[str], a) -> tuple[dict, dict, dict]:
                 raise ValueError(f"unknown baseline {name!r} in {spec!r}; choose one of {sorted(evaluation.BASELINES)}")
             loaded[label] = ("baseline", name, None)
         else:
-            if not Path(spec).is_dir():
-                raise FileNotFoundError(f"{spec}: not a work directory (or write baseline:NAME)")
-            loaded[label] = ("workdir", spec, workdir_frames(spec, a))
+            workdir, ordering = split_spec(spec)
+            if not Path(workdir).is_dir():
+                raise FileNotFoundError(f"{workdir}: not a work directory (or write baseline:NAME, or "
+                                        f"W:ORDERING with ORDERING one of {list(ORDERINGS)})")
+            run_args = a if ordering is None else argparse.Namespace(**{**vars(a), "ordering": ordering})
+            loaded[label] = ("workdir", workdir, workdir_frames(workdir, run_args))
     ref = next((v[2] for v in loaded.values() if v[0] == "workdir"), None)
     if ref is None:
         if not a.data:
@@ -229,12 +248,14 @@ def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="mindvla compare", description="Paired differences of runs (work "
                                  "directories or baseline:NAME) on the same frames, vs the first, with 95 % "
                                  "bootstrap intervals over sequences and the MDE.")
-    ap.add_argument("runs", nargs="+", help="work directories or baseline:NAME; the first is the reference")
+    ap.add_argument("runs", nargs="+", help="work directories (W or W:ORDERING) or baseline:NAME; the first is "
+                    "the reference")
     ap.add_argument("--split", default="val")
     ap.add_argument("--step", type=int, default=None, help="checkpoint step of every work directory (default: each one's latest)")
     ap.add_argument("--data", default=None, help="data root holding ROOT/<split>/ (default: each work directory's data)")
     ap.add_argument("--ordering", default=None, choices=ORDERINGS,
-                    help="default: each run's own (vqa_first where it can run it, else action_only)")
+                    help="every run's ordering unless its spec names one (W:ORDERING); default: each run's own "
+                    "(vqa_first where it can run it, else action_only)")
     ap.add_argument("--intent-source", default=None, choices=INTENT_SOURCES)
     ap.add_argument("--frames", default="all", choices=("all", "rated"),
                     help="rated: only the streams holding a rated frame (what the main job evaluates)")

@@ -42,7 +42,7 @@ class TrainConfig:
     data_dir: str = ""                # TFRecord shards (wod) or the synthetic cache (synthetic, if cache_dir empty)
     cache_dir: str = ""               # synthetic: generated here on first use
     synth_sequences: int = 0          # synthetic: train sequences to generate (0 = generator default)
-    synth_eval_sequences: int = 0     # synthetic: eval-split sequences to generate (0 = generator default, 192)
+    synth_eval_sequences: int = 0     # synthetic: eval-split sequences to generate (0 = generator default, 288)
     eval_split: str = "val"
     frame_step_s: float = 0.5         # seconds between the frames a stream reads (training and evaluation)
     qa_mode: str = "driving"
@@ -252,7 +252,7 @@ def _synth_tiny() -> TrainConfig:
     # reaches later frames only by being re-written, which the carried state lets training learn.
     # The main job's budget (20 minutes from a fresh clone, docs/training.md "Main job budget"): 8 cameras
     # cost 1.26x a step, so 1500 steps; the val split it generates and evaluates is 48 sequences (of the
-    # benchmark's 192), streamed only where a frame is rated (480 RFS frames, one stream in ten at 1 s).
+    # benchmark's 288), streamed only where a frame is rated (480 RFS frames, one stream in ten at 1 s).
     return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
                        batch_size=8, window=2, frame_step_s=1.0, steps=1500, lr=1e-3, warmup_steps=100,
                        qa_mode="mixed", synth_eval_sequences=48, eval_frames="rated",

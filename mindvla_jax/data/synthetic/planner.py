@@ -129,6 +129,21 @@ class Route:
             self._caps[key] = np.minimum(lim * params.speed_factor, curve)
         return self._caps[key]
 
+    def preview_floor(self, params: DriverParams, horizon_samples: int) -> np.ndarray:
+        """``floor[i]``: the lowest cap among the samples ``i, i + 4, ...`` before ``i + horizon_samples`` (the
+        samples :func:`preview_brake` reads from sample ``i``), +inf past the end. Why: where the floor is not
+        below the speed, no cap ahead binds and the preview is free without looking at them (most steps)."""
+        key = ("floor", params.speed_factor, params.a_lat, horizon_samples)
+        if key not in self._caps:
+            caps = self.caps(params)
+            n, width = len(caps), -(-horizon_samples // 4)
+            floor = np.full(n, np.inf)
+            for r in range(4):
+                lane = np.concatenate([caps[r::4], np.full(width, np.inf)])
+                floor[r::4] = np.lib.stride_tricks.sliding_window_view(lane, width)[: len(caps[r::4])].min(1)
+            self._caps[key] = floor
+        return self._caps[key]
+
 
 def route_for(world: World, path: Path | None = None, branch_at: Intersection | None = None,
               intent: int | None = None) -> Route:
@@ -170,7 +185,10 @@ class MoverState:
     binding: str = "free"
 
     def copy(self) -> "MoverState":
-        return replace(self, shift=replace(self.shift), decisions=dict(self.decisions))
+        # built directly: dataclasses.replace is the largest cost of a rollout step after the planner itself
+        sh = self.shift
+        return MoverState(self.x, self.y, self.yaw, self.v, self.a, self.s,
+                          LaneShift(sh.s_start, sh.d_from, sh.d_to, sh.length), dict(self.decisions), self.binding)
 
     def d_ref(self, s: float | None = None) -> float:
         return self.shift.d(self.s if s is None else s)
@@ -197,9 +215,12 @@ def preview_brake(route: Route, s: float, front: float, v: float, p: DriverParam
     ``(cap^2 - v^2) / (2 dist)``; the driver brakes at the strongest of them once it exceeds ``b_preview / 2``
     (so it coasts into the change and is at the cap when it gets there). Distances are measured from the front
     bumper, which is exact for limits and conservative for curves. Returns (acceleration or 0, what binds)."""
-    caps = route.caps(p)
     i0 = int(s / STEP)
-    idx = np.arange(i0, min(route.path.n, i0 + int(horizon / STEP)), 4)
+    span = int(horizon / STEP)
+    if i0 >= route.path.n or (i0 >= 0 and route.preview_floor(p, span)[i0] >= v - 1e-3):
+        return 0.0, "free"
+    caps = route.caps(p)
+    idx = np.arange(i0, min(route.path.n, i0 + span), 4)
     if len(idx) == 0:
         return 0.0, "free"
     c = caps[idx]

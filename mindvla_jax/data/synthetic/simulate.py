@@ -10,7 +10,7 @@ vehicle's box and every pedestrian's position: rendering, labels, rated trajecto
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,6 +41,8 @@ class SimLog:
     ped: np.ndarray               # [T, M, 4] x, y, vx, vy
     ped_size: np.ndarray          # [M, 3]
     ped_colour: np.ndarray        # [M, 3]
+    # snapshots built so far: every rated frame's candidates and every counterfactual replay the same steps
+    _snapshots: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def steps(self) -> int:
@@ -50,12 +52,17 @@ class SimLog:
         return k * self.dt
 
     def snapshot(self, k: int) -> Snapshot:
-        """The other road users at step ``k`` as the ego's planner sees them (for replayed rollouts)."""
+        """The other road users at step ``k`` as the ego's planner sees them (for replayed rollouts; built once
+        per step and shared, so callers must not write into it)."""
         k = min(k, self.steps - 1)
-        alive = self.veh[k, :, 5] > 0.5
-        v = self.veh[k, alive]
-        return Snapshot(k * self.dt, self.veh_id[alive], v[:, :2], v[:, 2], v[:, 3], self.veh_size[alive, 0],
-                        self.veh_size[alive, 1], self.veh_cross[alive], self.ped[k, :, :2], self.ped[k, :, 2:])
+        snap = self._snapshots.get(k)
+        if snap is None:
+            alive = self.veh[k, :, 5] > 0.5
+            v = self.veh[k, alive]
+            snap = Snapshot(k * self.dt, self.veh_id[alive], v[:, :2], v[:, 2], v[:, 3], self.veh_size[alive, 0],
+                            self.veh_size[alive, 1], self.veh_cross[alive], self.ped[k, :, :2], self.ped[k, :, 2:])
+            self._snapshots[k] = snap
+        return snap
 
 
 def simulate(sc: Scenario) -> SimLog:
