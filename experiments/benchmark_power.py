@@ -88,16 +88,21 @@ def logged_future_rfs(frames: dict) -> float:
 
 
 def ensure_split(root: Path, seed: int, args) -> dict:
-    """The val split of ``seed`` under ``root``: reused when finished with the requested sizes, else generated."""
+    """The val split of ``seed`` under ``root``: reused when finished with the requested sizes, else generated.
+
+    The rendering options (cameras, image size, supersampling) do not enter the reuse test: the rated
+    trajectories and their scores are a function of the world alone, so a split rendered with one small
+    camera answers the power question as well as the 8-camera one (its stats say how it was rendered and
+    how long it took)."""
     stats_path = root / "val" / "stats.json"
     want = {"sequences": args.sequences or DEFAULT_SEQUENCES["val"],
             "frames_per_sequence": args.frames or DEFAULT_FRAMES["val"],
-            "rated_every": args.rated_every or DEFAULT_RATED_EVERY["val"], "cameras": list(args.cameras),
-            "image_size": list(args.image_size), "supersample": args.supersample}
+            "rated_every": args.rated_every or DEFAULT_RATED_EVERY["val"]}
     if stats_path.is_file():
         stats = json.loads(stats_path.read_text())
         if all(stats.get(k) == v for k, v in want.items()) and stats.get("seed") == seed:
-            print(f"seed {seed}: reusing {root / 'val'} ({stats['sequences']} sequences)", flush=True)
+            print(f"seed {seed}: reusing {root / 'val'} ({stats['sequences']} sequences, rendered "
+                  f"{len(stats['cameras'])} camera(s) at {'x'.join(map(str, stats['image_size']))})", flush=True)
             return stats
     print(f"seed {seed}: generating into {root / 'val'} ...", flush=True)
     return generate(root, args.sequences, seed, "val", args.cameras, tuple(args.image_size), args.frames,
@@ -132,7 +137,7 @@ def main(argv=None) -> int:
                              frames["rater_scores"], replicates=args.replicates, seed=seed)
         pw["generation"] = {k: stats.get(k) for k in ("sequences", "frames", "frames_per_sequence", "rated_every",
                                                        "seconds", "cpu_seconds", "cpu_seconds_per_sequence",
-                                                       "workers")}
+                                                       "workers", "cameras", "image_size", "supersample")}
         pw["wall_seconds"] = round(time.perf_counter() - t0, 1)
         pw["logged_future_rfs"] = logged_future_rfs(frames)
         pw["rater_histogram"] = rater_histogram(frames["rater_scores"])
