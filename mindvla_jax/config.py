@@ -7,6 +7,9 @@ and raises ``ConfigError`` with the field name and the offending value.
 Presets (``get_model_config(name)``):
   * ``tiny``       -- unit tests; compiles in seconds.
   * ``synth-tiny`` -- the CPU main job on the embedded synthetic driving data.
+  * ``synth-tiny-nointent`` -- the paper's no-intent baseline: ``synth-tiny`` whose action head is never
+                      conditioned on an intent (``action.intent_conditioning=False``: every training sample and
+                      every plan uses the unconditional row), at synth-tiny's cost.
   * ``synth-tiny-ego`` -- the ego-only baseline (``planner="ego_mlp"``): an MLP from the 16 past ego states to
                       the 20 future waypoints, no vision, language or memory (:mod:`mindvla_jax.model.ego`).
   * ``qwen3vl-2b`` -- the paper's dimensions (Qwen3-VL-2B text and vision sizes, 128 memory tokens, 20x6
@@ -27,7 +30,8 @@ MEMORY_MODES = ("stream", "detached", "no_memory", "single_frame")
 # head); "ego_mlp" the ego-only baseline, an MLP over the past ego states (mindvla_jax.model.ego).
 PLANNERS = ("vla", "ego_mlp")
 # Modality letters used by the MoT grouping, as in the paper's "(V, L) + (M, S, A)":
-#   M memory, V vision, S ego-state, L language (question and answer), A action.
+#   M memory, V vision, S ego-state, L language (question and answer), A action. The token roles of
+#   mindvla_jax.model.masks.ROLE_NAMES use the same letters with the same meaning (plus Q question, R response).
 MODALITIES = "MVSLA"
 
 
@@ -183,7 +187,16 @@ class ActionConfig:
     horizon: int = 20
     dim: int = 6
     num_past: int = 16
-    num_intents: int = 3  # WOD-E2E: straight / left / right; 20 for the extended MindLabel vocabulary
+    # The two intent vocabularies of one checkpoint (mindvla_jax.data.intents; docs/architecture.md "Intent
+    # rows"): the intent embedding has rows [0, num_intents) for WOD-E2E's 3 classes, then
+    # [num_intents, num_intents + mindlabel_intents) for MindLabel's 20, then one unconditional row.
+    num_intents: int = 3  # WOD-E2E: straight / left / right (the deployed vocabulary: the answer's first token)
+    mindlabel_intents: int = 20  # MindLabel (data.intents.MINDLABEL_INTENTS); 0 = the WOD vocabulary only
+    # Per training sample with a MindLabel label (``intent20 >= 0``), the chance that the action is conditioned
+    # on its MindLabel row instead of its WOD row, so that the action head follows both vocabularies.
+    mindlabel_prob: float = 0.5
+    # False: the paper's no-intent baseline; the action head only ever sees the unconditional row.
+    intent_conditioning: bool = True
     loss_weights: tuple[float, float, float] = (1.0, 0.5, 0.5)  # position, velocity, acceleration
     time_beta: tuple[float, float] = (1.5, 1.0)
     intent_dropout: float = 0.15
@@ -196,6 +209,9 @@ class ActionConfig:
         _check(self.horizon > 0 and self.num_past > 0, "action.horizon", "horizon and num_past must be positive")
         _check(self.num_intents >= 1, "action.num_intents", f"must be >= 1, got {self.num_intents}")
         _check(0.0 <= self.intent_dropout < 1.0, "action.intent_dropout", f"must be in [0, 1), got {self.intent_dropout}")
+        _check(self.mindlabel_intents >= 0, "action.mindlabel_intents", f"must be >= 0, got {self.mindlabel_intents}")
+        _check(0.0 <= self.mindlabel_prob <= 1.0, "action.mindlabel_prob",
+               f"must be in [0, 1], got {self.mindlabel_prob}")
         _check(self.euler_steps >= 1, "action.euler_steps", f"must be >= 1, got {self.euler_steps}")
 
 
@@ -257,7 +273,8 @@ class TokenConfig:
     answer_start_id: int = 151644  # <|im_start|>: the answer segment's first slot, predicts the intent token
     eos_id: int = 151645  # <|im_end|>
     pad_id: int = 151643
-    intent_token_ids: tuple[int, ...] = ()  # token id of each intent class, in class order
+    intent_token_ids: tuple[int, ...] = ()  # token id of each WOD intent class, in class order
+    mindlabel_token_ids: tuple[int, ...] = ()  # token id of each MindLabel intent class, in class order
 
     def validate(self, vision: VisionConfig) -> None:
         unit = vision.patch_size * vision.spatial_merge_size
@@ -364,6 +381,13 @@ class ModelConfig:
         if self.tokens.intent_token_ids:
             _check(len(self.tokens.intent_token_ids) == self.action.num_intents, "tokens.intent_token_ids",
                    f"needs one id per intent class ({self.action.num_intents}), got {self.tokens.intent_token_ids}")
+        if self.tokens.mindlabel_token_ids:
+            _check(len(self.tokens.mindlabel_token_ids) == self.action.mindlabel_intents, "tokens.mindlabel_token_ids",
+                   f"needs one id per MindLabel class ({self.action.mindlabel_intents}), got "
+                   f"{len(self.tokens.mindlabel_token_ids)} ids")
+            both = tuple(self.tokens.intent_token_ids) + tuple(self.tokens.mindlabel_token_ids)
+            _check(len(set(both)) == len(both), "tokens.mindlabel_token_ids",
+                   f"the WOD and MindLabel intent token ids must all differ, got {both}")
 
     @property
     def hidden(self) -> int:
@@ -381,7 +405,8 @@ def _tiny() -> ModelConfig:
                           frozen=False)
     tokens = TokenConfig(num_views=2, image_size=(32, 32), question_len=6, answer_len=5,
                          vision_start_id=120, vision_end_id=121, image_pad_id=122, answer_start_id=123,
-                         eos_id=124, pad_id=0, intent_token_ids=(125, 126, 127))
+                         eos_id=124, pad_id=0, intent_token_ids=(125, 126, 127),
+                         mindlabel_token_ids=tuple(range(100, 120)))
     # 2 layers: unrolled compiles ~25% faster than scanned on CPU (measured; the scan pays off with depth).
     return ModelConfig(
         text=text, vision=vision, tokens=tokens,
@@ -390,6 +415,11 @@ def _tiny() -> ModelConfig:
         memory=MemoryConfig(num_entries=2, num_tokens=4, num_layers=2, num_heads=4),
         scan_layers=False,
     )
+
+
+# The synthetic tokenizer's ids of the MindLabel intent tokens: data.prompt.SPECIAL_TOKENS appends them after
+# the 9 original special tokens, so every earlier id (0..8) is unchanged.
+SYNTH_MINDLABEL_TOKEN_IDS = tuple(range(9, 29))
 
 
 def _synth_tiny() -> ModelConfig:
@@ -405,7 +435,7 @@ def _synth_tiny() -> ModelConfig:
     # and would not fit the main job's 20 minutes (docs/training.md, "Main job budget").
     tokens = TokenConfig(num_views=8, image_size=(32, 48), question_len=16, answer_len=12,
                          vision_start_id=1, vision_end_id=2, image_pad_id=3, answer_start_id=4, eos_id=5,
-                         pad_id=0, intent_token_ids=(6, 7, 8))
+                         pad_id=0, intent_token_ids=(6, 7, 8), mindlabel_token_ids=SYNTH_MINDLABEL_TOKEN_IDS)
     return ModelConfig(
         text=text, vision=vision, tokens=tokens,
         mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 2), intermediate_size=(None, 128)),
@@ -421,6 +451,8 @@ def _synth_tiny() -> ModelConfig:
 # from the checkpoint's own tokenizer instead (mindvla_jax.hf.init), and the prompt encoder refuses a
 # tokenizer that disagrees, so the ids are never silently wrong.
 QWEN3VL_INTENT_TOKEN_IDS = (151669, 151670, 151671)
+# The 20 MindLabel intent tokens are added after the WOD ones (151672..151691), still inside the 151936 rows.
+QWEN3VL_MINDLABEL_TOKEN_IDS = tuple(range(151672, 151692))
 # Answer slots of the 2B preset: the paper's answers average about 81 tokens (its latency table decodes
 # "~81 tok"); 128 slots hold answer start + intent + ~125 words + eos, i.e. 1.5x the mean, so the long tail
 # is rarely cut, and keep the segment a multiple of 128 for the accelerator's tiles.
@@ -435,7 +467,8 @@ def _qwen3vl_2b() -> ModelConfig:
         mot=MoTConfig(groups=("VL", "MSA"), num_heads=(None, 4), intermediate_size=(None, 1024)),
         action=ActionConfig(),
         memory=MemoryConfig(),
-        tokens=TokenConfig(answer_len=QWEN3VL_ANSWER_LEN, intent_token_ids=QWEN3VL_INTENT_TOKEN_IDS),
+        tokens=TokenConfig(answer_len=QWEN3VL_ANSWER_LEN, intent_token_ids=QWEN3VL_INTENT_TOKEN_IDS,
+                           mindlabel_token_ids=QWEN3VL_MINDLABEL_TOKEN_IDS),
         dtype="bfloat16",
         remat="full",
     )
@@ -450,7 +483,15 @@ def _synth_tiny_ego() -> ModelConfig:
                         memory=replace(base.memory, enabled=False))
 
 
-MODEL_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-ego": _synth_tiny_ego,
+def _synth_tiny_nointent() -> ModelConfig:
+    # The paper's no-intent baseline: synth-tiny exactly (same size, tokens and answer format, so the same
+    # data and cost), but its action head is never conditioned on an intent.
+    base = _synth_tiny()
+    return base.replace(action=replace(base.action, intent_conditioning=False))
+
+
+MODEL_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-nointent": _synth_tiny_nointent,
+                 "synth-tiny-ego": _synth_tiny_ego,
                  "qwen3vl-2b": _qwen3vl_2b}
 
 

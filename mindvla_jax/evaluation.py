@@ -14,7 +14,11 @@ denoises the action conditioned on it; ``action_first`` denoises first and decod
 absent); ``action_only`` has no answer (no language or intent columns). The intent that conditions the
 action (:func:`resolve_settings`) defaults to the predicted one where the ordering decodes it before the
 action (``vqa_first``) and to unconditional elsewhere (nothing is predicted before the action there);
-asking for ``predicted`` in such an ordering is an error before anything is compiled. Guidance scale and
+asking for ``predicted`` in such an ordering is an error before anything is compiled. ``action_first`` plans
+unconditionally whatever the source (its answer reads the action tokens, so a conditioning intent would leak
+into the answer's own intent prediction; :func:`mindvla_jax.model.action.conditioning_rows`), so only
+``none`` is accepted there. Intent accuracy (the answer's first token against the WOD label) is reported by
+every ordering that decodes an answer, in its own metrics file (one per ordering). Guidance scale and
 Euler steps default to the model's own action config (saved with the checkpoint). Every setting that
 shapes the numbers is written into the metrics JSON next to them.
 
@@ -56,7 +60,7 @@ from mindvla_jax.metrics.bootstrap import DEFAULT_REPLICATES
 from mindvla_jax.model import model as M
 
 MODEL_KEYS = ("images", "past_states", "question_ids", "question_mask", "answer_ids", "answer_mask", "future_xy",
-              "future_vel", "has_future_vel", "has_future", "intent", "pose", "time", "valid")
+              "future_vel", "has_future_vel", "has_future", "intent", "intent20", "pose", "time", "valid")
 
 
 def resolve_settings(cfg: ModelConfig, ordering: str | None = None, intent_source: str | None = None,
@@ -98,7 +102,12 @@ def resolve_settings(cfg: ModelConfig, ordering: str | None = None, intent_sourc
     if intent_source == "predicted" and ordering in ("action_first", "action_only"):
         raise ValueError(f"intent source 'predicted' needs the intent decoded before the action; {ordering} "
                          "decodes " + ("it after the action" if ordering == "action_first" else "no answer") +
-                         "; use --intent-source none, gt or trajectory")
+                         ("; use --intent-source none" if ordering == "action_first" else
+                          "; use --intent-source none, gt or trajectory"))
+    if ordering == "action_first" and intent_source not in (None, "none"):
+        raise ValueError(f"intent source {intent_source!r} cannot condition action_first: its answer reads the "
+                         "action tokens, so action_first plans unconditionally (no label leak into the "
+                         "answer's intent); use --intent-source none")
     return {"ordering": ordering, "intent_source": intent_source if has_action else None,
             "cfg_scale": float(cfg.action.cfg_scale if cfg_scale is None else cfg_scale) if has_action else None,
             "euler_steps": int(steps or cfg.action.euler_steps) if has_action else None,

@@ -30,7 +30,10 @@ def test_settings_default_to_the_checkpoints_action_config_and_the_orderings_int
     assert (s["intent_source"], s["cfg_scale"], s["euler_steps"]) == ("predicted", 2.5, 7)
     s = evaluation.resolve_settings(cfg, "action_only", cfg_scale=1.0, steps=3)
     assert (s["intent_source"], s["cfg_scale"], s["euler_steps"], s["decodes_answer"]) == ("none", 1.0, 3, False)
-    assert evaluation.resolve_settings(cfg, "action_first", "gt")["intent_source"] == "gt"
+    assert evaluation.resolve_settings(cfg, "action_first")["intent_source"] == "none"
+    for source in ("gt", "trajectory"):  # action_first plans unconditionally: its answer reads the action
+        with pytest.raises(ValueError, match="cannot condition action_first"):
+            evaluation.resolve_settings(cfg, "action_first", source)
     s = evaluation.resolve_settings(cfg, "vqa_only")            # no action: no intent, guidance or steps apply
     assert (s["predicts_action"], s["intent_source"], s["cfg_scale"], s["euler_steps"]) == (False, None, None, None)
     for ordering in ("action_first", "action_only"):

@@ -71,7 +71,7 @@ def test_prefix_unchanged_by_actions_and_later_answer_tokens(setup):
         for other in (o_act, o_ans):
             np.testing.assert_allclose(np.asarray(o1[ordering]["hidden"])[:, pre][v],
                                        np.asarray(other[ordering]["hidden"])[:, pre][v], atol=1e-6, err_msg=ordering)
-        if "A" in lay.segment:
+        if "R" in lay.segment:
             # answer slots 0..2 see only answer tokens 0..2, which did not change
             np.testing.assert_allclose(o1[ordering]["logits"][:, :3], o_ans[ordering]["logits"][:, :3], atol=1e-5,
                                        err_msg=ordering)
@@ -87,9 +87,9 @@ def test_prefix_unchanged_by_actions_and_later_answer_tokens(setup):
 
 def test_action_only_removes_answer_tokens():
     lay_fast, lay_slow = tokens.build_layout(CFG, "action_only"), tokens.build_layout(CFG, "vqa_first")
-    assert "A" not in lay_fast.segment
+    assert "R" not in lay_fast.segment
     assert lay_slow.length - lay_fast.length == CFG.tokens.answer_len
-    assert not (lay_fast.roles == masks.ROLE["A"]).any()
+    assert not (lay_fast.roles == masks.ROLE["R"]).any()
 
 
 @settings(max_examples=25, deadline=None)
@@ -102,7 +102,7 @@ def test_mask_rules(ordering, nq, na):
     m = np.asarray(masks.attention_mask(lay.blocks, lay.blocks, valid, valid))[0]
     roles = lay.roles
     masks.check_no_prefix_sees_action(m, roles)
-    x = roles == masks.ROLE["X"]
+    x = roles == masks.ROLE["A"]
     v = np.asarray(valid[0])
     if x.any():
         # action tokens see each other (bidirectional) and every valid token before them
@@ -136,7 +136,7 @@ def test_positions_ignore_padding():
     qa = np.ones((1, CFG.tokens.question_len), bool)
     qb = qa.copy(); qb[0, 4:] = False
     pa = np.asarray(tokens.positions(lay, tokens.token_valid(lay, jnp.asarray(qb), None, 1)))
-    x = lay.slots("X")
+    x = lay.slots("A")
     # the first action position is the count of valid tokens before it (with the image extents)
     pb = np.asarray(tokens.positions(lay, tokens.token_valid(lay, jnp.asarray(qa), None, 1)))
     assert (pb[:, 0, x] - pa[:, 0, x] == 2).all()
@@ -148,7 +148,7 @@ def test_mask_printer():
     valid = jnp.ones((1, lay.length), bool)
     out = masks.render_mask(masks.attention_mask(lay.blocks, lay.blocks, valid), lay.roles)
     lines = out.splitlines()
-    assert lines[0].strip().startswith("MMMM") and "X" in lines[0]
+    assert lines[0].strip().startswith("MMMM") and "A" in lines[0] and "R" in lines[0]
     assert lines[1].split()[0] == "M" and lines[1].split()[1].startswith("#.")
 
 
@@ -302,7 +302,7 @@ def test_batched_cfg_reads_the_prefix_cache_at_batch_size(setup):
     rows than the batch (copying the cache once per branch would give [2B, S, nkv, d] arrays)."""
     params, _, batch, mem = setup
     lay = tokens.build_layout(CFG, "action_only")
-    s = lay.segment["X"][0]
+    s = lay.segment["A"][0]
     tail = (CFG.text.num_kv_heads, CFG.text.head_dim)
     jaxpr = jax.make_jaxpr(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="action_only",
                                                               intent_source="gt", cfg_scale=1.5))(

@@ -123,7 +123,7 @@ def decode(cfg: C.ModelConfig, params, reps: int) -> dict:
     lay = tokens.build_layout(cfg, "vqa_only")
     per = 1e3 * (t_long - t_short) / (n["long"] - n["short"]) if n["long"] > n["short"] else float("nan")
     return {"ms_per_token": per, "tokens_short": n["short"], "tokens_long": n["long"], "short_ms": 1e3 * t_short,
-            "long_ms": 1e3 * t_long, "prefix_tokens": lay.segment["A"][0], "answer_slots": la,
+            "long_ms": 1e3 * t_long, "prefix_tokens": lay.segment["R"][0], "answer_slots": la,
             "compile_s": compile_s, "paper_ms_per_token": PAPER["decode_ms_per_token"]}
 
 

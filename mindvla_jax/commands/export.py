@@ -53,7 +53,8 @@ def cli(argv: list[str]) -> int:
               "dtype": a.dtype or dense_cfg.param_dtype, "mot_groups": list(cfg.mot.groups),
               "exported_group": {"index": 0, "modalities": cfg.mot.groups[0]}, "left_out": left_out,
               "tokenizer": tok is not None, "vocab_size": dense_cfg.text.vocab_size,
-              "intent_token_ids": list(cfg.tokens.intent_token_ids)}
+              "intent_token_ids": list(cfg.tokens.intent_token_ids),
+              "mindlabel_token_ids": list(cfg.tokens.mindlabel_token_ids)}
     with open(os.path.join(a.out, "export.json"), "w") as f:
         json.dump(report, f, indent=2)
     print(json.dumps(report))

@@ -251,12 +251,13 @@ class EncodePrompt(grain.transforms.RandomMap):
     def random_map(self, sample: dict, rng: np.random.Generator) -> dict:
         sample = dict(sample)
         questions, answers, enc = [], [], []
-        for cands, intent, real in sample.pop("qa_candidates"):
+        intent20 = sample.get("intent20", np.full(len(sample["qa_candidates"]), -1))
+        for (cands, intent, real), i20 in zip(sample.pop("qa_candidates"), intent20):
             q, a = choose_qa(cands, intent, self.qa_mode, rng) if real else ("", None)
             questions.append(q)
             answers.append(a or "")
             if self.encoder is not None:
-                e = self.encoder.encode(q, a)
+                e = self.encoder.encode(q, a, int(i20))
                 if not real:
                     e["question_mask"][:] = False
                     e["question_ids"][:] = self.encoder.tokens.pad_id

@@ -2,16 +2,23 @@
 
 Sequence of one frame-step (see DESIGN.md section 1): the model itself places the vision tokens
 (``<|vision_start|>`` + image pads + ``<|vision_end|>`` per view); the data pipeline supplies the question ids and
-the answer ids ``[<|answer|>, <intent token>, answer words..., <|eos|>]``. The answer-start slot is the query that
-predicts the intent token, so the intent token is predicted after the question in ``vqa_first`` and after the
-trajectory in ``action_first``.
+the answer ids ``[<|answer|>, <WOD intent token>, (<MindLabel intent token>,) answer words..., <|eos|>]``. The
+answer-start slot is the query that predicts the WOD intent token (the deployed, 3-class intent of the paper),
+so it is predicted after the question in ``vqa_first`` and after the trajectory in ``action_first``. Where the
+label sidecar gives the frame a MindLabel intent (``intent20``, an index into
+:data:`mindvla_jax.data.intents.MINDLABEL_INTENTS`), its token follows the WOD token, so the WOD token's slot
+predicts it; where there is none (``-1``) the token is left out and nothing is learned about it (no target).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from mindvla_jax.data.intents import MINDLABEL_INTENTS
+
 # Order matters: the synthetic tokenizer assigns ids 0.. in this order, and the synth presets hard-code them.
+# The MindLabel intent tokens are appended (ids 9..28), so the ids of the first nine never move.
+MINDLABEL_TOKENS = tuple(f"<|mindlabel_{name}|>" for name in MINDLABEL_INTENTS)
 SPECIAL_TOKENS = (
     "<|pad|>",            # 0
     "<|vision_start|>",   # 1
@@ -22,6 +29,7 @@ SPECIAL_TOKENS = (
     "<|intent_straight|>",  # 6  intent class 0 (WOD GO_STRAIGHT)
     "<|intent_left|>",      # 7  intent class 1 (WOD GO_LEFT)
     "<|intent_right|>",     # 8  intent class 2 (WOD GO_RIGHT)
+    *MINDLABEL_TOKENS,      # 9..28  MindLabel intent classes 0..19
 )
 INTENT_TOKENS = SPECIAL_TOKENS[6:9]
 
@@ -50,11 +58,14 @@ class PromptEncoder:
     ``tokenizer`` is a Hugging Face fast tokenizer (``AutoTokenizer.from_pretrained(local_dir)``) whose vocab
     holds the intent tokens; ``tokens`` is the model's :class:`~mindvla_jax.config.TokenConfig`, which fixes
     the lengths and the special ids (answer start, eos, pad). The intent ids come from
-    ``tokens.intent_token_ids`` when set (and must then match the tokenizer), else from the tokenizer.
+    ``tokens.intent_token_ids`` when set (and must then match the tokenizer), else from the tokenizer; the
+    MindLabel ids likewise from ``tokens.mindlabel_token_ids``. A tokenizer without the MindLabel tokens (one
+    saved before they existed) serves a config that sets no MindLabel ids: its answers then carry none.
 
     * question -> ``question_ids/question_mask`` [Lq]: the question's tokens, truncated, padded with pad_id.
-    * answer -> ``answer_ids/answer_mask`` [La]: ``[answer_start, intent, answer tokens..., eos]``, padded;
-      when too long the answer tokens are cut and the eos kept. The answer text must begin with an intent token
+    * answer -> ``answer_ids/answer_mask`` [La]: ``[answer_start, intent, (mindlabel,) answer tokens..., eos]``,
+      padded; the MindLabel token only where ``intent20 >= 0``; when too long the answer tokens are cut and the
+      eos kept. The answer text must begin with an intent token
       string (``"<|intent_left|> turn left ..."``); ``None`` (no answer, e.g. unknown intent) gives an
       all-False mask, so the frame carries no language supervision.
     """
@@ -74,6 +85,14 @@ class PromptEncoder:
         else:
             self.intent_ids = tuple(vocab_ids)
         self._intent_of_token = {t: c for c, t in enumerate(INTENT_TOKENS[:len(self.intent_ids)])}
+        ml_ids = [tokenizer.convert_tokens_to_ids(t) for t in MINDLABEL_TOKENS]
+        has_ml = all(i is not None and i != unk for i in ml_ids)
+        want = tuple(getattr(tokens, "mindlabel_token_ids", ()) or ())
+        if want and (not has_ml or tuple(ml_ids) != want):
+            raise ValueError(f"TokenConfig.mindlabel_token_ids={want} disagree with the tokenizer's ids "
+                             f"{ml_ids if has_ml else 'none (it lacks the MindLabel tokens; regenerate the data)'} "
+                             f"for {MINDLABEL_TOKENS[0]}..{MINDLABEL_TOKENS[-1]}")
+        self.mindlabel_ids = want
 
     def _ids(self, text: str) -> list[int]:
         return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
@@ -95,21 +114,26 @@ class PromptEncoder:
             raise ValueError(f"answer {answer!r} does not begin with an intent token {INTENT_TOKENS}")
         return self._intent_of_token[head], rest.strip()
 
-    def encode_answer(self, answer: str | None) -> tuple[np.ndarray, np.ndarray]:
+    def encode_answer(self, answer: str | None, intent20: int = -1) -> tuple[np.ndarray, np.ndarray]:
         n = self.tokens.answer_len
         out = np.full((n,), self.tokens.pad_id, np.int32)
         if answer is None:
             return out, np.zeros((n,), bool)
         intent, rest = self.split_intent(answer)
         body = self._ids(rest) if rest else []
-        ids = [self.tokens.answer_start_id, self.intent_ids[intent]] + body
+        ml = []
+        if intent20 >= 0 and self.mindlabel_ids:
+            if intent20 >= len(self.mindlabel_ids):
+                raise ValueError(f"intent20={intent20} is not a MindLabel class (0..{len(self.mindlabel_ids) - 1})")
+            ml = [self.mindlabel_ids[intent20]]
+        ids = [self.tokens.answer_start_id, self.intent_ids[intent]] + ml + body
         ids = ids[:n - 1] + [self.tokens.eos_id]
         out[:len(ids)] = ids
         return out, np.arange(n) < len(ids)
 
-    def encode(self, question: str, answer: str | None) -> dict[str, np.ndarray]:
+    def encode(self, question: str, answer: str | None, intent20: int = -1) -> dict[str, np.ndarray]:
         q, qm = self.encode_question(question)
-        a, am = self.encode_answer(answer)
+        a, am = self.encode_answer(answer, intent20)
         return {"question_ids": q, "question_mask": qm, "answer_ids": a, "answer_mask": am}
 
     def decode_intent(self, ids) -> int:
@@ -118,6 +142,13 @@ class PromptEncoder:
         if ids and ids[0] == self.tokens.answer_start_id:
             ids = ids[1:]
         return self.intent_ids.index(ids[0]) if ids and ids[0] in self.intent_ids else -1
+
+    def decode_mindlabel(self, ids) -> int:
+        """MindLabel class of generated answer ids (the token after the WOD intent token); -1 if none."""
+        ids = [int(i) for i in np.asarray(ids).reshape(-1)]
+        if ids and ids[0] == self.tokens.answer_start_id:
+            ids = ids[1:]
+        return self.mindlabel_ids.index(ids[1]) if len(ids) > 1 and ids[1] in self.mindlabel_ids else -1
 
     def decode(self, ids) -> str:
         """Generated answer ids -> text in the answer format (``"<|intent_left|> turn left"``).
@@ -133,6 +164,9 @@ class PromptEncoder:
         prefix = ""
         if ids and ids[0] in self.intent_ids:
             prefix = INTENT_TOKENS[self.intent_ids.index(ids[0])]
+            ids = ids[1:]
+        if ids and ids[0] in self.mindlabel_ids:
+            prefix += " " + MINDLABEL_TOKENS[self.mindlabel_ids.index(ids[0])]
             ids = ids[1:]
         text = self.tokenizer.decode(ids, skip_special_tokens=True).strip() if ids else ""
         return f"{prefix} {text}".strip()

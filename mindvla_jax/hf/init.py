@@ -117,6 +117,7 @@ def resolve(preset: ModelConfig, hf_dir: str, user_set: tuple[str, ...] = ()) ->
         "from_checkpoint": {k: [_json(a), _json(b)] for k, (a, b) in changed.items()},
         "tokens": {"answer_start_id": tokens.answer_start_id, "eos_id": tokens.eos_id, "pad_id": tokens.pad_id,
                    "intent_token_ids": list(tokens.intent_token_ids),
+                   "mindlabel_token_ids": list(tokens.mindlabel_token_ids),
                    "added": sorted(t for t, i in tokenizer.get_vocab().items() if i >= n_before)},
         "vocab": {"tokenizer_before": n_before, "tokenizer_after": n_after,
                   "checkpoint_rows": ckpt.text.vocab_size, "model_rows": rows,

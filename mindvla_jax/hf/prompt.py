@@ -5,7 +5,8 @@ into ids): the model places the vision tokens of each view (``<|vision_start|>``
 ``<|vision_end|>``, n = tokens per view); the question is plain text ids; the answer is
 ``[answer_start, intent token, answer words..., eos]``. :func:`token_config` fills the TokenConfig ids from a
 Qwen3-VL tokenizer: answer start and eos are ``<|im_start|>`` and ``<|im_end|>``, padding is ``<|endoftext|>``,
-and the intent tokens (``<|intent_straight|>``...) are added as special tokens (Qwen's embedding table has spare
+and the intent tokens (the WOD ``<|intent_straight|>``..., then the 20 MindLabel ``<|mindlabel_cruising|>``...,
+so the WOD ids stay 151669..151671 and the MindLabel ones follow) are added as special tokens (Qwen's embedding table has spare
 rows beyond the tokenizer's vocabulary, so no resize is needed for the released checkpoints;
 :mod:`mindvla_jax.hf.init` grows the table when a tokenizer has no room).
 
@@ -18,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 
 from mindvla_jax.config import TokenConfig, VisionConfig
-from mindvla_jax.data.prompt import INTENT_TOKENS
+from mindvla_jax.data.prompt import INTENT_TOKENS, MINDLABEL_TOKENS
 
 VISION_START, VISION_END, IMAGE_PAD, VIDEO_PAD = "<|vision_start|>", "<|vision_end|>", "<|image_pad|>", "<|video_pad|>"
 ANSWER_START, EOS, PAD = "<|im_start|>", "<|im_end|>", "<|endoftext|>"
@@ -54,14 +55,17 @@ def add_intent_tokens(tokenizer, vocab_size: int | None, names: tuple[str, ...] 
 
 def token_config(tokenizer, base: TokenConfig, vocab_size: int | None,
                  intent_names: tuple[str, ...] = INTENT_TOKENS) -> TokenConfig:
-    """``base`` with every special id resolved from the tokenizer (intent tokens added if needed)."""
+    """``base`` with every special id resolved from the tokenizer (intent tokens added if needed: the WOD ones
+    first, then the MindLabel ones when ``base`` has MindLabel ids, so a 3-intent config adds only three)."""
     pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else _id(tokenizer, PAD)
     return dataclasses.replace(
         base,
         vision_start_id=_id(tokenizer, VISION_START), vision_end_id=_id(tokenizer, VISION_END),
         image_pad_id=_id(tokenizer, IMAGE_PAD), video_pad_id=_id(tokenizer, VIDEO_PAD),
         answer_start_id=_id(tokenizer, ANSWER_START), eos_id=_id(tokenizer, EOS), pad_id=int(pad),
-        intent_token_ids=add_intent_tokens(tokenizer, vocab_size, intent_names))
+        intent_token_ids=add_intent_tokens(tokenizer, vocab_size, intent_names),
+        mindlabel_token_ids=(add_intent_tokens(tokenizer, vocab_size, MINDLABEL_TOKENS)
+                             if base.mindlabel_token_ids else ()))
 
 
 def image_token_count(vision: VisionConfig, grid_thw: tuple[int, int, int]) -> int:

@@ -11,9 +11,19 @@ dataset statistics (``params["action_stats"]``, saved with every checkpoint and 
 Flow matching (t = 1 is noise): x_t = t * eps + (1 - t) * x0, target u = eps - x0, t ~ Beta(1.5, 1).
 Inference integrates dx/dt = v from t = 1 to t = 0 with Euler steps.
 
-Intent conditioning: an embedding table with one row per intent class and a last, unconditional row. The
-selected row is projected and added to the sinusoidal time embedding, which the action-in MLP fuses with the
-noisy action. Training drops the intent to the unconditional row with p = 0.15.
+Intent conditioning: one embedding table serves both intent vocabularies (mindvla_jax.data.intents):
+
+    rows [0, 3)      WOD-E2E classes straight, left, right               (:func:`wod_rows`)
+    rows [3, 23)     MindLabel classes cruising .. reversing             (:func:`mindlabel_rows`)
+    row  23          unconditional                                       (:func:`uncond_row`)
+
+(3 = ``action.num_intents``, 20 = ``action.mindlabel_intents``; with ``mindlabel_intents = 0`` the table is the
+former 3 + 1 rows.) The selected row is projected and added to the sinusoidal time embedding, which the
+action-in MLP fuses with the noisy action. Training (:func:`training_rows`) conditions a sample on its WOD row,
+or with p = ``action.mindlabel_prob`` on its MindLabel row where it has a MindLabel label, then drops it to the
+unconditional row with p = 0.15 (the paper's intent dropout). In ``action_first`` the action is always
+unconditional (:func:`conditioning_rows`): the answer reads the action tokens there, and an intent embedded in
+them would hand the answer its own intent label.
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ import numpy as np
 
 from mindvla_jax import nn
 from mindvla_jax.config import ModelConfig
+from mindvla_jax.data.intents import mindlabel_from_trajectory
 
 STATE_HZ = 4.0
 # Fixed scales that bring raw ego states to O(1) before the state MLPs (metres, m/s, m/s^2).
@@ -41,7 +52,7 @@ def init_action_modules(key, cfg: ModelConfig) -> nn.Params:
                           for i, name in enumerate(("position", "velocity", "acceleration"))},
         "action_in": nn.init_dense(k[3], a.dim, h, ("action", "embed"), bias=True),
         "time_mlp": nn.init_mlp(k[4], (2 * h, h, h), ("mlp", "mlp", "embed")),
-        "intent_embed": nn.param(k[5], (a.num_intents + 1, h), ("intent", "embed")),
+        "intent_embed": nn.param(k[5], (num_rows(cfg), h), ("intent", "embed")),
         "intent_proj": nn.init_dense(k[6], h, h, ("mlp", "embed"), bias=True),
         # The thin velocity head: 2-layer SiLU MLP.
         "action_out": nn.init_mlp(k[7], (h, hid, a.dim), ("embed", "mlp", "action")),
@@ -127,20 +138,92 @@ def loss_weights(cfg: ModelConfig):
 
 
 # -------------------------------------------------------------------------------------------- action tokens
+VOCABULARY_NAMES = ("wod", "mindlabel")
+
+
+def num_rows(cfg: ModelConfig) -> int:
+    """Rows of the intent embedding: WOD classes, MindLabel classes, the unconditional row."""
+    return cfg.action.num_intents + cfg.action.mindlabel_intents + 1
+
+
+def uncond_row(cfg: ModelConfig) -> int:
+    """The unconditional row (the last one)."""
+    return cfg.action.num_intents + cfg.action.mindlabel_intents
+
+
+def vocabulary_size(cfg: ModelConfig, vocabulary: str) -> int:
+    """Number of classes of ``vocabulary`` in ``cfg``; a clear error for an unknown or absent one."""
+    if vocabulary not in VOCABULARY_NAMES:
+        raise ValueError(f"unknown intent vocabulary {vocabulary!r}; choose one of {VOCABULARY_NAMES}")
+    n = cfg.action.num_intents if vocabulary == "wod" else cfg.action.mindlabel_intents
+    if n == 0:
+        raise ValueError(f"this config has no {vocabulary} intents (action.mindlabel_intents = 0)")
+    return n
+
+
+def class_rows(cfg: ModelConfig, vocabulary: str, cls):
+    """Class indices ``cls`` [B] of ``vocabulary`` ('wod' or 'mindlabel') -> embedding rows [B]; an index
+    outside the vocabulary (-1: unknown, no label) maps to the unconditional row."""
+    n = vocabulary_size(cfg, vocabulary)
+    cls = jnp.asarray(cls, jnp.int32)
+    off = 0 if vocabulary == "wod" else cfg.action.num_intents
+    return jnp.where((cls >= 0) & (cls < n), cls + off, uncond_row(cfg)).astype(jnp.int32)
+
+
+def wod_rows(cfg: ModelConfig, intent):
+    """WOD EgoIntent ids [B] (1 straight, 2 left, 3 right; 0 unknown) -> embedding rows [B] (unknown: the
+    unconditional row)."""
+    return class_rows(cfg, "wod", jnp.asarray(intent, jnp.int32) - 1)
+
+
+def mindlabel_rows(cfg: ModelConfig, intent20):
+    """MindLabel class indices [B] (-1 none) -> embedding rows [B] (none: the unconditional row)."""
+    return class_rows(cfg, "mindlabel", intent20)
+
+
 def intent_classes(cfg: ModelConfig, intent):
-    """Batch intent (WOD EgoIntent 0..3 for the 3-class vocabulary, else class ids with -1 unknown) -> class
-    ids in [0, num_intents], where ``num_intents`` is the unconditional row."""
-    intent = jnp.asarray(intent, jnp.int32)
-    n = cfg.action.num_intents
-    if n == 3:
-        cls = intent - 1  # GO_STRAIGHT 1 -> 0, GO_LEFT 2 -> 1, GO_RIGHT 3 -> 2, UNKNOWN 0 -> -1
-    else:
-        cls = intent
-    return jnp.where((cls >= 0) & (cls < n), cls, n)
+    """Batch WOD intent (EgoIntent 0..3) -> embedding rows in [0, num_intents) or the unconditional row. Kept
+    for the callers that only know the WOD vocabulary; :func:`wod_rows`."""
+    return wod_rows(cfg, intent)
+
+
+def training_rows(cfg: ModelConfig, batch, keys, train: bool = True):
+    """The embedding row each training sample is conditioned on [B]. ``keys`` [B, 2] are per-row keys.
+
+    The WOD row of the sample's intent; with probability ``action.mindlabel_prob``, where the sample has a
+    MindLabel label (``batch["intent20"] >= 0``), its MindLabel row instead, so the one action head learns
+    both vocabularies; then, when training, intent dropout to the unconditional row with p =
+    ``action.intent_dropout`` (the paper's 0.15). The no-intent baseline (``intent_conditioning=False``) is
+    always unconditional. The three draws use independent folds of each row's key."""
+    a = cfg.action
+    rows = wod_rows(cfg, batch["intent"])
+    if not a.intent_conditioning:
+        return jnp.full_like(rows, uncond_row(cfg))
+    if a.mindlabel_intents and a.mindlabel_prob > 0 and "intent20" in batch:
+        ml = mindlabel_rows(cfg, batch["intent20"])
+        pick = jax.vmap(lambda r: jax.random.bernoulli(jax.random.fold_in(r, 1), a.mindlabel_prob))(keys)
+        rows = jnp.where(pick & (ml != uncond_row(cfg)), ml, rows)
+    if train and a.intent_dropout > 0:
+        drop = jax.vmap(lambda r: jax.random.bernoulli(jax.random.fold_in(r, 2), a.intent_dropout))(keys)
+        rows = jnp.where(drop, uncond_row(cfg), rows)
+    return rows
+
+
+def conditioning_rows(cfg: ModelConfig, ordering: str, rows):
+    """The rows the action tokens are actually built with under ``ordering``: ``action_first`` (and the
+    no-intent baseline) are always unconditional. Why: in ``action_first`` the answer attends to the action
+    tokens, so an intent embedded in them would be visible to the answer, whose first token *is* the intent:
+    it could copy its label instead of predicting it. The answer comes after the action there, so at
+    deployment no predicted intent exists before the action anyway. One function, used by training and by
+    every sampler, so the two can never disagree."""
+    if ordering == "action_first" or not cfg.action.intent_conditioning:
+        return jnp.full_like(jnp.asarray(rows, jnp.int32), uncond_row(cfg))
+    return jnp.asarray(rows, jnp.int32)
 
 
 def embed_actions(p: nn.Params, cfg: ModelConfig, x_t, t, intent_cls):
-    """Action tokens: x_t [B, N, 6] normalised noisy action, t [B], intent_cls [B] (num_intents = uncond)."""
+    """Action tokens: x_t [B, N, 6] normalised noisy action, t [B], intent_cls [B] embedding rows
+    (:func:`class_rows`; :func:`uncond_row` = unconditional)."""
     h = cfg.hidden
     dtype = x_t.dtype
     time_emb = nn.sinusoidal_embedding(t, h)  # [B, H]
@@ -156,8 +239,19 @@ def velocity(p: nn.Params, h_action):
 
 
 def trajectory_intent(future_xy, lateral_threshold: float = 4.0):
-    """Trajectory-derived 3-class intent from the future's geometry (a conditioning source at evaluation):
-    final lateral offset beyond ``lateral_threshold`` metres is a turn (left positive y), else straight.
-    Returns WOD EgoIntent ids (1 straight, 2 left, 3 right)."""
+    """Trajectory-derived WOD intent class [B] from the future's geometry (the ``trajectory`` conditioning
+    source): a final lateral offset beyond ``lateral_threshold`` metres is a turn (left positive y), else
+    straight. Returns class indices of :data:`mindvla_jax.data.intents.WOD_INTENTS` (0 straight, 1 left,
+    2 right), not WOD EgoIntent ids: rows come from :func:`class_rows` whatever the vocabulary size."""
     y = future_xy[..., -1, 1]
-    return jnp.where(y > lateral_threshold, 2, jnp.where(y < -lateral_threshold, 3, 1)).astype(jnp.int32)
+    return jnp.where(y > lateral_threshold, 1, jnp.where(y < -lateral_threshold, 2, 0)).astype(jnp.int32)
+
+
+def trajectory_mindlabel(future_xy, past_states):
+    """Trajectory-derived MindLabel class [B] of futures [B, 20, 2] (ego frame): the geometry labeller
+    :func:`mindvla_jax.data.intents.mindlabel_from_trajectory`, at the current speed ``|v|`` of the last past
+    state. A host callback, so it runs inside a jitted sampler (numpy rules, one labeller everywhere)."""
+    v0 = jnp.linalg.norm(past_states[:, -1, 2:4].astype(jnp.float32), axis=-1)
+    out = jax.ShapeDtypeStruct(future_xy.shape[:1], jnp.int32)
+    return jax.pure_callback(lambda xy, v: np.asarray(mindlabel_from_trajectory(xy, v), np.int32), out,
+                             future_xy.astype(jnp.float32), v0)

@@ -5,10 +5,15 @@ its block id is not larger than the query's. Causal text is one block per token;
 single block, so they see each other (bidirectional) and everything before them, while no earlier token sees
 them. The four orderings of the paper are four block layouts (see :mod:`mindvla_jax.model.tokens`):
 
-* ``vqa_first``    M V S Q A | Act      Act sees the answer; the answer never sees Act
-* ``vqa_only``     M V S Q A
-* ``action_first`` M V S Q | Act | A    the answer sees the trajectory; Act does not see the answer
-* ``action_only``  M V S Q | Act        the fast path: answer slots are physically absent
+* ``vqa_first``    M V S Q R | A      the action sees the answer; the answer never sees the action
+* ``vqa_only``     M V S Q R
+* ``action_first`` M V S Q | A | R    the answer sees the trajectory; the action does not see the answer
+* ``action_only``  M V S Q | A        the fast path: answer slots are physically absent
+
+Role letters (:data:`ROLE_NAMES`): M memory, V vision, S ego-state, Q question, R response (the answer), A action.
+Each letter means one thing everywhere: the MoT modality letters (:data:`mindvla_jax.config.MODALITIES`,
+M V S L A) reuse M, V, S and A with the same meaning, and add L, language, the modality of both Q and R
+(:data:`mindvla_jax.model.tokens.ROLE_MODALITY`). :func:`render_mask` labels rows and columns with these letters.
 
 The same rule serves cached inference: a KV cache stores the block ids and validity of its slots, and new
 tokens are masked against them with the very same function.
@@ -19,7 +24,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-ROLE_NAMES = ("M", "V", "S", "Q", "A", "X")  # memory, vision, ego-state, question, answer, action
+ROLE_NAMES = ("M", "V", "S", "Q", "R", "A")  # memory, vision, ego-state, question, response (answer), action
 ROLE = {name: i for i, name in enumerate(ROLE_NAMES)}
 
 
@@ -76,7 +81,7 @@ def check_no_prefix_sees_action(mask, roles) -> None:
     see an action token. Tokens after the action segment (the answer in ``action_first``) may."""
     m = np.asarray(mask)
     roles = np.asarray(roles)
-    act = roles == ROLE["X"]
+    act = roles == ROLE["A"]
     if not act.any():
         return
     prefix = np.arange(len(roles)) < np.argmax(act)

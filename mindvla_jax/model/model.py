@@ -61,6 +61,7 @@ def expected_shapes(cfg: ModelConfig, batch: int) -> dict[str, tuple[tuple[int, 
         "future_vel": ((batch, a.horizon, 2), "float"),
         "has_future_vel": ((batch,), "bool"),
         "intent": ((batch,), "int"),
+        "intent20": ((batch,), "int"),
     }
 
 
@@ -118,7 +119,7 @@ def prefix_embeddings(params, cfg: ModelConfig, batch, memory_tokens, dtype):
             raise ValueError(f"memory_tokens has shape {tuple(memory_tokens.shape)}, expected {want}")
         seg["M"] = memory_tokens.astype(dtype)
     if "answer_ids" in batch:
-        seg["A"] = backbone.embed_tokens(text, batch["answer_ids"], dtype)
+        seg["R"] = backbone.embed_tokens(text, batch["answer_ids"], dtype)
     deep = ds.reshape(ds.shape[0], b, v * n_tok, -1).astype(dtype)
     return seg, deep
 
@@ -162,8 +163,9 @@ def embedded_forward(p, cfg: ModelConfig, batch, ordering: str, segments: dict, 
     dtype = nn.DTYPES[cfg.dtype]
     b = batch["past_states"].shape[0]
     seg = dict(segments)
-    if "X" in layout.segment:
-        seg["X"] = act.embed_actions(p["action"], cfg, x_t.astype(dtype), t, intent_cls)
+    if "A" in layout.segment:
+        rows = act.conditioning_rows(cfg, ordering, intent_cls)   # action_first: unconditional (no label leak)
+        seg["A"] = act.embed_actions(p["action"], cfg, x_t.astype(dtype), t, rows)
     x = assemble(layout, seg)
     valid, pos, mask = sequence_inputs(cfg, layout, batch)
     groups = backbone.groups_for_modalities(cfg, layout.modalities)
@@ -171,10 +173,10 @@ def embedded_forward(p, cfg: ModelConfig, batch, ordering: str, segments: dict, 
     h, _ = backbone.forward(p["text"], cfg, x, pos, mask, groups,
                             deepstack=(vidx, jnp.ones(vidx.shape, bool), deep))
     out = {"hidden": h, "valid": valid}
+    if "R" in layout.segment:
+        out["logits"] = backbone.lm_logits(p["text"], cfg, h[:, layout.slots("R")])
     if "A" in layout.segment:
-        out["logits"] = backbone.lm_logits(p["text"], cfg, h[:, layout.slots("A")])
-    if "X" in layout.segment:
-        out["velocity"] = act.velocity(p["action"], h[:, layout.slots("X")])
+        out["velocity"] = act.velocity(p["action"], h[:, layout.slots("A")])
     return out
 
 
@@ -242,7 +244,7 @@ def loss_counts(cfg: ModelConfig, batch, ordering: str):
     layout = tokens.build_layout(cfg, ordering)
     fm, ar = loss_masks(batch)
     zero = jnp.zeros((), jnp.float32)
-    return (jnp.sum(ar) if "A" in layout.segment else zero), (jnp.sum(fm) if "X" in layout.segment else zero)
+    return (jnp.sum(ar) if "R" in layout.segment else zero), (jnp.sum(fm) if "A" in layout.segment else zero)
 
 
 def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rng, train: bool = True):
@@ -259,7 +261,7 @@ def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rn
     # Frames without a logged future (test frames) and padding frames of a short window carry no action loss;
     # padding frames carry no answer loss either.
     weight, ar_weight = loss_masks(batch)
-    if "X" in layout.segment:
+    if "A" in layout.segment:
         raw = act.action_targets(batch["future_xy"], batch["past_states"], batch.get("future_vel"),
                                  batch.get("has_future_vel"))
         x0 = act.normalize(params["action_stats"], raw)
@@ -267,10 +269,7 @@ def frame_loss(params, cfg: ModelConfig, batch, memory_tokens, ordering: str, rn
         t = jax.vmap(lambda r: act.sample_time(r, (), cfg))(k_time)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * x0
         target = eps - x0
-        cls = act.intent_classes(cfg, batch["intent"])
-        if train and cfg.action.intent_dropout > 0:
-            drop = jax.vmap(lambda r: jax.random.bernoulli(r, cfg.action.intent_dropout))(k_drop)
-            cls = jnp.where(drop, cfg.action.num_intents, cls)
+        cls = act.training_rows(cfg, batch, k_drop, train)
     out = frame_forward(params, cfg, batch, memory_tokens, ordering, x_t, t, cls)
     zero = jnp.zeros((), jnp.float32)
     ar_sum = ar_count = fm_sum = fm_count = zero

@@ -22,14 +22,15 @@ import numpy as np
 from mindvla_jax.config import ORDERINGS, ModelConfig
 from mindvla_jax.model.masks import ROLE
 
-# Modality letter (for MoT grouping) of each role.
-ROLE_MODALITY = {"M": "M", "V": "V", "S": "S", "Q": "L", "A": "L", "X": "A"}
+# Modality letter (for MoT grouping) of each role letter (masks.ROLE_NAMES): question and response (answer)
+# are language (L); memory, vision, ego-state and action keep their letter.
+ROLE_MODALITY = {"M": "M", "V": "V", "S": "S", "Q": "L", "R": "L", "A": "A"}
 
 SEGMENTS = {
-    "vqa_first": ("M", "V", "S", "Q", "A", "X"),
-    "vqa_only": ("M", "V", "S", "Q", "A"),
-    "action_first": ("M", "V", "S", "Q", "X", "A"),
-    "action_only": ("M", "V", "S", "Q", "X"),
+    "vqa_first": ("M", "V", "S", "Q", "R", "A"),
+    "vqa_only": ("M", "V", "S", "Q", "R"),
+    "action_first": ("M", "V", "S", "Q", "A", "R"),
+    "action_only": ("M", "V", "S", "Q", "A"),
 }
 
 
@@ -77,8 +78,8 @@ def build_layout(cfg: ModelConfig, ordering: str) -> Layout:
     tk, v = cfg.tokens, cfg.vision
     unit = v.patch_size * v.spatial_merge_size
     rows, cols = tk.image_size[0] // unit, tk.image_size[1] // unit
-    lengths = {"M": memory_len(cfg), "S": tk.num_state_tokens, "Q": tk.question_len, "A": tk.answer_len,
-               "X": cfg.action.horizon, "V": tk.num_views * (rows * cols + 2)}
+    lengths = {"M": memory_len(cfg), "S": tk.num_state_tokens, "Q": tk.question_len, "R": tk.answer_len,
+               "A": cfg.action.horizon, "V": tk.num_views * (rows * cols + 2)}
     roles, blocks, inc, off = [], [], [], [[], [], []]
     vision_index = []
     segment = {}
@@ -105,7 +106,7 @@ def build_layout(cfg: ModelConfig, ordering: str) -> Layout:
                 add(role, 1)
         segment[role] = (start, len(roles) - start)
         # Block ids: one per prefix token; the whole action segment shares one block.
-        if role == "X":
+        if role == "A":
             act_block = (blocks[-1] + 1) if blocks else 0
             blocks.extend([act_block] * (len(roles) - start))
         else:
@@ -121,7 +122,7 @@ def token_valid(layout: Layout, question_mask=None, answer_mask=None, batch: int
     """[B, T] validity: question/answer slots follow their masks, every other slot is always valid."""
     b = batch if batch is not None else (question_mask if question_mask is not None else answer_mask).shape[0]
     valid = jnp.ones((b, layout.length), bool)
-    for role, m in (("Q", question_mask), ("A", answer_mask)):
+    for role, m in (("Q", question_mask), ("R", answer_mask)):
         if role in layout.segment and m is not None:
             start, n = layout.segment[role]
             valid = valid.at[:, start:start + n].set(m.astype(bool))

@@ -9,6 +9,8 @@ Presets (``get_train_config(name)``):
   * ``tiny``           -- tests: the ``tiny`` model on an in-memory random source, a few steps.
   * ``synth-tiny``     -- the CPU main job: ``synth-tiny`` model on the embedded synthetic driving data,
                           generated into ``cache_dir`` on first use.
+  * ``synth-tiny-nointent`` -- baseline: the paper's no-intent model, synth-tiny's data and schedule with the
+                          ``synth-tiny-nointent`` model (no intent conditioning), evaluated unconditionally.
   * ``synth-tiny-ego`` -- baseline: the ego-only MLP (``synth-tiny-ego`` model) on the same data and schedule.
   * ``synth-tiny-va``  -- baseline: a VA model, the ``synth-tiny`` model trained with ``action_only`` alone (no
                           answer segment, so no language loss), evaluated with ``action_only``.
@@ -288,7 +290,14 @@ def _synth_tiny_va() -> TrainConfig:
                                  eval_intent_source="none", qa_mode="driving")
 
 
-TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-ego": _synth_tiny_ego,
+def _synth_tiny_nointent() -> TrainConfig:
+    # The paper's no-intent baseline: synth-tiny's recipe, data and schedule with the synth-tiny-nointent model
+    # (its action head never sees an intent), evaluated unconditionally.
+    return _synth_tiny().replace(name="synth-tiny-nointent", model="synth-tiny-nointent", eval_intent_source="none")
+
+
+TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-nointent": _synth_tiny_nointent,
+                 "synth-tiny-ego": _synth_tiny_ego,
                  "synth-tiny-va": _synth_tiny_va, "wod-qwen3vl-2b": _wod_qwen3vl_2b}
 
 

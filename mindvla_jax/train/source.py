@@ -22,7 +22,7 @@ from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, NUM_RATERS, SAMPLE_FIE
 # The fields the train step reads (the rest of a pipeline batch -- camera calibrations, string metadata --
 # stays on the host).
 TRAIN_KEYS = ("images", "past_states", "future_xy", "future_vel", "has_future_vel", "has_future", "intent",
-              "question_ids", "question_mask", "answer_ids", "answer_mask", "pose", "time", "valid", "reset")
+              "intent20", "question_ids", "question_mask", "answer_ids", "answer_mask", "pose", "time", "valid", "reset")
 # ``reset`` [B] bool is per window, not per frame: the row starts a new sequence, so its carried memory
 # channel is emptied before the window.
 WINDOW_KEYS = ("reset",)
@@ -64,7 +64,7 @@ def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int, t
     tk = cfg.tokens
     h, wd = tk.image_size
     specials = {tk.pad_id, tk.vision_start_id, tk.vision_end_id, tk.image_pad_id, tk.answer_start_id, tk.eos_id,
-                *tk.intent_token_ids}
+                *tk.intent_token_ids, *tk.mindlabel_token_ids}
     words = np.asarray([i for i in range(cfg.text.vocab_size) if i not in specials], np.int32)
     past, fut, fut_vel, intent = _kinematic_window(rng, b, w)
     q_len = rng.integers(2, tk.question_len + 1, (b, w))
@@ -81,7 +81,7 @@ def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int, t
     answer_ids = np.where(answer_mask, answer_ids, tk.pad_id)
     times = np.broadcast_to(np.arange(w, dtype=np.float32) * 0.5, (b, w)) + np.asarray(t0, np.float32)[..., None]
     rater_xy = np.repeat(fut[:, :, None], NUM_RATERS, 2) + rng.normal(0, 0.3, (b, w, NUM_RATERS, NUM_FUTURE, 2))
-    return {
+    out = {
         "images": rng.integers(0, 256, (b, w, tk.num_views, h, wd, 3), dtype=np.uint8),
         "past_states": past,
         "future_xy": fut,
@@ -99,6 +99,15 @@ def random_windows(cfg: ModelConfig, rng: np.random.Generator, b: int, w: int, t
         "time": np.ascontiguousarray(times),
         "valid": np.ones((b, w), bool),
     }
+    # A MindLabel label on about half the rows (drawn last, so every earlier draw is as before); its token
+    # follows the WOD intent token where the answer has room (the prompt encoder's format).
+    intent20 = np.where(rng.random((b, 1)) < 0.5, rng.integers(0, max(cfg.action.mindlabel_intents, 1), (b, 1)), -1)
+    out["intent20"] = np.repeat(intent20, w, 1).astype(np.int32)
+    if tk.mindlabel_token_ids:
+        room = (a_len >= 4) & (out["intent20"] >= 0)
+        ml = np.asarray(tk.mindlabel_token_ids)[np.maximum(out["intent20"], 0)]
+        out["answer_ids"][..., 2] = np.where(room, ml, out["answer_ids"][..., 2])
+    return out
 
 
 class RandomSource(Iterator[dict]):
