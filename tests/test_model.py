@@ -199,10 +199,11 @@ def test_cached_sampling_equals_uncached(setup, ordering):
     params, _, batch, mem = setup
     rng = jax.random.PRNGKey(7)
     with jax.default_matmul_precision("highest"):
-        cached = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering=ordering, intent_source="gt",
+        source = "gt" if ordering == "vqa_first" else "none"  # action_first plans unconditionally
+        cached = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering=ordering, intent_source=source,
                                                             answer="given" if ordering == "vqa_first" else "decode"))
         naive = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering=ordering,
-                                                                 intent_source="gt"))
+                                                                 intent_source=source))
         a, n = cached(params, batch, mem, rng), naive(params, batch, mem, rng)
     scale = float(jnp.max(jnp.abs(n["action_norm"])))
     np.testing.assert_allclose(a["action_norm"], n["action_norm"], atol=1e-5 * scale)
@@ -579,7 +580,11 @@ def test_predicted_intent_without_intent_token_ids_is_an_error():
     on every frame (what the 2B preset silently did before it had ids)."""
     no_ids = CFG.replace(tokens=dataclasses.replace(CFG.tokens, intent_token_ids=()))
     batch = {"past_states": np.zeros((2, 16, 6), np.float32)}
-    predicted = jnp.zeros((2,), jnp.int32)
-    assert sampling._select_intent(CFG, batch, "predicted", predicted) is predicted
+    predicted = {"wod": jnp.zeros((2,), jnp.int32), "mindlabel": jnp.full((2,), 3, jnp.int32)}
+    assert sampling._select_intent(CFG, batch, "predicted", predicted) is predicted["wod"]
+    assert sampling._select_intent(CFG, batch, "predicted", predicted, "mindlabel") is predicted["mindlabel"]
     with pytest.raises(ValueError, match="intent_token_ids"):
         sampling._select_intent(no_ids, batch, "predicted", predicted)
+    no_ml = CFG.replace(tokens=dataclasses.replace(CFG.tokens, mindlabel_token_ids=()))
+    with pytest.raises(ValueError, match="mindlabel_token_ids"):
+        sampling._select_intent(no_ml, batch, "predicted", predicted, "mindlabel")

@@ -454,7 +454,7 @@ def plan_conditions(params, cfg: ModelConfig, batch, memory_tokens, rng, conditi
         if not 0 <= int(cls) < n:
             raise ValueError(f"plan_conditions: class {cls} is not a {vocabulary} intent (0..{n - 1}: "
                              f"{list(VOCABULARIES[vocabulary])[:n]})")
-        rows.append(int(act.class_rows(cfg, vocabulary, jnp.asarray([cls]))[0]))
+        rows.append(int(cls) + (0 if vocabulary == "wod" else cfg.action.num_intents))  # act.class_rows' layout
     b = batch["past_states"].shape[0]
     return jnp.stack([jnp.stack([
         sample(params, cfg, batch, memory_tokens, rng, ordering=ordering, intent_source="none", cfg_scale=s,
