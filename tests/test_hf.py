@@ -322,7 +322,9 @@ def test_init_resolution_takes_the_backbone_from_the_checkpoint(tmp_path):
     cfg, tc = res.config, model.config.text_config
     assert (cfg.text.intermediate_size, cfg.text.tie_word_embeddings) == (tc.intermediate_size, False)
     assert cfg.mot == preset.mot and cfg.memory == preset.memory and cfg.vision.frozen == preset.vision.frozen
-    assert cfg.tokens.intent_token_ids == (157, 158, 159) and cfg.text.vocab_size == 160  # fits: no growth
+    assert cfg.tokens.intent_token_ids == (157, 158, 159)  # the WOD intents fit the 160 rows ...
+    # ... the 20 MindLabel intents follow them and grow the table
+    assert cfg.tokens.mindlabel_token_ids == tuple(range(160, 180)) and cfg.text.vocab_size == 180
     assert (cfg.tokens.answer_start_id, cfg.tokens.eos_id, cfg.tokens.image_pad_id) == (155, 156, IMG)
     assert res.report["from_checkpoint"]["text.intermediate_size"] == [128, 96]
     with pytest.raises(hf.HFConfigError, match=r"--model.text.intermediate_size 128.*text_config.intermediate_size"):
@@ -372,14 +374,15 @@ def test_init_from_train_export_round_trip(tmp_path, capsys):
             "--train.window", "1", "--model.vision.frozen", "True"]
     assert train_cmd.cli(args + ["--init-from", path]) == 0
     record = json.loads(open(os.path.join(work, "init_from.json")).read())
-    assert record["vocab"]["model_rows"] == 163 and record["tokens"]["intent_token_ids"] == [160, 161, 162]
+    assert record["vocab"]["model_rows"] == 183 and record["tokens"]["intent_token_ids"] == [160, 161, 162]
+    assert record["tokens"]["mindlabel_token_ids"] == list(range(163, 183))  # MindLabel after the WOD intents
 
     # Step 0 against transformers, resized and mean-initialised the same way.
     first = ckpt.load_for_eval(work, step=0)
     cfg0, p0 = hf.dense_view(first.model_cfg, first.params)
     res = hfinit.resolve(C.get_model_config("tiny"), path)
     chex.assert_trees_all_close(p0, hfinit.pretrained_params(res), rtol=0, atol=0)
-    model.resize_token_embeddings(163)
+    model.resize_token_embeddings(183)
     with torch.no_grad():
         for w in (model.get_input_embeddings().weight, model.lm_head.weight):
             w[160:] = w[:160].double().mean(0).float()

@@ -168,6 +168,7 @@ def test_guidance_identities_for_the_mindlabel_vocabulary(setup):
     assert np.abs(np.asarray(batched["action_norm"][0]) - np.asarray(s1["action_norm"][0])).max() > 1e-4
 
 
+@pytest.mark.slow
 def test_plan_conditions_shapes_rows_and_scale_zero(setup):
     """The fan-out function: [I, S, B, 20, 2]; at scale 0 every condition is the unconditional plan, at scale 1
     the plan of ``intent_rows`` equals the gt source's plan on the same row."""

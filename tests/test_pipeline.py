@@ -354,12 +354,35 @@ def test_prompt_encoder(tokenizer):
     long, lm = enc.encode_answer("<|intent_left|> turn left at the intersection slow down")
     assert len(long) == TOKENS.answer_len and long[-1] == TOKENS.eos_id and lm.all()
     assert enc.decode(a) == "<|intent_right|> turn right" and enc.decode_intent(a) == 2
-    assert enc.decode([8, 12, 5, 9, 9]) == "<|intent_right|> " + tokenizer.decode([12])
+    w = tokenizer.convert_tokens_to_ids("turn")
+    assert enc.decode([8, w, 5, w, w]) == "<|intent_right|> " + tokenizer.decode([w])
     assert not enc.encode_answer(None)[1].any()
     with pytest.raises(ValueError, match="does not begin with an intent token"):
         enc.encode_answer("turn left")
     with pytest.raises(ValueError, match="disagree"):
         PromptEncoder(tokenizer, dataclasses.replace(TOKENS, intent_token_ids=(7, 6, 8)))
+
+
+def test_prompt_encoder_places_the_mindlabel_token_after_the_wod_token(tokenizer):
+    """With MindLabel ids the label sidecar's intent20 becomes the answer's second token (its NTP target is
+    the WOD token's slot); without a label (-1) it is left out, so nothing is learned about it."""
+    from mindvla_jax.config import SYNTH_MINDLABEL_TOKEN_IDS
+    from mindvla_jax.data.prompt import MINDLABEL_TOKENS
+
+    tokens = dataclasses.replace(TOKENS, mindlabel_token_ids=SYNTH_MINDLABEL_TOKEN_IDS)
+    assert tokenizer.convert_tokens_to_ids(list(MINDLABEL_TOKENS)) == list(SYNTH_MINDLABEL_TOKEN_IDS)
+    enc = PromptEncoder(tokenizer, tokens)
+    turn = tokenizer.convert_tokens_to_ids("turn")
+    a, am = enc.encode_answer("<|intent_left|> turn", intent20=12)
+    assert a.tolist() == [4, 7, 9 + 12, turn, 5, 0] and am.sum() == 5
+    assert enc.decode_intent(a) == 1 and enc.decode_mindlabel(a) == 12
+    assert enc.decode(a) == "<|intent_left|> <|mindlabel_turning_left|> turn"
+    b, _ = enc.encode_answer("<|intent_left|> turn", intent20=-1)
+    assert b.tolist() == [4, 7, turn, 5, 0, 0] and enc.decode_mindlabel(b) == -1
+    with pytest.raises(ValueError, match="not a MindLabel class"):
+        enc.encode_answer("<|intent_left|> turn", intent20=20)
+    with pytest.raises(ValueError, match="mindlabel_token_ids"):
+        PromptEncoder(tokenizer, dataclasses.replace(tokens, mindlabel_token_ids=tuple(range(10, 30))))
 
 
 # ------------------------------------------------------------------------------------ labels and submissions
