@@ -128,7 +128,7 @@ def _tokenizer_for(tokens, out_dir):
 
     fixed = dict(zip(SPECIAL_TOKENS, (tokens.pad_id, tokens.vision_start_id, tokens.vision_end_id,
                                       tokens.image_pad_id, tokens.answer_start_id, tokens.eos_id,
-                                      *tokens.intent_token_ids)))
+                                      *tokens.intent_token_ids, *tokens.mindlabel_token_ids)))
     free = iter(i for i in range(CFG.text.vocab_size) if i not in fixed.values())
     vocab = {**fixed, "<|unk|>": next(free), **{w: next(free) for w in dict.fromkeys(WORDS)}}
     tok = Tokenizer(models.WordLevel(vocab, unk_token="<|unk|>"))
