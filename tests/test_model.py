@@ -218,9 +218,13 @@ def test_decoded_answer_then_actions_equal_full_recompute(setup):
     with jax.default_matmul_precision("highest"):
         a = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="vqa_first",
                                                        intent_source="predicted"))(params, batch, mem, rng)
-        b2 = dict(batch, answer_ids=np.asarray(a["answer_ids"]), answer_mask=np.asarray(a["answer_mask"]))
+        # the naive sampler conditions on the row the decoded token selected (as a WOD label: row + 1, or 0 =
+        # unknown for the unconditional row); its own "predicted" would re-predict from logits instead
+        row = np.asarray(a["intent"])
+        b2 = dict(batch, answer_ids=np.asarray(a["answer_ids"]), answer_mask=np.asarray(a["answer_mask"]),
+                  intent=np.where(row < CFG.action.num_intents, row + 1, 0).astype(np.int32))
         n = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering="vqa_first",
-                                                             intent_source="predicted"))(params, b2, mem, rng)
+                                                             intent_source="gt"))(params, b2, mem, rng)
         # greedy decoding reproduces itself: each decoded token is the argmax of the recomputed logits
         out = jax.jit(lambda p, b, m: M.frame_forward(p, CFG, b, m, "vqa_only"))(params, b2, mem)
     am = np.asarray(a["answer_mask"])
