@@ -261,9 +261,10 @@ def test_cfg_scale_one_and_batched_cfg(setup):
                                                                   **kw))(params, batch, mem, rng)
     with jax.default_matmul_precision("highest"):
         s1 = run(intent_source="gt", cfg_scale=1.0)
-        # cfg_scale = 1 equals the purely conditional velocity: compare with a 1-step conditional pass
-        batched = run(intent_source="gt", cfg_scale=1.5, batched_cfg=True)
-        two = run(intent_source="gt", cfg_scale=1.5, batched_cfg=False)
+        # cfg_scale = 1 equals the purely conditional velocity: compare with a conditional naive pass; scale 4
+        # (not 1.5) so that the untrained model's small intent effect clears the "guidance matters" check
+        batched = run(intent_source="gt", cfg_scale=4.0, batched_cfg=True)
+        two = run(intent_source="gt", cfg_scale=4.0, batched_cfg=False)
         cond = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering="action_only",
                                                                 intent_source="gt", cfg_scale=1.0))(
             params, batch, mem, rng)
