@@ -15,7 +15,7 @@ from _wod_fixtures import make_sequence, tiny_tokenizer
 from test_memory import make_model_window
 from mindvla_jax import memory as mem
 from mindvla_jax import streaming
-from mindvla_jax.config import DataConfig, get_model_config
+from mindvla_jax.config import SYNTH_MINDLABEL_TOKEN_IDS, DataConfig, get_model_config
 from mindvla_jax.data import wod
 from mindvla_jax.data.prompt import PromptEncoder
 from mindvla_jax.data.streams import StreamSchedule, WindowIndex
@@ -246,7 +246,8 @@ def test_stream_source_follows_sequences_and_resumes(shards, tmp_path):
     """Rows read consecutive frames ``frame_step_s`` apart of one sequence (times increase by the step
     across windows), ``reset`` marks a new sequence, and a restored state yields the same batches."""
     cfg = CFG.replace(tokens=dataclasses.replace(CFG.tokens, vision_start_id=1, vision_end_id=2, image_pad_id=3,
-                                                 answer_start_id=4, eos_id=5, pad_id=0, intent_token_ids=(6, 7, 8)))
+                                                 answer_start_id=4, eos_id=5, pad_id=0, intent_token_ids=(6, 7, 8),
+                                                 mindlabel_token_ids=SYNTH_MINDLABEL_TOKEN_IDS))
     enc = PromptEncoder(tiny_tokenizer(tmp_path), cfg.tokens)
     data_cfg = DataConfig(window=2, stride=2, frame_step_s=0.5, batch_size=2, seed=1, cameras=("FRONT",))
     assert WindowIndex(shards, frame_step_s=0.5).frame_step == 5
