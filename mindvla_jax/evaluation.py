@@ -229,6 +229,8 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
                 rec["answer_pred"] = np.asarray([prompt_encoder.decode(r[m]) if prompt_encoder else ""
                                                  for r, m in zip(ids, am)], dtype=object)
                 rec["intent_pred_token"] = ids[:, 1]
+                if ids.shape[1] > 2:  # the MindLabel token, where the model emits one after the WOD token
+                    rec["intent20_pred_token"] = ids[:, 2]
             for k, v in rec.items():
                 rows.setdefault(k, []).append(v)
     frames = {k: np.concatenate(v) for k, v in rows.items()}
@@ -244,16 +246,21 @@ MODEL_ROW = "MindVLA-U1 (ours)"
 # identity (names, sequences, clusters, probes) and the predictions; never the images.
 FRAME_FIELDS = ("frame_name", "sequence_id", "frame_index", "cluster", "probes", "probe_known", "past_states",
                 "future_xy", "has_future", "rater_xy", "rater_scores", "pose", "time", "intent", "question",
-                "answer", "pred_xy", "intent_used", "answer_pred", "intent_pred")
+                "answer", "pred_xy", "intent_used", "answer_pred", "intent_pred", "intent20", "intent20_pred")
 
 
 def with_intent_classes(frames: dict, cfg: ModelConfig) -> dict:
     """``intent_pred`` (WOD intent 1..3, 0 where the decoded token is no intent token) from the decoded
-    ``intent_pred_token``, so that a saved frames file is scored without the model config."""
+    ``intent_pred_token``, and ``intent20_pred`` (MindLabel class, -1 none) from ``intent20_pred_token``, so
+    that a saved frames file is scored without the model config (``intent20`` beside it is the label)."""
     if "intent_pred" in frames or "intent_pred_token" not in frames:
         return frames
     inv = {tid: cls for cls, tid in enumerate(cfg.tokens.intent_token_ids)}
-    return {**frames, "intent_pred": np.asarray([inv.get(int(t), -1) for t in frames["intent_pred_token"]]) + 1}
+    out = {**frames, "intent_pred": np.asarray([inv.get(int(t), -1) for t in frames["intent_pred_token"]]) + 1}
+    if "intent20_pred_token" in frames:  # MindLabel class of the answer's second token, -1 where it is none
+        inv20 = {tid: cls for cls, tid in enumerate(cfg.tokens.mindlabel_token_ids)}
+        out["intent20_pred"] = np.asarray([inv20.get(int(t), -1) for t in frames["intent20_pred_token"]], np.int32)
+    return out
 
 
 def metric_inputs(frames: dict, probe_names=(), *, baseline: str | None = None) -> dict:

@@ -189,3 +189,17 @@ def test_plan_conditions_shapes_rows_and_scale_zero(setup):
         sampling.plan_conditions(params, CFG, batch, mem, jax.random.PRNGKey(0), [("mindlabel", 20)])
     with pytest.raises(ValueError, match="action_first"):
         sampling.plan_conditions(params, CFG, batch, mem, jax.random.PRNGKey(0), conds, ordering="action_first")
+
+
+def test_eval_frames_carry_the_decoded_mindlabel_class():
+    """``mindvla eval`` keeps the answer's second token as ``intent20_pred`` (beside the ``intent20`` label),
+    so the MindLabel prediction of any ordering can be scored from the saved frames."""
+    from mindvla_jax import evaluation
+
+    tk = CFG.tokens
+    frames = {"intent_pred_token": np.array([tk.intent_token_ids[1], 3]),
+              "intent20_pred_token": np.array([tk.mindlabel_token_ids[7], tk.intent_token_ids[0]])}
+    out = evaluation.with_intent_classes(frames, CFG)
+    np.testing.assert_array_equal(out["intent_pred"], [2, 0])
+    np.testing.assert_array_equal(out["intent20_pred"], [7, -1])
+    assert {"intent20", "intent20_pred"} <= set(evaluation.FRAME_FIELDS)
