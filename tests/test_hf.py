@@ -444,4 +444,5 @@ def test_init_from_qwen3vl_2b_resolves_to_the_2b_preset(tmp_path):
     res = hfinit.resolve(preset, str(tmp_path))
     assert res.report["from_checkpoint"] == {} and res.report["vocab"]["model_rows"] == 151936
     assert res.config.tokens.intent_token_ids == C.QWEN3VL_INTENT_TOKEN_IDS
+    assert res.config.tokens.mindlabel_token_ids == C.QWEN3VL_MINDLABEL_TOKEN_IDS == tuple(range(151672, 151692))
     assert res.config == preset
