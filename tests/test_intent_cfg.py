@@ -77,7 +77,8 @@ def test_each_source_maps_to_the_right_row_for_both_vocabularies():
     # predicted: the model's own tokens, read in each vocabulary (a non-intent token: unconditional)
     wod_tok = jnp.array([CFG.tokens.intent_token_ids[2], 50])
     ml_tok = jnp.array([CFG.tokens.mindlabel_token_ids[19], CFG.tokens.intent_token_ids[0]])
-    pred = {"wod": sampling._intent_from_tokens(CFG, wod_tok), "mindlabel": sampling._mindlabel_from_tokens(CFG, ml_tok)}
+    pred = {"wod": sampling._intent_from_tokens(CFG, wod_tok),
+            "mindlabel": sampling._mindlabel_from_tokens(CFG, ml_tok)}
     np.testing.assert_array_equal(sel("predicted", "wod", pred), [2, UNCOND])
     np.testing.assert_array_equal(sel("predicted", "mindlabel", pred), [22, UNCOND])
     with pytest.raises(ValueError, match="intent20"):

@@ -6,9 +6,9 @@ into ids): the model places the vision tokens of each view (``<|vision_start|>``
 ``[answer_start, intent token, answer words..., eos]``. :func:`token_config` fills the TokenConfig ids from a
 Qwen3-VL tokenizer: answer start and eos are ``<|im_start|>`` and ``<|im_end|>``, padding is ``<|endoftext|>``,
 and the intent tokens (the WOD ``<|intent_straight|>``..., then the 20 MindLabel ``<|mindlabel_cruising|>``...,
-so the WOD ids stay 151669..151671 and the MindLabel ones follow) are added as special tokens (Qwen's embedding table has spare
-rows beyond the tokenizer's vocabulary, so no resize is needed for the released checkpoints;
-:mod:`mindvla_jax.hf.init` grows the table when a tokenizer has no room).
+so the WOD ids stay 151669..151671 and the MindLabel ones follow) are added as special tokens (Qwen's
+embedding table has spare rows beyond the tokenizer's vocabulary, so no resize is needed for the released
+checkpoints; :mod:`mindvla_jax.hf.init` grows the table when a tokenizer has no room).
 
 :func:`chat_prompt` builds the stock Qwen chat prompt with images expanded exactly as ``Qwen3VLProcessor``
 expands them, for zero-shot use of a pretrained checkpoint.

@@ -22,7 +22,8 @@ from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, NUM_RATERS, SAMPLE_FIE
 # The fields the train step reads (the rest of a pipeline batch -- camera calibrations, string metadata --
 # stays on the host).
 TRAIN_KEYS = ("images", "past_states", "future_xy", "future_vel", "has_future_vel", "has_future", "intent",
-              "intent20", "question_ids", "question_mask", "answer_ids", "answer_mask", "pose", "time", "valid", "reset")
+              "intent20", "question_ids", "question_mask", "answer_ids", "answer_mask", "pose", "time", "valid",
+              "reset")
 # ``reset`` [B] bool is per window, not per frame: the row starts a new sequence, so its carried memory
 # channel is emptied before the window.
 WINDOW_KEYS = ("reset",)
