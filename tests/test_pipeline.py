@@ -376,7 +376,7 @@ def test_prompt_encoder_places_the_mindlabel_token_after_the_wod_token(tokenizer
     a, am = enc.encode_answer("<|intent_left|> turn", intent20=12)
     assert a.tolist() == [4, 7, 9 + 12, turn, 5, 0] and am.sum() == 5
     assert enc.decode_intent(a) == 1 and enc.decode_mindlabel(a) == 12
-    assert enc.decode(a) == "<|intent_left|> <|mindlabel_turning_left|> turn"
+    assert enc.decode(a) == "<|intent_left|> turn"  # the text keeps the sidecar's answer format
     b, _ = enc.encode_answer("<|intent_left|> turn", intent20=-1)
     assert b.tolist() == [4, 7, turn, 5, 0, 0] and enc.decode_mindlabel(b) == -1
     with pytest.raises(ValueError, match="not a MindLabel class"):

@@ -153,7 +153,9 @@ class PromptEncoder:
     def decode(self, ids) -> str:
         """Generated answer ids -> text in the answer format (``"<|intent_left|> turn left"``).
 
-        A leading answer-start is dropped, decoding stops at the first eos, and pad ids are skipped.
+        A leading answer-start is dropped, decoding stops at the first eos, and pad ids are skipped. The
+        MindLabel token after the WOD token is left out: the text is the sidecar's answer format (what BLEU,
+        ROUGE and a reader see), and :meth:`decode_mindlabel` returns that class.
         """
         ids = [int(i) for i in np.asarray(ids).reshape(-1)]
         if ids and ids[0] == self.tokens.answer_start_id:
@@ -165,8 +167,7 @@ class PromptEncoder:
         if ids and ids[0] in self.intent_ids:
             prefix = INTENT_TOKENS[self.intent_ids.index(ids[0])]
             ids = ids[1:]
-        if ids and ids[0] in self.mindlabel_ids:
-            prefix += " " + MINDLABEL_TOKENS[self.mindlabel_ids.index(ids[0])]
+        if ids and ids[0] in self.mindlabel_ids:  # a label token, not answer text (see decode_mindlabel)
             ids = ids[1:]
         text = self.tokenizer.decode(ids, skip_special_tokens=True).strip() if ids else ""
         return f"{prefix} {text}".strip()
