@@ -433,7 +433,9 @@ def _synth_tiny() -> ModelConfig:
     # All 8 WOD cameras at 32 x 48 (6 merged tokens a view, 64 vision tokens): 1.26x the matmul FLOPs of the
     # former 3 views at 48 x 64 (9.5 vs 7.6 GFLOP a step, jaxpr count), where 8 views at 48 x 64 cost 2.05x
     # and would not fit the main job's 20 minutes (docs/training.md, "Main job budget").
-    tokens = TokenConfig(num_views=8, image_size=(32, 48), question_len=16, answer_len=12,
+    # 13 answer slots: answer start, WOD intent, MindLabel intent, up to 9 words, eos. With 12 the MindLabel
+    # token cut the last word of 89 of 4800 sidecar answers (3 generated train sequences); with 13 none.
+    tokens = TokenConfig(num_views=8, image_size=(32, 48), question_len=16, answer_len=13,
                          vision_start_id=1, vision_end_id=2, image_pad_id=3, answer_start_id=4, eos_id=5,
                          pad_id=0, intent_token_ids=(6, 7, 8), mindlabel_token_ids=SYNTH_MINDLABEL_TOKEN_IDS)
     return ModelConfig(
