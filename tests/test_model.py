@@ -71,7 +71,7 @@ def test_prefix_unchanged_by_actions_and_later_answer_tokens(setup):
         for other in (o_act, o_ans):
             np.testing.assert_allclose(np.asarray(o1[ordering]["hidden"])[:, pre][v],
                                        np.asarray(other[ordering]["hidden"])[:, pre][v], atol=1e-6, err_msg=ordering)
-        if "A" in lay.segment:
+        if "R" in lay.segment:
             # answer slots 0..2 see only answer tokens 0..2, which did not change
             np.testing.assert_allclose(o1[ordering]["logits"][:, :3], o_ans[ordering]["logits"][:, :3], atol=1e-5,
                                        err_msg=ordering)
@@ -87,9 +87,9 @@ def test_prefix_unchanged_by_actions_and_later_answer_tokens(setup):
 
 def test_action_only_removes_answer_tokens():
     lay_fast, lay_slow = tokens.build_layout(CFG, "action_only"), tokens.build_layout(CFG, "vqa_first")
-    assert "A" not in lay_fast.segment
+    assert "R" not in lay_fast.segment
     assert lay_slow.length - lay_fast.length == CFG.tokens.answer_len
-    assert not (lay_fast.roles == masks.ROLE["A"]).any()
+    assert not (lay_fast.roles == masks.ROLE["R"]).any()
 
 
 @settings(max_examples=25, deadline=None)
@@ -102,7 +102,7 @@ def test_mask_rules(ordering, nq, na):
     m = np.asarray(masks.attention_mask(lay.blocks, lay.blocks, valid, valid))[0]
     roles = lay.roles
     masks.check_no_prefix_sees_action(m, roles)
-    x = roles == masks.ROLE["X"]
+    x = roles == masks.ROLE["A"]
     v = np.asarray(valid[0])
     if x.any():
         # action tokens see each other (bidirectional) and every valid token before them
@@ -136,7 +136,7 @@ def test_positions_ignore_padding():
     qa = np.ones((1, CFG.tokens.question_len), bool)
     qb = qa.copy(); qb[0, 4:] = False
     pa = np.asarray(tokens.positions(lay, tokens.token_valid(lay, jnp.asarray(qb), None, 1)))
-    x = lay.slots("X")
+    x = lay.slots("A")
     # the first action position is the count of valid tokens before it (with the image extents)
     pb = np.asarray(tokens.positions(lay, tokens.token_valid(lay, jnp.asarray(qa), None, 1)))
     assert (pb[:, 0, x] - pa[:, 0, x] == 2).all()
@@ -148,7 +148,7 @@ def test_mask_printer():
     valid = jnp.ones((1, lay.length), bool)
     out = masks.render_mask(masks.attention_mask(lay.blocks, lay.blocks, valid), lay.roles)
     lines = out.splitlines()
-    assert lines[0].strip().startswith("MMMM") and "X" in lines[0]
+    assert lines[0].strip().startswith("MMMM") and "A" in lines[0] and "R" in lines[0]
     assert lines[1].split()[0] == "M" and lines[1].split()[1].startswith("#.")
 
 
@@ -199,10 +199,11 @@ def test_cached_sampling_equals_uncached(setup, ordering):
     params, _, batch, mem = setup
     rng = jax.random.PRNGKey(7)
     with jax.default_matmul_precision("highest"):
-        cached = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering=ordering, intent_source="gt",
+        source = "gt" if ordering == "vqa_first" else "none"  # action_first plans unconditionally
+        cached = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering=ordering, intent_source=source,
                                                             answer="given" if ordering == "vqa_first" else "decode"))
         naive = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering=ordering,
-                                                                 intent_source="gt"))
+                                                                 intent_source=source))
         a, n = cached(params, batch, mem, rng), naive(params, batch, mem, rng)
     scale = float(jnp.max(jnp.abs(n["action_norm"])))
     np.testing.assert_allclose(a["action_norm"], n["action_norm"], atol=1e-5 * scale)
@@ -217,9 +218,13 @@ def test_decoded_answer_then_actions_equal_full_recompute(setup):
     with jax.default_matmul_precision("highest"):
         a = jax.jit(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="vqa_first",
                                                        intent_source="predicted"))(params, batch, mem, rng)
-        b2 = dict(batch, answer_ids=np.asarray(a["answer_ids"]), answer_mask=np.asarray(a["answer_mask"]))
+        # the naive sampler conditions on the row the decoded token selected (as a WOD label: row + 1, or 0 =
+        # unknown for the unconditional row); its own "predicted" would re-predict from logits instead
+        row = np.asarray(a["intent"])
+        b2 = dict(batch, answer_ids=np.asarray(a["answer_ids"]), answer_mask=np.asarray(a["answer_mask"]),
+                  intent=np.where(row < CFG.action.num_intents, row + 1, 0).astype(np.int32))
         n = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering="vqa_first",
-                                                             intent_source="predicted"))(params, b2, mem, rng)
+                                                             intent_source="gt"))(params, b2, mem, rng)
         # greedy decoding reproduces itself: each decoded token is the argmax of the recomputed logits
         out = jax.jit(lambda p, b, m: M.frame_forward(p, CFG, b, m, "vqa_only"))(params, b2, mem)
     am = np.asarray(a["answer_mask"])
@@ -256,9 +261,10 @@ def test_cfg_scale_one_and_batched_cfg(setup):
                                                                   **kw))(params, batch, mem, rng)
     with jax.default_matmul_precision("highest"):
         s1 = run(intent_source="gt", cfg_scale=1.0)
-        # cfg_scale = 1 equals the purely conditional velocity: compare with a 1-step conditional pass
-        batched = run(intent_source="gt", cfg_scale=1.5, batched_cfg=True)
-        two = run(intent_source="gt", cfg_scale=1.5, batched_cfg=False)
+        # cfg_scale = 1 equals the purely conditional velocity: compare with a conditional naive pass; scale 4
+        # (not 1.5) so that the untrained model's small intent effect clears the "guidance matters" check
+        batched = run(intent_source="gt", cfg_scale=4.0, batched_cfg=True)
+        two = run(intent_source="gt", cfg_scale=4.0, batched_cfg=False)
         cond = jax.jit(lambda p, b, m, r: sampling.sample_naive(p, CFG, b, m, r, ordering="action_only",
                                                                 intent_source="gt", cfg_scale=1.0))(
             params, batch, mem, rng)
@@ -302,7 +308,7 @@ def test_batched_cfg_reads_the_prefix_cache_at_batch_size(setup):
     rows than the batch (copying the cache once per branch would give [2B, S, nkv, d] arrays)."""
     params, _, batch, mem = setup
     lay = tokens.build_layout(CFG, "action_only")
-    s = lay.segment["X"][0]
+    s = lay.segment["A"][0]
     tail = (CFG.text.num_kv_heads, CFG.text.head_dim)
     jaxpr = jax.make_jaxpr(lambda p, b, m, r: sampling.sample(p, CFG, b, m, r, ordering="action_only",
                                                               intent_source="gt", cfg_scale=1.5))(
@@ -579,7 +585,11 @@ def test_predicted_intent_without_intent_token_ids_is_an_error():
     on every frame (what the 2B preset silently did before it had ids)."""
     no_ids = CFG.replace(tokens=dataclasses.replace(CFG.tokens, intent_token_ids=()))
     batch = {"past_states": np.zeros((2, 16, 6), np.float32)}
-    predicted = jnp.zeros((2,), jnp.int32)
-    assert sampling._select_intent(CFG, batch, "predicted", predicted) is predicted
+    predicted = {"wod": jnp.zeros((2,), jnp.int32), "mindlabel": jnp.full((2,), 3, jnp.int32)}
+    assert sampling._select_intent(CFG, batch, "predicted", predicted) is predicted["wod"]
+    assert sampling._select_intent(CFG, batch, "predicted", predicted, "mindlabel") is predicted["mindlabel"]
     with pytest.raises(ValueError, match="intent_token_ids"):
         sampling._select_intent(no_ids, batch, "predicted", predicted)
+    no_ml = CFG.replace(tokens=dataclasses.replace(CFG.tokens, mindlabel_token_ids=()))
+    with pytest.raises(ValueError, match="mindlabel_token_ids"):
+        sampling._select_intent(no_ml, batch, "predicted", predicted, "mindlabel")
