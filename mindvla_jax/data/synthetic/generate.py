@@ -34,7 +34,7 @@ ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
 # half-widths unchanged), so an interval shrinks with the number of sequences, not with rated frames.
 # Bumped whenever the world, the raters or the probes change what a seed generates, so that a cache written
 # by an older generator is regenerated rather than silently trained on (mindvla_jax.train.data).
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 DEFAULT_SEQUENCES = {"train": 24, "val": 288, "test": 288}
 DEFAULT_FRAMES = {"train": 200, "val": 100, "test": 100}
 DEFAULT_RATED_EVERY = {"train": 10, "val": 10, "test": 10}
