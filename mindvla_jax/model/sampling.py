@@ -273,7 +273,7 @@ def _answer_logits_fn(p, cfg, layout, cache, valid, pos):
 def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = "vqa_first",
            intent_source: str = "predicted", cfg_scale: float | None = None, steps: int | None = None,
            temperature: float = 0.0, answer: str = "decode", max_answer_len: int | None = None,
-           batched_cfg: bool = True, vocabulary: str = "wod", intent_rows=None):
+           batched_cfg: bool = True, vocabulary: str = "wod", intent_rows=None, fanout=None):
     """Cached sampling. Returns a dict with ``action`` [B, N, 6] (raw units), ``trajectory`` [B, N, 2],
     ``intent`` [B] (the embedding row used, :mod:`mindvla_jax.model.action`; ``act.uncond_row`` =
     unconditional) and, with an answer, ``answer_ids`` / ``answer_mask`` [B, La]. ``answer="given"`` embeds
@@ -285,7 +285,15 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
     ``vocabulary`` ('wod', the deployed path, or 'mindlabel') is the vocabulary ``intent_source`` is read in.
     ``intent_rows`` [B] (embedding rows) overrides the source: the fan-out plans under chosen intents that way.
     ``action_first`` plans unconditionally whatever is asked (:func:`act.conditioning_rows`: its answer reads
-    the action tokens), so there any source but ``none`` is an error."""
+    the action tokens), so there any source but ``none`` is an error.
+
+    ``fanout`` = (rows [I], scales [S]) adds ``fanout_trajectory`` [I, S, B, N, 2]: the plan under every
+    (embedding row, guidance scale) pair from the same prefix (memory, vision, question and, in ``vqa_first``,
+    the decoded answer: computed once) and the same noise, so the plans differ only by their condition.
+    One Euler body is traced for all pairs (``lax.map``), whatever I x S."""
+    if fanout is not None and ordering not in FANOUT_ORDERINGS:
+        raise ValueError(f"fanout: ordering must be one of {FANOUT_ORDERINGS} (action_first plans "
+                         f"unconditionally, vqa_only has no action), got {ordering!r}")
     if ordering == "action_first" and intent_source != "none" and intent_rows is None:
         raise ValueError(f"ordering 'action_first' plans unconditionally (its answer reads the action tokens, "
                          f"so a conditioning intent would leak into it); intent_source must be 'none', got "
@@ -357,6 +365,18 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
     x0 = _euler(v_fn, noise, steps)
     raw = act.denormalize(stats, x0)
     out.update(action=raw, trajectory=act.trajectory(raw), intent=cls, action_norm=x0)
+    if fanout is not None:
+        f_rows, f_scales = (jnp.asarray(a) for a in fanout)
+        n_i, n_s = f_rows.shape[0], f_scales.shape[0]
+
+        def plan(pair):
+            row, scale = pair
+            c = jnp.full((b,), row, jnp.int32)
+            vf = lambda x, t: _guided(v_branches, x, t, c, act.uncond_row(cfg), scale, True, batched_cfg)
+            return act.trajectory(act.denormalize(stats, _euler(vf, noise, steps)))
+
+        pairs = (jnp.repeat(f_rows.astype(jnp.int32), n_s), jnp.tile(f_scales.astype(jnp.float32), n_i))
+        out["fanout_trajectory"] = jax.lax.map(plan, pairs).reshape(n_i, n_s, b, n, 2)
     if ordering == "action_first":
         # Cache the clean trajectory's action tokens (t = 0), then decode the commentary after them.
         _, kv = _action_pass(p, cfg, layout, cache, valid, pos, x0[None], jnp.zeros((1, b), jnp.float32), cls[None])
@@ -439,7 +459,8 @@ def plan_conditions(params, cfg: ModelConfig, batch, memory_tokens, rng, conditi
     :data:`mindvla_jax.data.intents.VOCABULARIES` (or a name in it); class None is the unconditional row.
     ``ordering``: ``action_only`` (no answer) or ``vqa_first`` (the answer decoded by the model first, then
     the action forced onto each condition). At scale s the velocity is v_u + s (v_c - v_u): s = 0 is the
-    unconditional plan for every condition, s = 1 the conditional one."""
+    unconditional plan for every condition, s = 1 the conditional one. The prefix (and a decoded answer) is
+    computed once for all plans (``sample(..., fanout=...)``)."""
     if ordering not in FANOUT_ORDERINGS:
         raise ValueError(f"plan_conditions: ordering must be one of {FANOUT_ORDERINGS} (action_first plans "
                          f"unconditionally, vqa_only has no action), got {ordering!r}")
@@ -455,11 +476,9 @@ def plan_conditions(params, cfg: ModelConfig, batch, memory_tokens, rng, conditi
             raise ValueError(f"plan_conditions: class {cls} is not a {vocabulary} intent (0..{n - 1}: "
                              f"{list(VOCABULARIES[vocabulary])[:n]})")
         rows.append(int(cls) + (0 if vocabulary == "wod" else cfg.action.num_intents))  # act.class_rows' layout
-    b = batch["past_states"].shape[0]
-    return jnp.stack([jnp.stack([
-        sample(params, cfg, batch, memory_tokens, rng, ordering=ordering, intent_source="none", cfg_scale=s,
-               steps=steps, intent_rows=jnp.full((b,), r, jnp.int32))["trajectory"] for s in scales])
-        for r in rows])
+    out = sample(params, cfg, batch, memory_tokens, rng, ordering=ordering, intent_source="none", steps=steps,
+                 fanout=(jnp.asarray(rows, jnp.int32), jnp.asarray(scales, jnp.float32)))
+    return out["fanout_trajectory"]
 
 
 def intent_fanout(params, cfg: ModelConfig, batch, memory_tokens, rng, scales=(0.0, 1.0, 1.5, 3.0),
