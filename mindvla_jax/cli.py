@@ -14,6 +14,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("mindvla_jax.commands.eval", "evaluate a trained work directory: RFS, ADE, language, intent"),
     "compare": ("mindvla_jax.commands.compare",
                 "paired differences of runs (work directories, baseline:NAME) on the same frames, with intervals"),
+    "fanout": ("mindvla_jax.commands.fanout",
+               "Intent-CFG fan-out: plan frames under every intent of both vocabularies, adherence and spread"),
     "submit": ("mindvla_jax.commands.submit", "predict every frame of a split, write and verify a WOD-E2E submission"),
     "data": ("mindvla_jax.commands.data",
              "synthetic data (`data synth`), frame inspection (`data inspect`), statistics (`data stats`)"),

@@ -239,6 +239,108 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     return {k: v[order] for k, v in frames.items()}
 
 
+# ------------------------------------------------------------------------------------- Intent-CFG fan-out
+FANOUT_SCALES = (0.0, 1.0, 1.5, 3.0)
+
+
+def fanout_frames(frames: dict, probe_names, spec: str = "probe:intent", max_frames: int = 6) -> np.ndarray:
+    """Indices into :func:`read_frames`' arrays of the frames a fan-out plans.
+
+    ``spec``: ``probe:NAME`` (frames carrying that probe: one per sequence, the middle of its probe frames, so
+    the picks span scenes rather than neighbouring frames of one), ``rated`` (rated frames, one per sequence)
+    or comma-separated frame names (all of them, in that order). At most ``max_frames`` for the first two."""
+    names = np.asarray(frames["frame_name"]).astype(str)
+    if spec.startswith("probe:") or spec == "rated":
+        if spec == "rated":
+            mask = np.asarray(frames["rater_scores"])[:, 0] >= 0
+        else:
+            probe = spec[len("probe:"):]
+            if probe not in list(probe_names):
+                raise ValueError(f"fanout: no probe {probe!r} in this data (probes: {list(probe_names)})")
+            mask = np.asarray(frames["probes"])[:, list(probe_names).index(probe)].astype(bool)
+        seq = np.asarray(frames["sequence_id"]).astype(str)
+        picks = []
+        for sid in dict.fromkeys(seq[mask]):
+            idx = np.nonzero(mask & (seq == sid))[0]
+            picks.append(int(idx[len(idx) // 2]))
+            if len(picks) == max_frames:
+                break
+        if not picks:
+            raise ValueError(f"fanout: no frame matches {spec!r}")
+        return np.asarray(picks)
+    wanted = [n.strip() for n in spec.split(",") if n.strip()]
+    where = {n: i for i, n in enumerate(names)}
+    missing = [n for n in wanted if n not in where]
+    if missing:
+        raise ValueError(f"fanout: frame(s) {missing[:5]} not in the split (first frames: {names[:3].tolist()})")
+    return np.asarray([where[n] for n in wanted])
+
+
+def fanout(params, cfg: ModelConfig, source, frame_names, rows, scales=FANOUT_SCALES, *, ordering="action_only",
+           steps=None, seed=0, data_cfg: DataConfig | None = None, prompt_encoder=None) -> dict:
+    """Plan each frame of ``frame_names`` under every embedding row of ``rows`` and guidance scale of
+    ``scales``, each frame streamed with its memory as :func:`predict` streams it (from the first frame of its
+    evaluation stream, at the trained frame spacing) so a memory-dependent intent is planned with its cue.
+
+    Rows are padded at the front (invalid frames neither read nor write the channel), so every target frame
+    is the last of its row and one batch shape serves all. The frames before the target run the deployed
+    step of ``ordering`` with its default intent source; the target runs
+    ``sampling.sample(..., fanout=(rows, scales))`` (one prefix, one noise for all plans).
+    Returns ``trajectory`` [R, S, F, N, 2] (ego frame, metres), ``deployed`` [F, N, 2] (the plan under the
+    deployed settings), the targets' ``images`` [F, V, H, W, 3] and their per-frame fields (past, future,
+    intents, identity)."""
+    data_cfg = data_cfg or DataConfig()
+    settings = resolve_settings(cfg, ordering)
+    index = source.index
+    where = {}
+    for q, seq in enumerate(index.sequences):
+        for i, n in enumerate(seq.names):
+            where[n] = (q, i)
+    targets = []
+    for n in frame_names:
+        if n not in where:
+            raise ValueError(f"fanout: frame {n!r} is not in the data")
+        q, p = where[n]
+        a = next(int(r0) for r0, r1 in np.asarray(index.sequences[q].runs) if r0 <= p < r1)
+        fs = index.frame_step
+        targets.append((q, np.arange(a + (p - a) % fs, p + 1, fs)))
+    length = max(len(pos) for _, pos in targets)
+    cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
+    decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
+    prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+    step = make_stream_step(cfg, ordering, settings["intent_source"], settings["cfg_scale"], settings["euler_steps"])
+    plan = streaming.make_fanout_step(cfg, ordering, rows, scales, steps or settings["euler_steps"])
+    rng = jax.random.PRNGKey(seed)
+    bs = 8
+    got: dict[str, list] = {}
+    for lo in range(0, len(targets), bs):
+        chunk = targets[lo:lo + bs]
+        n_real = len(chunk)
+        chunk = chunk + [chunk[-1]] * (bs - n_real)
+        rows_in = [prompt.random_map(decode.map(source.window_at(q, np.concatenate(
+            [np.full(length - len(pos), -1), pos]))), np.random.default_rng([seed, q, int(pos[-1])]))
+            for q, pos in chunk]
+        batch = {k: np.stack([r[k] for r in rows_in]) for k in rows_in[0]}
+        channel = empty_channel(cfg, bs)
+        for i in range(length - 1):
+            frame = {k: jnp.asarray(batch[k][:, i]) for k in MODEL_KEYS if k in batch}
+            rng, key = jax.random.split(rng)
+            channel, _ = step(params, channel, frame, key)
+        frame = {k: jnp.asarray(batch[k][:, -1]) for k in MODEL_KEYS if k in batch}
+        M.check_batch(cfg, frame)
+        rng, key = jax.random.split(rng)
+        traj, deployed = plan(params, channel, frame, key)
+        got.setdefault("trajectory", []).append(np.asarray(traj)[:, :, :n_real])
+        got.setdefault("deployed", []).append(np.asarray(deployed)[:n_real])
+        for k in ("images", "past_states", "future_xy", "has_future", "intent", "intent20", "frame_name",
+                  "sequence_id", "cluster", "frame_index"):
+            if k in batch:
+                got.setdefault(k, []).append(np.asarray(batch[k][:n_real, -1]))
+    out = {k: np.concatenate(v, axis=2 if k == "trajectory" else 0) for k, v in got.items()}
+    out["scales"] = np.asarray(scales, np.float32)
+    return out
+
+
 # --------------------------------------------------------------------------------- scoring and the results
 BASELINES = {"constant_velocity": "constant velocity", "logged_future": "logged future"}
 MODEL_ROW = "MindVLA-U1 (ours)"

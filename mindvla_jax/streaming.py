@@ -114,3 +114,22 @@ def make_deployed_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_
         return channel, {k: v for k, v in out.items() if k not in ("hidden", "hidden_valid")}
 
     return step
+
+
+def make_fanout_step(cfg: ModelConfig, ordering: str, rows, scales, steps: int):
+    """The Intent-CFG fan-out at one frame, jitted: ``plan(params, channel, frame, rng) -> (trajectory
+    [R, S, B, N, 2], deployed trajectory [B, N, 2])``: read the channel (the memory streamed up to this
+    frame), then plan under every embedding row of ``rows`` and guidance scale of ``scales`` from one prefix
+    and one noise (``sampling.sample(..., fanout=...)``). The channel is not advanced: the fan-out frame is
+    the last one a row plans."""
+    f_rows, f_scales = jnp.asarray(rows, jnp.int32), jnp.asarray(scales, jnp.float32)
+
+    @jax.jit
+    def plan(params, channel, frame, rng):
+        fn = lambda m, f, k: sampling.sample(params, cfg, f, m, k, ordering=ordering, intent_source="none",
+                                             steps=steps, fanout=(f_rows, f_scales))
+        _, out = mem.stream_step(params.get("memory"), cfg, channel, frame, fn, rng)
+        return out["fanout_trajectory"], out["trajectory"]
+
+    return plan
+

@@ -240,6 +240,29 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     # zero width wherever the row spans two sequences; a one-sequence row (each cluster here) has no interval
     assert all(e["differences"]["run (2)"]["half_width"] == (0.0 if e["sequences"] >= 2 else None) for e in entries)
 
+    # the Intent-CFG fan-out: both vocabularies, the unconditional row last, one noise (scale 0: every intent
+    # is the unconditional plan), adherence with intervals, the figure
+    from mindvla_jax.commands import fanout as fanout_cmd
+    from mindvla_jax.data.intents import MINDLABEL_INTENTS, WOD_INTENTS
+
+    fan = tmp_path / "fan"
+    assert fanout_cmd.cli(["--workdir", str(work), "--frames", "rated", "--max-frames", "2", "--scales", "0,1.5",
+                           "--euler-steps", "1", "--replicates", "100", "--out", str(fan)]) == 0
+    for vocab, classes in (("wod", WOD_INTENTS), ("mindlabel", MINDLABEL_INTENTS)):
+        with np.load(fan / f"fanout_{vocab}.npz") as z:
+            assert z["trajectory"].shape == (len(classes) + 1, 2, 2, 20, 2)
+            assert z["intents"].tolist() == [*classes, "unconditional"] and z["scales"].tolist() == [0.0, 1.5]
+            np.testing.assert_allclose(z["trajectory"][:, 0], np.broadcast_to(z["trajectory"][-1:, 0],
+                                                                             z["trajectory"][:, 0].shape), atol=1e-4)
+            assert np.abs(z["trajectory"][0, 1] - z["trajectory"][1, 1]).max() > 1e-5
+        assert (fan / f"fanout_{vocab}.png").stat().st_size > 20_000
+    doc = json.loads((fan / "fanout.json").read_text())
+    wod = doc["vocabularies"]["wod"]
+    assert wod["chance"] == pytest.approx(1 / 3) and set(wod["scales"]) == {"0", "1.5"}
+    assert {"value", "lo", "hi"} <= set(wod["scales"]["1.5"]["adherence"]) and len(doc["frames"]) == 2
+    assert fanout_cmd.cli(["--workdir", str(work), "--frames", "probe:nothing", "--out", str(fan)]) == 2
+    assert "no probe 'nothing'" in capsys.readouterr().err
+
     assert eval_cmd.cli(["--workdir", str(work), "--ordering", "action_first", "--intent-source", "predicted"]) == 2
     assert "decodes it after the action" in capsys.readouterr().err
 

@@ -1,0 +1,220 @@
+"""``mindvla fanout``: Intent-CFG fan-out of a trained work directory, measured (paper: "Language-to-Action
+Controllability via Intent-CFG", its figure of one frame planned under each intent).
+
+    mindvla fanout --workdir W [--split val] [--step N] [--frames probe:intent | rated | NAME,NAME]
+                   [--max-frames 6] [--scales 0,1,1.5,3] [--ordering action_only|vqa_first]
+                   [--euler-steps K] [--out DIR] [--no-plot] [--replicates 2000]
+
+Plans the chosen frames (default: intent-probe frames, one per sequence, each streamed with its memory from
+the start of its evaluation stream) under every intent of both vocabularies plus the unconditional row, at
+every guidance scale, from one prefix and one noise per frame (``sampling.sample(..., fanout=)``), so plans
+differ only by their condition. Writes into ``--out`` (default ``W/fanout/<split>/step_<N>/``):
+
+* ``fanout_wod.npz`` and ``fanout_mindlabel.npz``: ``trajectory`` [I, S, F, 20, 2] (ego frame, metres),
+  ``intents`` (class names, ``unconditional`` last), ``scales``, and per frame ``frame_name``,
+  ``future_xy``, ``has_future``, ``label`` (the frame's class in that vocabulary, -1 if none);
+* ``fanout.json``: per vocabulary and scale, the adherence (the planned trajectory's class, by the same
+  trajectory labeller as the ``trajectory`` source, equals the requested one) per intent and overall with
+  a 95 % bootstrap interval over the frames' sequences, chance (1 / classes), and the spread (mean pairwise
+  distance of the intents' end points);
+* ``fanout_wod.png`` / ``fanout_mindlabel.png``: the first frame's front camera, a BEV of every intent at
+  the paper's scale (1.5), and one panel per intent with its plan at every scale.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mindvla_jax import evaluation
+from mindvla_jax.commands.eval import add_bootstrap_args
+from mindvla_jax.data.intents import VOCABULARIES, mindlabel_from_trajectory
+from mindvla_jax.model import action as act
+from mindvla_jax.model.sampling import FANOUT_ORDERINGS
+
+PAPER_SCALE = 1.5
+
+
+def vocab_rows(cfg, vocabulary: str) -> list[int]:
+    """Embedding rows of every class of ``vocabulary`` (the layout of ``act.class_rows``)."""
+    n = act.vocabulary_size(cfg, vocabulary)
+    base = 0 if vocabulary == "wod" else cfg.action.num_intents
+    return [base + c for c in range(n)]
+
+
+def trajectory_labels(vocabulary: str, traj: np.ndarray, init_speed: np.ndarray) -> np.ndarray:
+    """Class of each trajectory ``[..., F, 20, 2]`` by the trajectory labeller of ``vocabulary``."""
+    flat = traj.reshape(-1, *traj.shape[-3:])
+    if vocabulary == "wod":
+        lab = np.stack([np.asarray(act.trajectory_intent(t)) for t in flat])
+    else:
+        lab = np.stack([mindlabel_from_trajectory(t, init_speed) for t in flat])
+    return lab.reshape(traj.shape[:-2])
+
+
+def adherence(vocabulary: str, traj: np.ndarray, scales, init_speed, sequence_ids, clusters, replicates: int,
+              seed: int) -> dict:
+    """Adherence and spread of a fan-out ``traj`` [I + 1, S, F, 20, 2] (unconditional last) per scale."""
+    from mindvla_jax.metrics.bootstrap import Resampler, interval
+
+    classes = VOCABULARIES[vocabulary][:traj.shape[0] - 1]
+    cond = traj[:-1]
+    labels = trajectory_labels(vocabulary, cond, init_speed)             # [I, S, F]
+    hit = labels == np.arange(len(classes))[:, None, None]
+    res = Resampler.make(np.asarray(sequence_ids), np.asarray(clusters, dtype=object), replicates, seed)
+    ends = cond[:, :, :, -1]                                             # [I, S, F, 2]
+    out = {"chance": 1.0 / len(classes), "frames": int(traj.shape[2]), "scales": {}}
+    for s in range(traj.shape[1]):
+        per_frame = hit[:, s].mean(0).astype(np.float64)                 # [F]
+        d = np.linalg.norm(ends[:, None, s] - ends[None, :, s], axis=-1)  # [I, I, F]
+        spread = d.sum((0, 1)) / max(len(classes) * (len(classes) - 1), 1)
+        point, reps = res.mean(per_frame)
+        out["scales"][f"{float(scales[s]):g}"] = {
+            "adherence": interval(point, reps),
+            "per_intent": {c: float(hit[i, s].mean()) for i, c in enumerate(classes)},
+            "spread_m": float(spread.mean())}
+    return out
+
+
+def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, intents: list[str]) -> None:
+    """The paper-style figure of one frame: front camera, BEV of every intent at s = 1.5, one panel per
+    intent with its plan at every scale. ``traj`` [I + 1, S, 20, 2] (unconditional last)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(intents)
+    cols = 6 if n > 8 else 4
+    rows = -(-n // cols)
+    fig = plt.figure(figsize=(4.2 + 2.3 * cols, max(6.0, 2.3 * rows + 1.0)))
+    grid = fig.add_gridspec(max(rows, 2), cols + 2)
+    colours = plt.get_cmap("tab20" if n > 10 else "tab10")
+    s_idx = int(np.argmin(np.abs(np.asarray(scales) - PAPER_SCALE)))
+    future = frame["future_xy"] if frame["has_future"] else None
+
+    img_ax = fig.add_subplot(grid[0, :2])
+    img_ax.imshow(frame["image"])
+    img_ax.set_title("front camera")
+    img_ax.axis("off")
+    bev = fig.add_subplot(grid[1:, :2])
+
+    def bev_axes(ax, title):
+        ax.set_aspect("equal")
+        ax.set_xlabel("lateral y (m, left +)")
+        ax.set_ylabel("forward x (m)")
+        ax.invert_xaxis()                      # left of the ego on the left
+        ax.grid(True, color="0.9")
+        ax.set_title(title, fontsize=8)
+
+    for i, name in enumerate(intents):
+        t = traj[i, s_idx]
+        style = dict(color="0.4", ls="--") if name == "unconditional" else dict(color=colours(i % 20))
+        bev.plot(np.r_[0.0, t[:, 1]], np.r_[0.0, t[:, 0]], lw=1.4, label=name, **style)
+    if future is not None:
+        bev.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="green", lw=2.5, label="logged future (GT)")
+    past = frame["past_states"][:, :2]
+    bev.plot(past[:, 1], past[:, 0], color="black", lw=1.0, label="past")
+    bev_axes(bev, f"every intent at s = {float(scales[s_idx]):g}")
+    bev.legend(fontsize=6, ncol=2, loc="upper left", bbox_to_anchor=(0.0, -0.12))
+
+    styles = ["-", "--", ":", "-."]
+    for i, name in enumerate(intents):
+        ax = fig.add_subplot(grid[i // cols, 2 + i % cols])
+        for s in range(traj.shape[1]):
+            t = traj[i, s]
+            ax.plot(np.r_[0.0, t[:, 1]], np.r_[0.0, t[:, 0]], ls=styles[s % 4], color="tab:blue", lw=1.2,
+                    label=f"s = {float(scales[s]):g}")
+        if future is not None:
+            ax.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="green", lw=1.5, label="GT")
+        bev_axes(ax, name)
+        if i == 0:
+            ax.legend(fontsize=6)
+    fig.suptitle(f"Intent-CFG fan-out ({vocabulary}, {n - 1} intents + unconditional), frame {frame['name']}; "
+                 f"axes in metres, ego at the origin facing up", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def cli(argv: list[str]) -> int:
+    from mindvla_jax.data import pipeline
+    from mindvla_jax.train import checkpoint as ckpt
+
+    ap = argparse.ArgumentParser(prog="mindvla fanout", description="Intent-CFG fan-out of a trained work "
+                                 "directory: every intent of both vocabularies at several guidance scales, "
+                                 "with adherence and spread.")
+    ap.add_argument("--workdir", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--step", type=int, default=None)
+    ap.add_argument("--frames", default="probe:intent", help="probe:NAME, rated, or comma-separated frame names")
+    ap.add_argument("--max-frames", type=int, default=6)
+    ap.add_argument("--scales", default=",".join(f"{s:g}" for s in evaluation.FANOUT_SCALES))
+    ap.add_argument("--ordering", default="action_only", choices=FANOUT_ORDERINGS)
+    ap.add_argument("--euler-steps", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--no-plot", action="store_true")
+    add_bootstrap_args(ap)
+    a = ap.parse_args(argv)
+    try:
+        scales = [float(v) for v in a.scales.split(",") if v.strip()]
+    except ValueError:
+        print(f"mindvla fanout: --scales must be comma-separated numbers, got {a.scales!r}", file=sys.stderr)
+        return 2
+    try:
+        b = ckpt.load_for_eval(a.workdir, a.split, a.step)
+        cfg = b.model_cfg
+        if cfg.planner != "vla":
+            raise ValueError(f"{a.workdir} is a {cfg.planner!r} planner: it takes no intent")
+        if b.data_dir is None:
+            raise ValueError(f"{a.workdir} trained on random data: there are no frames to plan")
+        source = pipeline.make_source(b.data_dir, dataclasses.replace(b.data_cfg, window=1, stride=1))
+        meta = evaluation.read_frames(b.data_dir, b.data_cfg, source=source)
+        picks = evaluation.fanout_frames(meta, source.probe_names, a.frames, a.max_frames)
+        vocabularies = [v for v in VOCABULARIES if act.vocabulary_size(cfg, v) > 0]
+        rows = [r for v in vocabularies for r in vocab_rows(cfg, v)] + [act.uncond_row(cfg)]
+        names = np.asarray(meta["frame_name"]).astype(str)[picks].tolist()
+        print(f"[fanout] {len(names)} frames x {len(rows)} rows x {len(scales)} scales ({a.ordering})", flush=True)
+        got = evaluation.fanout(b.params, cfg, source, names, rows, scales, ordering=a.ordering,
+                                steps=a.euler_steps, seed=a.seed, data_cfg=b.data_cfg,
+                                prompt_encoder=b.prompt_encoder)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"mindvla fanout: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out or Path(a.workdir) / "fanout" / a.split / f"step_{b.step}")
+    out.mkdir(parents=True, exist_ok=True)
+    speed = np.linalg.norm(got["past_states"][:, -1, 2:4], axis=-1)
+    doc = {"workdir": str(a.workdir), "step": int(b.step), "split": a.split, "ordering": a.ordering,
+           "frames": names, "scales": scales, "vocabularies": {}}
+    offset = 0
+    for v in vocabularies:
+        n = act.vocabulary_size(cfg, v)
+        sel = list(range(offset, offset + n)) + [len(rows) - 1]
+        offset += n
+        traj = got["trajectory"][sel]
+        intents = list(VOCABULARIES[v][:n]) + ["unconditional"]
+        label = (np.asarray([{1: 0, 2: 1, 3: 2}.get(int(i), -1) for i in got["intent"]]) if v == "wod"
+                 else np.asarray(got.get("intent20", np.full(len(names), -1))))
+        np.savez(out / f"fanout_{v}.npz", trajectory=traj.astype(np.float32), intents=np.asarray(intents),
+                 scales=np.asarray(scales, np.float32), frame_name=np.asarray(names), future_xy=got["future_xy"],
+                 has_future=got["has_future"], label=label.astype(np.int32))
+        doc["vocabularies"][v] = adherence(v, traj, scales, speed, got["sequence_id"], got["cluster"], a.replicates,
+                                           a.bootstrap_seed)
+        if not a.no_plot:
+            frame = {"image": got["images"][0, 0], "future_xy": got["future_xy"][0],
+                     "has_future": bool(got["has_future"][0]), "past_states": got["past_states"][0],
+                     "name": names[0]}
+            draw(out / f"fanout_{v}.png", v, traj[:, :, 0], scales, frame, intents)
+        for s, e in doc["vocabularies"][v]["scales"].items():
+            ad = e["adherence"]
+            print(f"  {v:9s} s={s:>4}: adherence {ad['value']:.2f} [{ad['lo']:.2f}, {ad['hi']:.2f}] "
+                  f"(chance {doc['vocabularies'][v]['chance']:.2f}), spread {e['spread_m']:.2f} m", flush=True)
+    (out / "fanout.json").write_text(json.dumps(doc, indent=1, default=float))
+    print(f"results in {out}/ (fanout_*.npz, fanout.json" + ("" if a.no_plot else ", fanout_*.png") + ")")
+    return 0
