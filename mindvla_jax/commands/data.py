@@ -178,7 +178,7 @@ def format_stats(st: dict) -> str:
 def cli(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.cmd == "synth":
-        from mindvla_jax.data.synthetic.generate import generate
+        from mindvla_jax.data.synthetic.generate import format_intents, generate
         from mindvla_jax.data.synthetic.report import format_report
 
         frames = 60 if args.short else args.frames
@@ -196,6 +196,7 @@ def cli(argv: list[str] | None = None) -> int:
         print(json.dumps(summary))
         if args.report:
             print(format_report(stats["report"]))
+            print(format_intents(stats))
         return 0
     if args.cmd == "stats":
         from mindvla_jax.data.streams import WindowIndex

@@ -9,7 +9,9 @@ Per frame (10 Hz, after a 4 s warm-up that provides the first frame's past):
   ``it.d_cue_start`` to ``it.d_cue_end`` m before the box, well before the driver acts on the choice (from
   ``it.d_lane`` / ``it.d_act``; all set from the approach's limit, :meth:`road.Intersection.set_timing`);
 * three rated trajectories every ``rated_every`` frames (not on the test split, which also has no future);
-* labels: QA (:mod:`.labels`), the 20-class intent, the cluster and the probes. Each probe names the one piece
+* labels: QA (:mod:`.labels`), the 20-class MindLabel intent from the simulation's state
+  (:func:`.labels.interaction_intent`), the alternative futures under other intents on rated and intent-probe
+  frames (:mod:`.alternatives`), the cluster and the probes. Each probe names the one piece
   of information that decides the frame's future, where it is available and where it is checked not to be:
 
   - ``intent``: the choice at a crossing ahead. Available: the cue (now or earlier). Not available: the lane,
@@ -39,8 +41,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from PIL import Image
 
+from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
 from mindvla_jax.data.synthetic import labels as L
+from mindvla_jax.data.synthetic.alternatives import ALTERNATIVES, U_TURN_REACH_M, alternative_futures
 from mindvla_jax.data.synthetic.objects import LIGHT_ID, PED_ID, SIGN_ID, Furniture, frame_boxes
 from mindvla_jax.data.synthetic.planner import (CORRIDOR, EGO_FRONT, OBSTACLES, Route, ego_step, replay_seen, rollout,
                                                route_for)
@@ -89,6 +93,7 @@ class SequenceResult:
     counterfactual: dict = field(default_factory=dict)    # frame -> {intent: waypoints [20, 2]}
     alternatives: dict = field(default_factory=dict)      # frame -> [Alternative]
     occluded: dict = field(default_factory=dict)          # frame -> object ids behind the occlusion probe
+    intent_futures: dict = field(default_factory=dict)    # frame -> {MindLabel class: waypoints [20, 2]}
 
 
 def command(world, s_front: float) -> tuple[int, Intersection | None, bool]:
@@ -328,11 +333,12 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     with_future = split != "test"
     k0 = frame_step(0)
     out_frames, out_labels, visibility, steps = [], [], [], []
-    cf_all, alt_all, occ_all = {}, {}, {}
+    cf_all, alt_all, occ_all, fut_all = {}, {}, {}, {}
     seen = _Sightings()
     history: list[L.FrameFacts] = []
     undecided: dict[int, int] = {}
-    m = {k: [] for k in ("past", "future", "rater_xy", "rater_scores", "rater_kind", "probes", "intent20")}
+    m = {k: [] for k in ("past", "future", "rater_xy", "rater_scores", "rater_kind", "probes", "intent20",
+                         "alternatives")}
     for f in range(frames):
         k = frame_step(f)
         pose = tuple(float(v) for v in log.ego[k, :3])
@@ -365,6 +371,18 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
             kinds = [RATED_KINDS.index(a.kind) for a in alts]
             if keep_world:
                 alt_all[f] = alts
+        intent20 = L.interaction_intent(log, k, world) if with_future else None
+        # fan-out ground truth (alternatives.py): every alternative on rated frames; the turns on intent-probe
+        # frames (from their counterfactual futures); the u-turn just before a two-lane box
+        which = ()
+        if with_future and f % rated_every == 0:
+            which = ALTERNATIVES
+        elif with_future and pending and world.lanes == 2 and it.s_entry - s_front <= U_TURN_REACH_M:
+            which = ("u_turn",) + (("turning_left", "turning_right") if probes["intent"] else ())
+        elif with_future and probes["intent"]:
+            which = ("turning_left", "turning_right")
+        futures = alternative_futures(k, log, sc, it if pending else None, branches.routes(it) if pending else {},
+                                      intent20, known=cf or None, which=which) if which else {}
         name = f"{seq}-{f}"
         out_frames.append(DrivingFrame(
             name=name, timestamp_micros=BASE_TIME_US + index * 3_600_000_000 + int(round((k - k0) * log.dt * 1e6)),
@@ -374,7 +392,9 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
         label = {"frame": name, "cluster": cluster, "probes": probes,
                  "qa": L.qa_pairs(facts)}
         if with_future:
-            label["intent20"] = L.intent20(future, float(np.hypot(*past[-1, 2:4])))
+            label["intent20"] = intent20
+        if futures:
+            label["alternatives"] = futures
         out_labels.append(label)
         m["past"].append(past)
         m["future"].append(future)
@@ -383,6 +403,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
         m["rater_kind"].append(kinds)
         m["probes"].append([probes[p] for p in PROBES])
         m["intent20"].append(label.get("intent20", -1))
+        m["alternatives"].append([c in futures for c in MINDLABEL_INTENTS])
         if keep_world:
             visibility.append(vis)
             steps.append(k)
@@ -390,6 +411,8 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
                 cf_all[f] = cf
             if hidden:
                 occ_all[f] = hidden
+            if futures:
+                fut_all[f] = futures
     metrics = {k: np.asarray(v) for k, v in m.items()}
     metrics["cluster"] = np.array([cluster] * frames)
     metrics["has_future"] = np.full(frames, with_future)
@@ -398,6 +421,7 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     if keep_world:
         res.scenario, res.log, res.visibility, res.steps = sc, log, visibility, steps
         res.counterfactual, res.alternatives, res.occluded = cf_all, alt_all, occ_all
+        res.intent_futures = fut_all
     return res
 
 
@@ -531,6 +555,9 @@ def _sequence_stats(sc: Scenario, log: SimLog, frames: int, metrics: dict) -> di
     return {"cluster": sc.cluster, "frames": frames, "lanes": world.lanes,
             "rated": int((metrics["rater_scores"][:, 0] >= 0).sum()),
             "probes": {p: int(metrics["probes"][:, i].sum()) for i, p in enumerate(PROBES)},
+            "intent20": np.bincount(metrics["intent20"][metrics["intent20"] >= 0],
+                                    minlength=len(MINDLABEL_INTENTS)).tolist(),
+            "alternatives": metrics["alternatives"].sum(0).astype(int).tolist(),
             "collisions": len(hits), "red_light_runs": len(red),
             "max_over_limit": float(np.max(e[:, 3] - limit)), "distance_m": float(e[-1, 5] - e[0, 5])}
 

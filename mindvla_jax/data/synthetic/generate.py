@@ -24,6 +24,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.synthetic.frames import PROBES, SPLITS, SequenceResult, generate_sequence
 from mindvla_jax.data.synthetic.render import CAMERA_YAW_DEG, CameraRig
 
@@ -34,7 +35,7 @@ ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
 # half-widths unchanged), so an interval shrinks with the number of sequences, not with rated frames.
 # Bumped whenever the world, the raters or the probes change what a seed generates, so that a cache written
 # by an older generator is regenerated rather than silently trained on (mindvla_jax.train.data).
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 DEFAULT_SEQUENCES = {"train": 24, "val": 288, "test": 288}
 DEFAULT_FRAMES = {"train": 200, "val": 100, "test": 100}
 DEFAULT_RATED_EVERY = {"train": 10, "val": 10, "test": 10}
@@ -68,7 +69,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
 
     Returns the statistics (also written to ``<split>/stats.json``), with the reference report under
     ``"report"`` when ``report`` is set (also written to ``<split>/report.json``)."""
-    from mindvla_jax.data.labels import FrameLabels, write_labels
+    from mindvla_jax.data.labels import FrameLabels, check_alternatives, write_labels
     from mindvla_jax.data.synthetic.tokenizer import save_tokenizer
     from mindvla_jax.data.wod import write_shard
 
@@ -113,7 +114,8 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
         for i, r in enumerate(results):
             for lab in r.labels:
                 labels[lab["frame"]] = FrameLabels(lab["cluster"], lab["probes"], lab.get("intent20"),
-                                                   tuple((p["q"], p["a"]) for p in lab["qa"]))
+                                                   tuple((p["q"], p["a"]) for p in lab["qa"]),
+                                                   check_alternatives(lab.get("alternatives", {}), lab["frame"]))
             per_seq.append(r.stats)
             metrics.append(r.metrics)
             pending.append(r)
@@ -139,6 +141,9 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
              "clusters": {c: sum(s["cluster"] == c for s in per_seq) for c in sorted({s["cluster"] for s in per_seq})},
              "probe_frames": {p: sum(s["probes"][p] for s in per_seq) for p in PROBES},
              "rated_frames": sum(s["rated"] for s in per_seq),
+             # the MindLabel class histogram of the frames with a future, and how many frames carry an
+             # alternative future under each class (docs/synthetic.md, "MindLabel intents")
+             "intent20": _by_class(per_seq, "intent20"), "alternatives": _by_class(per_seq, "alternatives"),
              "collisions": sum(s["collisions"] for s in per_seq),
              "red_light_runs": sum(s["red_light_runs"] for s in per_seq),
              "max_over_limit": max(s["max_over_limit"] for s in per_seq),
@@ -153,6 +158,21 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     if report:
         stats["report"] = rep
     return stats
+
+
+def _by_class(per_seq: list[dict], key: str) -> dict[str, int]:
+    counts = np.sum([s[key] for s in per_seq], axis=0)
+    return {c: int(n) for c, n in zip(MINDLABEL_INTENTS, counts)}
+
+
+def format_intents(stats: dict) -> str:
+    """The MindLabel histogram of a split as text: class, frames, share, frames with that alternative."""
+    total = max(sum(stats["intent20"].values()), 1)
+    lines = [f"MindLabel intents ({total} frames with a future): class, frames, share, frames with an alternative"]
+    for c in MINDLABEL_INTENTS:
+        n = stats["intent20"][c]
+        lines.append(f"  {c:<18} {n:>6} {100.0 * n / total:5.1f} % {stats['alternatives'][c]:>6}")
+    return "\n".join(lines)
 
 
 def generate_dataset(out_dir: str | os.PathLike, seed: int = 0, splits: Sequence[str] = ("train", "val"),

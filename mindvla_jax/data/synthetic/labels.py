@@ -21,23 +21,36 @@ pedestrian Is a pedestrian crossing?              a pedestrian on the road ahead
 The language is closed: :func:`language_corpus` enumerates every question and every answer the templates can
 produce, which is what the tokenizer is trained on.
 
-The 20-class intent (the paper's MindLabel extended vocabulary, :data:`INTENT20`) is derived from the future
-trajectory's geometry alone by :func:`intent20` (first matching rule wins):
+The 20-class intent (``intent20`` in the sidecar: an index into
+:data:`mindvla_jax.data.intents.MINDLABEL_INTENTS`) is labelled by :func:`interaction_intent` from the
+simulation's own state over the frame's next 5 s (log steps ``k .. k + 100``), not from the trajectory's
+geometry: the logged ego's planner binding (``planner.OBSTACLES``: what its IDM reacts to), its logged
+acceleration and speed, its lane shifts (``MoverState.shift``) and why they happen (a closure ahead in its
+lane or not), the junction option it executes, and the route's own heading change. Why state and not geometry:
+geometry cannot see *why* the ego slows -- a queue, a lead car, a pedestrian or a red light look alike -- and
+the paper's interaction classes are exactly those reasons. First matching rule wins:
 
-1. ``stationary``: the vehicle moves < 1.5 m in 5 s.
-2. ``emergency_brake``: the speed profile (4 Hz step lengths) decelerates at >= 4 m/s^2 somewhere.
-3. ``u_turn_left/right``: the final heading differs from the initial one by >= 150 deg.
-4. ``turn_left/right_from_stop``: >= 45 deg with an initial speed < 1 m/s; 5. ``turn_left/right``: >= 45 deg.
-6. ``curve_left/right``: 12-45 deg.
-7. ``lane_change_left/right``: the end heading is within 5 deg of the start, the heading (detrended by the
-   line from the initial to the final heading along the path) swerves >= 2 deg towards one side and comes
-   back, and the lateral offset not explained by a circular arc through the end pose,
-   ``y_end - x_end tan(dpsi / 2)``, is >= 2 m to that side; 8. ``nudge_left/right``: the same with 1-2 m.
-   Geometry alone cannot tell a lane change from a change of curvature (a curve running into a straight), so
-   on curved roads these two classes are approximate; rules 3-6 come first, so a lane change that ends in a
-   turn is labelled by the turn.
-9. ``starting`` (initial speed < 1 m/s), ``stopping`` (final < 0.5 m/s), ``accelerating`` / ``decelerating``
-   (final minus initial speed >= +2 / <= -2 m/s), ``creeping`` (never above 3 m/s), otherwise ``cruising``.
+1. ``braking``: the logged speed drops by >= 2 m/s within 0.5 s (>= 4 m/s^2 hard braking) somewhere in the
+   window.
+2. ``avoiding_obstacle``: a lane closure binds the ego for >= 0.5 s (it stops or slows before the blocked
+   lane), or a lane shift away from a closed lane moves the ego >= 1 m sideways in the window.
+3. ``yielding``: a pedestrian on or stepping into its lane, or a box still occupied by cross traffic, binds
+   for >= 0.5 s while the ego slows (its lowest speed is >= 1 m/s below the first, or below 0.5 m/s).
+4. ``waiting``: it moves < 1.5 m in 5 s (standing at a red light, in a queue behind a stopped vehicle).
+5. ``lane_change_left/right``: any other lane shift (before a left turn, back after a closure) moves it
+   >= 1 m sideways in the window (d grows to the right).
+6. ``turning_left/right``: the route turns by >= 20 deg inside a junction box over the arc length the ego
+   covers in the window (the junction option it executes; a u-turn option, were the route to take one, is
+   ``u_turn``).
+7. ``stopping`` (first speed >= 1 m/s, last < 0.5 m/s); 8. ``starting`` (first < 1 m/s, and it moves).
+9. ``following``: a vehicle ahead binds the ego for >= 60 % of the window and it keeps moving (> 1 m/s).
+10. ``curve_left/right``: the route turns by >= 12 deg outside junction boxes over the covered arc length.
+11. ``accelerating`` / ``decelerating`` (last minus first speed >= +2 / <= -2 m/s); 12. ``creeping``
+    (never above 3 m/s); 13. otherwise ``cruising``.
+
+Never produced by the logged ego: ``u_turn`` (the route never takes one; u-turn *alternatives* are rolled
+out on two-lane crossings, :mod:`.alternatives`), ``pulling_over`` and ``reversing`` (the driver model has no
+parking or reverse gear; no label is faked for them).
 """
 
 from __future__ import annotations
@@ -48,12 +61,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.prompt import DRIVING_QUESTION, INTENT_TOKENS, wod_intent_to_class
+from mindvla_jax.data.synthetic.planner import OBSTACLES
+from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, LANE_WIDTH
 
-INTENT20 = ("stationary", "emergency_brake", "u_turn_left", "u_turn_right", "turn_left_from_stop",
-            "turn_right_from_stop", "turn_left", "turn_right", "curve_left", "curve_right", "lane_change_left",
-            "lane_change_right", "nudge_left", "nudge_right", "starting", "stopping", "accelerating",
-            "decelerating", "creeping", "cruising")
 QUESTIONS = {
     "driving": DRIVING_QUESTION,
     "motion": "Should the ego proceed, yield or stop?",
@@ -71,51 +83,94 @@ GAP_BUCKETS = tuple(range(5, 55, 5))
 LIMITS = (30, 40, 50, 60)
 
 
-def intent20(future_xy: np.ndarray, v0: float, dt: float = 0.25) -> int:
-    """The 20-class intent of a future ``[20, 2]`` (ego frame) with initial speed ``v0``; rules in the module doc."""
-    pts = np.concatenate([np.zeros((1, 2)), np.asarray(future_xy, np.float64)])
-    step = np.diff(pts, axis=0)
-    dist = np.linalg.norm(step, axis=1)
-    if dist.sum() < 1.5:
-        return INTENT20.index("stationary")
-    speed = dist / dt
-    acc = np.diff(np.concatenate([[v0], speed])) / dt
-    if -acc.min() >= 4.0:
-        return INTENT20.index("emergency_brake")
-    moving = np.nonzero(dist > 0.05)[0]
-    heads = np.unwrap(np.concatenate([[0.0], np.arctan2(step[moving, 1], step[moving, 0])]))
-    dpsi = float(heads[-1])
-    side = "left" if dpsi > 0 else "right"
-    a = abs(math.degrees(dpsi))
-    if a >= 150.0:
-        return INTENT20.index(f"u_turn_{side}")
-    if a >= 45.0:
-        return INTENT20.index(f"turn_{side}_from_stop" if v0 < 1.0 else f"turn_{side}")
-    if a >= 12.0:
-        return INTENT20.index(f"curve_{side}")
-    x_end, y_end = pts[-1]
-    shift = y_end - x_end * math.tan(dpsi / 2)
-    lside = "left" if shift > 0 else "right"
-    # a lane change is a heading excursion towards the side of the shift that comes back (detrended by the
-    # straight line from the initial to the final heading along the path)
-    s_cum = np.concatenate([[0.0], np.cumsum(dist[moving])])
-    excursion = (heads - dpsi * s_cum / max(s_cum[-1], 1e-6)) * (1.0 if shift > 0 else -1.0)
-    swerve = a < 5.0 and math.degrees(float(excursion.max())) >= 2.0
-    if swerve and abs(shift) >= 2.0:
-        return INTENT20.index(f"lane_change_{lside}")
-    if swerve and abs(shift) >= 1.0:
-        return INTENT20.index(f"nudge_{lside}")
+WINDOW_STEPS = 100        # 5 s at 20 Hz: the future the label describes
+HARD_BRAKE = 4.0          # m/s^2
+BIND_MIN_S = 0.5          # an obstacle "binds" the window when it binds this long
+FOLLOW_SHARE = 0.6        # share of the window a vehicle ahead binds for ``following``
+SHIFT_M = 1.0             # sideways motion of a lane shift inside the window
+TURN_DEG, CURVE_DEG = 20.0, 12.0
+
+
+def interaction_intent(log, k: int, world) -> int:
+    """The MindLabel class index (:data:`MINDLABEL_INTENTS`) of the frame at log step ``k`` of ``log``
+    (:class:`~mindvla_jax.data.synthetic.simulate.SimLog`) on ``world``, from the state over its next 5 s
+    (rules in the module docstring)."""
+    j = np.arange(k, min(k + WINDOW_STEPS, log.steps - 1) + 1)
+    shifts = {}
+    for i in j[::5]:
+        sh = log.ego_states[i].shift
+        shifts[(sh.s_start, sh.d_from, sh.d_to)] = sh
+    return MINDLABEL_INTENTS.index(interaction_class(log.ego[j], log.ego_binding[j], list(shifts.values()), world,
+                                                     log.dt))
+
+
+def _heading_change(route, lo: float, hi: float) -> float:
+    """Signed heading change of the route path (deg, left positive) from arc length ``lo`` to ``hi``."""
+    if hi <= lo:
+        return 0.0
+    h = route.heading_at(np.array([lo, hi]))
+    return math.degrees(math.remainder(float(h[1] - h[0]), 2 * math.pi))
+
+
+def interaction_class(ego: np.ndarray, binding: np.ndarray, shifts, world, dt: float) -> str:
+    """The MindLabel class name of a window of the logged ego: ``ego [W, 7]`` (x, y, yaw, v, a, s, d_ref per
+    20 Hz step, :class:`SimLog` layout), ``binding [W]`` (indices into ``planner.OBSTACLES``), the lane shifts
+    (``planner.LaneShift``) in force during it, and the ``world`` it drives (closures, junctions, route).
+    Separate from :func:`interaction_intent` so that a hand-built state can be labelled."""
+    ego = np.asarray(ego, np.float64)
+    if ego.ndim != 2 or ego.shape[1] != 7 or len(ego) < 2:
+        raise ValueError(f"interaction_class: ego must be [W >= 2, 7] (x, y, yaw, v, a, s, d_ref), got {ego.shape}")
+    names = np.asarray(OBSTACLES)[np.asarray(binding, np.int64)]
+    bound = lambda *kinds: float(np.isin(names, kinds).sum()) * dt
+    v, s = ego[:, 3], ego[:, 5]
+    v0, v1 = float(v[0]), float(v[-1])
+    travelled = float(np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=1).sum())
+    closed = [c.lane * LANE_WIDTH for c in world.closures]
+
+    def moved(sh) -> float:            # sideways motion of a shift inside the window (> 0: to the right)
+        return sh.d(float(s[-1])) - sh.d(float(s[0]))
+
+    def avoids(sh) -> bool:            # a shift out of a lane that a closure ahead blocks
+        return sh.d_to < sh.d_from and any(
+            abs(sh.d_from - d) < 0.1 and c.s_start - 100.0 <= sh.s_start <= c.s_end
+            for c, d in zip(world.closures, closed))
+
+    n = min(10, len(v) - 1)               # 0.5 s: a one-step IDM spike is not a hard brake
+    if float((v[:-n] - v[n:]).max()) >= HARD_BRAKE * n * dt:
+        return "braking"
+    if bound("closure") >= BIND_MIN_S or any(avoids(sh) and abs(moved(sh)) >= SHIFT_M for sh in shifts):
+        return "avoiding_obstacle"
+    if bound("pedestrian", "box") >= BIND_MIN_S and (float(v.min()) <= v0 - 1.0 or float(v.min()) < 0.5):
+        return "yielding"
+    if travelled < 1.5:
+        return "waiting"
+    lateral = [moved(sh) for sh in shifts if abs(moved(sh)) >= SHIFT_M]
+    if lateral:
+        return "lane_change_right" if max(lateral, key=abs) > 0 else "lane_change_left"
+    lo, hi = float(s[0]), float(s[-1])
+    in_boxes = 0.0
+    for it in world.intersections:
+        a, b = max(lo, it.s_entry), min(hi, it.s_exit)
+        turn = _heading_change(world.route, a, b)
+        in_boxes += turn
+        if it.choice in (GO_LEFT, GO_RIGHT) and abs(turn) >= TURN_DEG:
+            return "turning_left" if turn > 0 else "turning_right"
+    if v0 >= 1.0 and v1 < 0.5:
+        return "stopping"
     if v0 < 1.0:
-        return INTENT20.index("starting")
-    if speed[-1] < 0.5:
-        return INTENT20.index("stopping")
-    if speed[-1] - v0 >= 2.0:
-        return INTENT20.index("accelerating")
-    if v0 - speed[-1] >= 2.0:
-        return INTENT20.index("decelerating")
-    if speed.max() < 3.0:
-        return INTENT20.index("creeping")
-    return INTENT20.index("cruising")
+        return "starting"
+    if bound("vehicle") >= FOLLOW_SHARE * (len(v) - 1) * dt and float(v.min()) > 1.0:
+        return "following"
+    curve = _heading_change(world.route, lo, hi) - in_boxes
+    if abs(curve) >= CURVE_DEG:
+        return "curve_left" if curve > 0 else "curve_right"
+    if v1 - v0 >= 2.0:
+        return "accelerating"
+    if v0 - v1 >= 2.0:
+        return "decelerating"
+    if float(v.max()) < 3.0:
+        return "creeping"
+    return "cruising"
 
 
 @dataclass

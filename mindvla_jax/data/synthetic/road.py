@@ -342,6 +342,30 @@ class World:
         return self._branches[key]
 
 
+    def u_turn_branch(self, it: Intersection) -> Path | None:
+        """The path that follows the route up to ``it`` and turns back inside its box onto the opposite
+        carriageway, or None where the road does not allow it. Why only on two-lane roads: the path is lane 0's
+        (a half circle of radius LANE_WIDTH / 2 into the oncoming lane 0) and the ego drives it from the right
+        lane (d = LANE_WIDTH), a circle of radius 1.5 LANE_WIDTH = 5.25 m into the oncoming outer lane -- above
+        the planner's tightest turn (|kappa| <= 0.2 /m, 5 m); on one lane per direction it would need 1.75 m.
+        Used for the alternative futures only: the logged route never turns back (``MAX_DRIFT``)."""
+        if self.lanes < 2:
+            return None
+        key = (it.index, "u_turn")
+        if key not in self._branches:
+            t = _Turtle()
+            t.replay(self.ops[:it.op_index])
+            n0 = len(t.ks)
+            t.arc(LANE_WIDTH / 2, math.pi)
+            n1 = len(t.ks)
+            # the speed caps read the curvature of the line the ego drives (d = LANE_WIDTH: radius 5.25 m),
+            # not lane 0's 1.75 m, which would cap the turn at 1.9 instead of 3.2 m/s
+            t.ks[n0:n1] = [1.0 / (1.5 * LANE_WIDTH)] * (n1 - n0)
+            t.straight(BRANCH_LENGTH)
+            self._branches[key] = t.path()
+        return self._branches[key]
+
+
 def _box_turn(t: _Turtle, half: float, intent: int) -> None:
     r = LANE_WIDTH / 2
     if intent == GO_STRAIGHT:

@@ -142,15 +142,18 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
     # Two leads where the nearer is often a truck (7 x 2.4 x 2.8 m, taller than the 1.8 m camera): the car in
     # front of it -- braking in single_lane_maneuver -- or a pedestrian crossing ahead of it is hidden once it
     # is straight ahead, after having been visible on a curve or beside it (the occlusion probe).
-    n_lead = {"single_lane_maneuver": 2, "multi_lane_maneuver": 2,
-              "pedestrian": int(rng.integers(1, 3))}.get(cluster, int(rng.integers(0, 2)))
+    # (fewer leads where the cluster is not about them: a lead makes most of a sequence ``following``, and
+    # the MindLabel classes are balanced by the clusters' draws, docs/synthetic.md)
+    n_lead = {"single_lane_maneuver": 2, "multi_lane_maneuver": int(rng.integers(1, 3)),
+              "pedestrian": int(rng.integers(0, 2))}.get(cluster, int(rng.uniform() < 0.35))
     s = EGO_START_S + rng.uniform(30.0, 70.0)
     for n in range(n_lead):
         p = DriverParams(speed_factor=rng.uniform(0.88, 1.05), headway=rng.uniform(1.2, 1.8))
         events = []
         if cluster == "single_lane_maneuver" or rng.uniform() < 0.3:
             for _ in range(int(rng.integers(1, 3))):
-                events.append([rng.uniform(5.0, max(6.0, duration - 9.0)), rng.uniform(3.0, 5.0), rng.uniform(1.0, 3.0)])
+                # up to 7 m/s^2: an emergency stop ahead makes the ego brake hard (``braking``)
+                events.append([rng.uniform(5.0, max(6.0, duration - 9.0)), rng.uniform(3.0, 7.0), rng.uniform(1.0, 3.0)])
             events.sort()
         d = world.lane_plan(s) * LANE_WIDTH
         agents.append(_route_agent(nid(), "lead", traffic, s, d, v0 * p.speed_factor, p, rng,

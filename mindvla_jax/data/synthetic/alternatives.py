@@ -1,0 +1,103 @@
+"""Alternative futures of a frame under other MindLabel intents: the ground truth of an Intent-CFG fan-out.
+
+The fan-out plans one frame under every intent; to tell whether a planned trajectory is *right* for an
+intent (not only that it carries the intent's shape) a frame needs the future the logged driver would have
+driven under that intent. Where the road allows one, the logged driver's planner (its own parameters,
+:func:`planner.rollout`) is restarted from the frame's logged state against the logged road users, as the
+rated candidates are (:func:`rating.candidate_pool`), under:
+
+* ``turning_left`` / ``turning_right``: the other turn options of the junction ahead
+  (:meth:`road.World.branch`);
+* ``u_turn``: turning back inside the box of the junction ahead, on two-lane roads
+  (:meth:`road.World.u_turn_branch`);
+* ``lane_change_left`` / ``lane_change_right``: the adjacent lane of the same direction (a lane plan held on
+  it; the planner changes only into a clear lane);
+* ``stopping``: a stop ``v^2 / (2 B_STOP) + 3`` m ahead in the ego's lane (the planner's stop-line term; a
+  stop that could have been a go), only while it moves at >= 2 m/s; from high speed the ego does not stand
+  within 5 s (the judge says ``decelerating``) and the alternative is not stored.
+
+Each rollout is kept only where its *own* geometry label (:func:`mindvla_jax.data.intents.mindlabel_from_
+trajectory`, the fan-out's judge) equals the intent it was rolled out under, and where that intent is not the
+frame's own label (whose future is the logged one): an option the ego cannot reach within 5 s, a lane change
+that never finds a gap, is not stored as something it is not. Only the frames that need them carry them
+(rated and intent-probe frames, ``frames.generate_sequence``), which keeps the generation cost in check; the
+intent-probe frames reuse the counterfactual rollouts they already have.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from mindvla_jax.data.intents import MINDLABEL_INTENTS, mindlabel_from_trajectory
+from mindvla_jax.data.synthetic.planner import EGO_FRONT, Route, replay_seen, rollout, route_for
+from mindvla_jax.data.synthetic.rating import HORIZON_STEPS, to_waypoints
+from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, GO_STRAIGHT, Intersection
+from mindvla_jax.data.synthetic.simulate import SimLog
+
+B_STOP = 1.5               # m/s^2: the ``stopping`` alternative's stop is v^2 / (2 B_STOP) + 3 m ahead
+TURN_CLASS = {GO_LEFT: "turning_left", GO_RIGHT: "turning_right"}
+ALTERNATIVES = ("turning_left", "turning_right", "u_turn", "lane_change_left", "lane_change_right", "stopping")
+
+
+def geometry_class(waypoints: np.ndarray, v0: float) -> str:
+    """The fan-out judge's class name of one future ``[20, 2]`` with initial speed ``v0``."""
+    return MINDLABEL_INTENTS[int(mindlabel_from_trajectory(waypoints[None], np.array([v0]))[0])]
+
+
+def _u_turn_route(sc, it: Intersection) -> Route | None:
+    path = sc.world.u_turn_branch(it)
+    if path is None:
+        return None
+    # the straight option's lane plan: the ego stays in the right lane up to the box
+    return route_for(sc.world, path, branch_at=it, intent=GO_STRAIGHT)
+
+
+U_TURN_REACH_M = 12.0     # u-turns are tried on every frame whose front bumper is this close to the box
+
+
+def alternative_futures(k: int, log: SimLog, sc, it: Intersection | None, branches: dict[int, Route],
+                        logged: int, known: dict[int, np.ndarray] | None = None,
+                        which: tuple[str, ...] = ALTERNATIVES) -> dict[str, np.ndarray]:
+    """{MindLabel class name: waypoints [20, 2] (the frame's ego frame, metres)} of the frame at log step ``k``.
+
+    ``it``: the junction ahead whose choice is still pending (None if none); ``branches``: {WOD option: Route}
+    of its other options; ``logged``: the frame's own class index (never returned); ``known``: futures already
+    rolled out per option (the intent probe's counterfactuals), reused instead of rolling out again;
+    ``which``: the classes to try (a subset of :data:`ALTERNATIVES`)."""
+    pose = tuple(log.ego[k, :3])
+    v0 = float(log.ego[k, 3])
+    st0 = log.ego_states[k]
+    seen: dict = {}
+
+    def run(r: Route) -> np.ndarray:
+        if id(r.path) not in seen:
+            seen[id(r.path)] = replay_seen(r.path, log, k, HORIZON_STEPS, log.ego[k, 5])
+        poses = rollout(st0, r, k * log.dt, HORIZON_STEPS, lambda j: log.snapshot(k + j), sc.ego_params, log.dt,
+                        seen=seen[id(r.path)])
+        return to_waypoints(poses[:, :3], pose)
+
+    cands: list[tuple[str, object]] = []
+    if it is not None:
+        for o, r in sorted(branches.items()):
+            if o in TURN_CLASS:
+                cands.append((TURN_CLASS[o], known[o] if known and o in known else r))
+        cands.append(("u_turn", _u_turn_route(sc, it)))
+    if sc.world.lanes == 2:
+        lane = st0.target_lane
+        other = 1 - lane
+        side = "lane_change_left" if other < lane else "lane_change_right"
+        cands.append((side, replace(sc.route, lane_plan=lambda s, other=other: other)))
+    if v0 >= 2.0:
+        s_stop = float(log.ego[k, 5]) + EGO_FRONT + v0 * v0 / (2.0 * B_STOP) + 3.0
+        cands.append(("stopping", replace(sc.route, closures=[*sc.route.closures, (s_stop, s_stop + 5.0,
+                                                                                    st0.shift.d_to)])))
+    out: dict[str, np.ndarray] = {}
+    for name, how in cands:
+        if how is None or name not in which or name in out or MINDLABEL_INTENTS.index(name) == logged:
+            continue
+        wp = how if isinstance(how, np.ndarray) else run(how)
+        if geometry_class(wp, v0) == name:
+            out[name] = np.asarray(wp, np.float64)
+    return out
