@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
 
+from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.prompt import DRIVING_QUESTION, INTENT_TOKENS, SPECIAL_TOKENS, wod_intent_to_class
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.frames import (PROBE_SPLIT_M, READABLE_PX, cluster_of, command,
@@ -87,7 +87,8 @@ def test_frames_pass_the_reader(data):
         token = INTENT_TOKENS[wod_intent_to_class(f.intent)]
         assert all(a.startswith(token + " ") for _, a in lab.qa)
         assert lab.cluster in CLUSTERS and set(lab.probes) == {"intent", "memory", "language", "occlusion"}
-        assert 0 <= lab.intent20 < 20
+        assert 0 <= lab.intent20 < len(MINDLABEL_INTENTS)
+        assert all(name in MINDLABEL_INTENTS and wp.shape == (20, 2) for name, wp in lab.alternatives.items())
         if f.frame_index % 10 == 0:
             assert len(f.preference_trajectories) == 3
             assert all(0.0 <= s <= 10.0 for _, s in f.preference_trajectories)
@@ -276,40 +277,6 @@ def test_nav_cue_is_drawn_in_the_front_view_only(rig):
     changed = [bool(np.any(plain[i] != cued[i])) for i in range(len(CAMS))]
     assert changed == [c == "FRONT" for c in CAMS]
     assert v1["nav"] and not v0["nav"]
-
-
-def _traj(speeds, yaw_rates=None, lateral=None):
-    """4 Hz waypoints of a unicycle with per-step speeds (and yaw rates / an added lateral offset)."""
-    x = y = h = 0.0
-    pts = []
-    for k, v in enumerate(speeds):
-        h += 0.25 * (0.0 if yaw_rates is None else yaw_rates[k])
-        x += 0.25 * v * math.cos(h)
-        y += 0.25 * v * math.sin(h)
-        pts.append((x, y + (0.0 if lateral is None else lateral[k])))
-    return np.array(pts)
-
-
-def test_intent20_rules():
-    c = lambda name: L.INTENT20.index(name)
-    assert L.intent20(np.zeros((20, 2)), 0.0) == c("stationary")
-    assert L.intent20(_traj([10.0] * 20), 10.0) == c("cruising")
-    assert L.intent20(_traj(np.linspace(9.5, 0.0, 20)), 10.0) == c("stopping")
-    assert L.intent20(_traj(np.linspace(1.0, 8.0, 20)), 0.0) == c("starting")
-    assert L.intent20(_traj([8.0] * 20, [0.4] * 20), 8.0) == c("turn_left")
-    assert L.intent20(_traj([8.0] * 20, [-0.15] * 20), 8.0) == c("curve_right")
-    assert L.intent20(_traj([10.0] * 20, lateral=-3.5 * (1 - np.cos(np.pi * np.arange(1, 21) / 20)) / 2),
-                      10.0) == c("lane_change_right")
-    assert L.intent20(_traj(np.concatenate([[12.0, 6.0, 1.0], np.zeros(17)])), 14.0) == c("emergency_brake")
-
-
-@settings(max_examples=30, deadline=None)
-@given(v=st.floats(2.0, 15.0), rate=st.floats(-0.6, 0.6))
-def test_intent20_is_mirror_symmetric(v, rate):
-    t = _traj([v] * 20, [rate] * 20)
-    a, b = L.INTENT20[L.intent20(t, v)], L.INTENT20[L.intent20(t * np.array([1.0, -1.0]), v)]
-    swap = {"left": "right", "right": "left"}
-    assert b == "_".join(swap.get(w, w) for w in a.split("_"))
 
 
 def test_tokenizer(data):

@@ -13,8 +13,8 @@ rated candidates are (:func:`rating.candidate_pool`), under:
 * ``lane_change_left`` / ``lane_change_right``: the adjacent lane of the same direction (a lane plan held on
   it; the planner changes only into a clear lane);
 * ``stopping``: a stop ``v^2 / (2 B_STOP) + 3`` m ahead in the ego's lane (the planner's stop-line term; a
-  stop that could have been a go), only while it moves at >= 2 m/s; from high speed the ego does not stand
-  within 5 s (the judge says ``decelerating``) and the alternative is not stored.
+  stop that could have been a go), only at 2-10 m/s (``STOP_MAX_V``); from higher speeds the ego does not
+  stand within 5 s (the judge says ``decelerating``).
 
 Each rollout is kept only where its *own* geometry label (:func:`mindvla_jax.data.intents.mindlabel_from_
 trajectory`, the fan-out's judge) equals the intent it was rolled out under, and where that intent is not the
@@ -36,6 +36,7 @@ from mindvla_jax.data.synthetic.rating import HORIZON_STEPS, to_waypoints
 from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, GO_STRAIGHT, Intersection
 from mindvla_jax.data.synthetic.simulate import SimLog
 
+STOP_MAX_V = 10.0          # m/s: from faster the planner does not stand within 5 s
 B_STOP = 1.5               # m/s^2: the ``stopping`` alternative's stop is v^2 / (2 B_STOP) + 3 m ahead
 TURN_CLASS = {GO_LEFT: "turning_left", GO_RIGHT: "turning_right"}
 ALTERNATIVES = ("turning_left", "turning_right", "u_turn", "lane_change_left", "lane_change_right", "stopping")
@@ -79,17 +80,22 @@ def alternative_futures(k: int, log: SimLog, sc, it: Intersection | None, branch
         return to_waypoints(poses[:, :3], pose)
 
     cands: list[tuple[str, object]] = []
+    # rollouts that cannot reach their class within 5 s are not run (the cost, docs/synthetic.md): a turn
+    # needs the box within 4 s at the current pace, a u-turn needs it within U_TURN_REACH_M, a stop within 5 s
+    # needs a moderate speed
+    to_box = it.s_entry - (float(log.ego[k, 5]) + EGO_FRONT) if it is not None else np.inf
     if it is not None:
         for o, r in sorted(branches.items()):
-            if o in TURN_CLASS:
+            if o in TURN_CLASS and (known and o in known or to_box <= 4.0 * max(v0, 3.0)):
                 cands.append((TURN_CLASS[o], known[o] if known and o in known else r))
-        cands.append(("u_turn", _u_turn_route(sc, it)))
+        if to_box <= U_TURN_REACH_M:
+            cands.append(("u_turn", _u_turn_route(sc, it)))
     if sc.world.lanes == 2:
         lane = st0.target_lane
         other = 1 - lane
         side = "lane_change_left" if other < lane else "lane_change_right"
         cands.append((side, replace(sc.route, lane_plan=lambda s, other=other: other)))
-    if v0 >= 2.0:
+    if 2.0 <= v0 <= STOP_MAX_V:
         s_stop = float(log.ego[k, 5]) + EGO_FRONT + v0 * v0 / (2.0 * B_STOP) + 3.0
         cands.append(("stopping", replace(sc.route, closures=[*sc.route.closures, (s_stop, s_stop + 5.0,
                                                                                     st0.shift.d_to)])))
