@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.prompt import DRIVING_QUESTION, INTENT_TOKENS, SPECIAL_TOKENS, wod_intent_to_class
