@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,9 @@ from mindvla_jax.data.intents import MINDLABEL_INTENTS, mindlabel_from_trajector
 from mindvla_jax.data.labels import FrameLabels, LabelError, read_labels, write_labels
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.frames import SPLITS, cluster_of, generate_sequence
-from mindvla_jax.data.synthetic.planner import OBSTACLES, LaneShift
+from mindvla_jax.data.synthetic.alternatives import state_class
+from mindvla_jax.data.synthetic.planner import OBSTACLES, LaneShift, replay_seen, rollout
+from mindvla_jax.data.synthetic.rating import HORIZON_STEPS
 from mindvla_jax.data.synthetic.render import CameraRig
 from mindvla_jax.data.synthetic.road import LANE_WIDTH, Closure, World, path_from_points
 from mindvla_jax.data.synthetic.scenario import build_scenario
@@ -137,21 +140,40 @@ def multi_lane_seq():
     raise AssertionError("no multi_lane_maneuver sequence in 12")
 
 
+def _lane_change_state_class(res, f: int) -> str:
+    """Roll the logged driver out again into the adjacent lane from frame ``f`` and label it by its states."""
+    log, sc = res.log, res.scenario
+    k = res.steps[f]
+    st0 = log.ego_states[k]
+    other = 1 - st0.target_lane
+    route = replace(sc.route, lane_plan=lambda s: other)
+    states = [st0]
+    rollout(st0, route, k * log.dt, HORIZON_STEPS, lambda j: log.snapshot(k + j), sc.ego_params, log.dt,
+            seen=replay_seen(route.path, log, k, HORIZON_STEPS, log.ego[k, 5]), states=states)
+    return state_class(states, sc.world, log.dt)
+
+
 def test_alternatives_adhere_to_their_intent(multi_lane_seq):
-    """Every stored alternative, labelled by the fan-out's geometry judge, is the intent it was rolled out
-    under, differs from the frame's own class, and is a real different future (not the logged one)."""
+    """Every stored alternative is the intent it was rolled out under -- by the fan-out's geometry judge, or
+    for a lane change by the state rules of its own rollout -- differs from the frame's own class, and is a
+    real different future (not the logged one)."""
     res = multi_lane_seq
     assert res.intent_futures, "no frame carries an alternative"
     labels = {lab["frame"]: lab for lab in res.labels}
+    judged = collections.Counter()
     for f, futures in res.intent_futures.items():
         lab = labels[res.frames[f].name]
         assert lab["alternatives"] is futures
         v0 = float(np.hypot(*res.frames[f].past_states[-1, 2:4]))
         for name, wp in futures.items():
             assert wp.shape == (20, 2) and np.all(np.isfinite(wp))
-            assert MINDLABEL_INTENTS[int(mindlabel_from_trajectory(wp[None], [v0])[0])] == name
+            geometry = MINDLABEL_INTENTS[int(mindlabel_from_trajectory(wp[None], [v0])[0])]
+            if geometry != name:
+                assert name.startswith("lane_change") and _lane_change_state_class(res, f) == name, (f, name)
+            judged["geometry" if geometry == name else "state"] += 1
             assert MINDLABEL_INTENTS.index(name) != lab["intent20"]
             assert np.abs(wp - res.frames[f].future_states).max() > 0.5
+    assert judged["geometry"] > 0, judged
     assert res.stats["alternatives"] and sum(res.stats["alternatives"]) == sum(map(len, res.intent_futures.values()))
 
 
@@ -163,14 +185,15 @@ def test_alternatives_round_trip_and_validate(tmp_path):
     assert back.intent20 == 3 and set(back.alternatives) == {"turning_left", "stopping"}
     np.testing.assert_allclose(back.alternatives["turning_left"], wp, atol=1e-3)
     good = json.loads(path.read_text())
-    bad_cases = [({"turn_left": good["alternatives"]["stopping"]}, "unknown intent 'turn_left'"),
-                 ({"stopping": good["alternatives"]["stopping"][:19]}, r"alternatives.stopping` must have shape"),
-                 ({"stopping": [[1.0, "x"]] * 20}, "list of \\[x, y\\] number pairs"),
-                 ({"stopping": [[1.0, 2.0, 3.0]] * 20}, "must have shape"),
-                 ([1, 2], "must map MindLabel class names")]
+    # each error names the file, the line (2: after a blank line) and the field
+    bad_cases = [({"turn_left": good["alternatives"]["stopping"]}, "`alternatives` has unknown intent 'turn_left'"),
+                 ({"stopping": good["alternatives"]["stopping"][:19]}, r"`alternatives.stopping` must have shape"),
+                 ({"stopping": [[1.0, "x"]] * 20}, r"`alternatives.stopping` must be a list of \[x, y\] number"),
+                 ({"stopping": [[1.0, 2.0, 3.0]] * 20}, r"`alternatives.stopping` must have shape"),
+                 ([1, 2], "`alternatives` must map MindLabel class names")]
     for alt, msg in bad_cases:
         path.write_text("\n" + json.dumps({"frame": "s-1", "alternatives": alt}) + "\n")
-        with pytest.raises(LabelError, match=f"labels.jsonl:2: field `{msg}" if msg.startswith("alternatives") else msg):
+        with pytest.raises(LabelError, match=f"labels.jsonl:2: field {msg}"):
             read_labels(path)
     path.write_text(json.dumps({"frame": "s-1", "alternatives": {"stopping": [[1e400, 0.0]] * 20}}) + "\n")
     with pytest.raises(LabelError, match="labels.jsonl:1: .*non-finite"):

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.schema import CAMERA_NAMES, INTENT_NAMES, DrivingFrame
 
 _LAYOUT = (("FRONT_LEFT", "FRONT", "FRONT_RIGHT"), ("SIDE_LEFT", None, "SIDE_RIGHT"),
@@ -82,7 +83,9 @@ def render_frame(frame: DrivingFrame, labels=None, scale: int = 3) -> Image.Imag
              f"v0 {float(np.hypot(*frame.past_states[-1, 2:4])):.1f} m/s"]
     if labels is not None:
         on = [k for k, v in sorted(labels.probes.items()) if v]
-        lines.append(f"cluster {labels.cluster}   intent20 {labels.intent20}   probes {on or '-'}")
+        mind = "-" if labels.intent20 is None else MINDLABEL_INTENTS[labels.intent20]
+        alts = ", ".join(labels.alternatives) or "-"
+        lines.append(f"cluster {labels.cluster}   mindlabel {mind}   alternatives {alts}   probes {on or '-'}")
         lines += [f"Q: {q}   A: {a}" for q, a in labels.qa]
     text_h = 14 * len(lines) + 8
     out = Image.new("RGB", (3 * w + bev.width, max(3 * h, bev.height) + text_h), "white")

@@ -64,8 +64,8 @@ class FrameLabels:
             out["qa"] = [{"q": q, "a": a} for q, a in self.qa]
         if self.alternatives:
             # millimetres are plenty for a 5 s future and keep the sidecar small
-            out["alternatives"] = {k: np.round(np.asarray(v, np.float64), 3).tolist()
-                                   for k, v in sorted(self.alternatives.items(), key=lambda kv: MINDLABEL_INTENTS.index(kv[0]))}
+            order = sorted(self.alternatives, key=MINDLABEL_INTENTS.index)
+            out["alternatives"] = {k: np.round(np.asarray(self.alternatives[k], np.float64), 3).tolist() for k in order}
         return out
 
 
@@ -116,7 +116,8 @@ def check_alternatives(alternatives, where: str) -> dict[str, np.ndarray]:
         except (TypeError, ValueError):
             raise LabelError(f"{where}: field `alternatives.{name}` must be a 20x2 array of numbers") from None
         if arr.shape != ALTERNATIVE_SHAPE:
-            raise LabelError(f"{where}: field `alternatives.{name}` must have shape {ALTERNATIVE_SHAPE}, got {arr.shape}")
+            raise LabelError(f"{where}: field `alternatives.{name}` must have shape {ALTERNATIVE_SHAPE}, "
+                             f"got {arr.shape}")
         if not np.all(np.isfinite(arr)):
             raise LabelError(f"{where}: field `alternatives.{name}` holds non-finite values")
         out[name] = arr

@@ -16,22 +16,30 @@ rated candidates are (:func:`rating.candidate_pool`), under:
   stop that could have been a go), only at 2-10 m/s (``STOP_MAX_V``); from higher speeds the ego does not
   stand within 5 s (the judge says ``decelerating``).
 
-Each rollout is kept only where its *own* geometry label (:func:`mindvla_jax.data.intents.mindlabel_from_
-trajectory`, the fan-out's judge) equals the intent it was rolled out under, and where that intent is not the
-frame's own label (whose future is the logged one): an option the ego cannot reach within 5 s, a lane change
-that never finds a gap, is not stored as something it is not. Only the frames that need them carry them
-(rated and intent-probe frames, ``frames.generate_sequence``), which keeps the generation cost in check; the
-intent-probe frames reuse the counterfactual rollouts they already have.
+Each rollout is kept only where its *own* label equals the intent it was rolled out under: the geometry label
+(:func:`mindvla_jax.data.intents.mindlabel_from_trajectory`, the fan-out's judge) or the state rules of
+:mod:`.labels` applied to the rollout -- a turn option executed into the box, its final heading >=
+``TURN_DEG`` from the heading entering the box (the logged ego's rule 6), the u-turn option executed and
+turned by >= ``U_TURN_MIN_DEG`` (more than any left turn; the whole 180 deg take ~6 s at the 3.2 m/s the turn
+allows, so the judge's 150 deg are rarely reached in 5 s), a lane change by :func:`state_class` on its planner
+states (geometry reads a lane change on a curve as the curve) -- and where that intent is not the frame's own
+label (whose future is the logged one): an option the ego cannot reach within 5 s, a lane change that never
+finds a gap, is not stored as something it is not. Only the frames that need them carry them (rated and
+intent-probe frames, and the turns at 2 Hz where the box is within reach; ``frames.generate_sequence``), which
+keeps the generation cost in check; the intent-probe frames reuse the counterfactual rollouts they already
+have for the turns.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
 
 from mindvla_jax.data.intents import MINDLABEL_INTENTS, mindlabel_from_trajectory
-from mindvla_jax.data.synthetic.planner import EGO_FRONT, Route, replay_seen, rollout, route_for
+from mindvla_jax.data.synthetic.labels import TURN_DEG, interaction_class
+from mindvla_jax.data.synthetic.planner import EGO_FRONT, OBSTACLES, Route, replay_seen, rollout, route_for
 from mindvla_jax.data.synthetic.rating import HORIZON_STEPS, to_waypoints
 from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, GO_STRAIGHT, Intersection
 from mindvla_jax.data.synthetic.simulate import SimLog
@@ -55,7 +63,9 @@ def _u_turn_route(sc, it: Intersection) -> Route | None:
     return route_for(sc.world, path, branch_at=it, intent=GO_STRAIGHT)
 
 
-U_TURN_REACH_M = 12.0     # u-turns are tried on every frame whose front bumper is this close to the box
+TURN_REACH_S = 4.0        # turns are rolled out where the box is within this many seconds at the current pace
+U_TURN_REACH_M = 25.0     # u-turns are tried on every frame whose front bumper is this close to the box
+U_TURN_MIN_DEG = 100.0    # a u-turn rollout that turned more than any left turn can (90 deg) is a u-turn
 
 
 def alternative_futures(k: int, log: SimLog, sc, it: Intersection | None, branches: dict[int, Route],
@@ -72,11 +82,11 @@ def alternative_futures(k: int, log: SimLog, sc, it: Intersection | None, branch
     st0 = log.ego_states[k]
     seen: dict = {}
 
-    def run(r: Route) -> np.ndarray:
+    def run(r: Route, states: list | None = None) -> np.ndarray:
         if id(r.path) not in seen:
             seen[id(r.path)] = replay_seen(r.path, log, k, HORIZON_STEPS, log.ego[k, 5])
         poses = rollout(st0, r, k * log.dt, HORIZON_STEPS, lambda j: log.snapshot(k + j), sc.ego_params, log.dt,
-                        seen=seen[id(r.path)])
+                        seen=seen[id(r.path)], states=states)
         return to_waypoints(poses[:, :3], pose)
 
     cands: list[tuple[str, object]] = []
@@ -86,7 +96,7 @@ def alternative_futures(k: int, log: SimLog, sc, it: Intersection | None, branch
     to_box = it.s_entry - (float(log.ego[k, 5]) + EGO_FRONT) if it is not None else np.inf
     if it is not None:
         for o, r in sorted(branches.items()):
-            if o in TURN_CLASS and (known and o in known or to_box <= 4.0 * max(v0, 3.0)):
+            if o in TURN_CLASS and (known and o in known or to_box <= TURN_REACH_S * max(v0, 3.0)):
                 cands.append((TURN_CLASS[o], known[o] if known and o in known else r))
         if to_box <= U_TURN_REACH_M:
             cands.append(("u_turn", _u_turn_route(sc, it)))
@@ -103,7 +113,41 @@ def alternative_futures(k: int, log: SimLog, sc, it: Intersection | None, branch
     for name, how in cands:
         if how is None or name not in which or name in out or MINDLABEL_INTENTS.index(name) == logged:
             continue
-        wp = how if isinstance(how, np.ndarray) else run(how)
-        if geometry_class(wp, v0) == name:
+        states = [st0] if name.startswith("lane_change") else None
+        wp = how if isinstance(how, np.ndarray) else run(how, states)
+        # a branch rollout that drove into the box (its rear axle past the entry) and turned there: its final
+        # heading against the route's heading entering the box (a curve before the box does not count)
+        in_box = float(np.linalg.norm(np.diff(np.concatenate([np.zeros((1, 2)), wp]), axis=0), axis=1).sum()) \
+            >= to_box + EGO_FRONT
+        turned = 0.0 if it is None else math.degrees(math.remainder(
+            pose[2] + math.radians(turned_deg(wp)) - it.heading_in, 2 * math.pi))
+        if name == "u_turn" and turned < -90.0:
+            turned += 360.0              # past 180 deg the remainder wraps
+        state_says = ((name == "u_turn" and in_box and turned >= U_TURN_MIN_DEG) or
+                      (name == "turning_left" and in_box and turned >= TURN_DEG) or
+                      (name == "turning_right" and in_box and -turned >= TURN_DEG) or
+                      (states is not None and state_class(states, sc.world, log.dt) == name))
+        if geometry_class(wp, v0) == name or state_says:
             out[name] = np.asarray(wp, np.float64)
     return out
+
+
+def turned_deg(waypoints: np.ndarray) -> float:
+    """Heading change (deg, left > 0) of a future from its start to its last moving step (its final heading
+    in the frame's ego frame)."""
+    pts = np.concatenate([np.zeros((1, 2)), np.asarray(waypoints, np.float64)])
+    step = np.diff(pts, axis=0)
+    moving = np.linalg.norm(step, axis=1) > 0.05
+    if not moving.any():
+        return 0.0
+    return math.degrees(float(np.unwrap(np.concatenate([[0.0], np.arctan2(step[moving, 1], step[moving, 0])]))[-1]))
+
+
+def state_class(states: list, world, dt: float) -> str:
+    """The state labeller's class (:func:`labels.interaction_class`) of a rollout on the route from its planner
+    states. Why for lane changes: on a curved road the geometry judge reads a lane change as a curve (its
+    curve rule comes first), while the rollout's own lane shift says what the driver did."""
+    ego = np.array([(st.x, st.y, st.yaw, st.v, st.a, st.s, st.d_ref()) for st in states])
+    binding = np.array([OBSTACLES.index(st.binding) for st in states])
+    shifts = {(st.shift.s_start, st.shift.d_from, st.shift.d_to): st.shift for st in states[::5]}
+    return interaction_class(ego, binding, list(shifts.values()), world, dt)

@@ -44,7 +44,7 @@ from PIL import Image
 from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
 from mindvla_jax.data.synthetic import labels as L
-from mindvla_jax.data.synthetic.alternatives import ALTERNATIVES, U_TURN_REACH_M, alternative_futures
+from mindvla_jax.data.synthetic.alternatives import ALTERNATIVES, TURN_REACH_S, alternative_futures
 from mindvla_jax.data.synthetic.objects import LIGHT_ID, PED_ID, SIGN_ID, Furniture, frame_boxes
 from mindvla_jax.data.synthetic.planner import (CORRIDOR, EGO_FRONT, OBSTACLES, Route, ego_step, replay_seen, rollout,
                                                route_for)
@@ -372,15 +372,15 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
             if keep_world:
                 alt_all[f] = alts
         intent20 = L.interaction_intent(log, k, world) if with_future else None
-        # fan-out ground truth (alternatives.py): every alternative on rated frames; the turns on intent-probe
-        # frames (from their counterfactual futures); the u-turn just before a two-lane box
+        # fan-out ground truth (alternatives.py): every alternative on rated and intent-probe frames (the
+        # fan-out's default frames; their turn options come from the counterfactual futures), and the turns
+        # at 2 Hz on the frames whose future can reach into a pending box (the probe frames lie before the
+        # driver acts, where no option has turned yet)
         which = ()
-        if with_future and f % rated_every == 0:
+        if with_future and (f % rated_every == 0 or probes["intent"]):
             which = ALTERNATIVES
-        elif with_future and pending and world.lanes == 2 and it.s_entry - s_front <= U_TURN_REACH_M:
-            which = ("u_turn",) + (("turning_left", "turning_right") if probes["intent"] else ())
-        elif with_future and probes["intent"]:
-            which = ("turning_left", "turning_right")
+        elif with_future and pending and f % 5 == 0 and it.s_entry - s_front <= TURN_REACH_S * max(log.ego[k, 3], 3.0):
+            which = ("turning_left", "turning_right", "u_turn")
         futures = alternative_futures(k, log, sc, it if pending else None, branches.routes(it) if pending else {},
                                       intent20, known=cf or None, which=which) if which else {}
         name = f"{seq}-{f}"

@@ -456,14 +456,18 @@ def replay_seen(path: Path, log, k: int, steps: int, s0: float) -> list[Seen]:
 
 def rollout(st: MoverState, route: Route, t0: float, steps: int, snapshots: Callable[[int], Snapshot],
             p: DriverParams, dt: float, ignore: Sequence[str] = (), d_force: float | None = None,
-            seen: list[Seen] | None = None) -> np.ndarray:
+            seen: list[Seen] | None = None, states: list[MoverState] | None = None) -> np.ndarray:
     """Run the ego alone against replayed agents; returns the rear-axle poses ``[steps + 1, 4]`` (x, y, yaw, v).
 
-    ``seen`` (from :func:`replay_seen`) skips the per-step projections of the replayed road users."""
+    ``seen`` (from :func:`replay_seen`) skips the per-step projections of the replayed road users; ``states``,
+    if given, receives the planner state after every step (binding, lane shift: what the state labeller
+    reads)."""
     out = np.empty((steps + 1, 4))
     out[0] = st.x, st.y, st.yaw, st.v
     for k in range(steps):
         st = ego_step(st, route, t0 + k * dt, snapshots(k), p, dt, ignore, d_force,
                       seen=None if seen is None else seen[k])
         out[k + 1] = st.x, st.y, st.yaw, st.v
+        if states is not None:
+            states.append(st)
     return out

@@ -153,7 +153,8 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
         if cluster == "single_lane_maneuver" or rng.uniform() < 0.3:
             for _ in range(int(rng.integers(1, 3))):
                 # up to 7 m/s^2: an emergency stop ahead makes the ego brake hard (``braking``)
-                events.append([rng.uniform(5.0, max(6.0, duration - 9.0)), rng.uniform(3.0, 7.0), rng.uniform(1.0, 3.0)])
+                events.append([rng.uniform(5.0, max(6.0, duration - 9.0)), rng.uniform(3.0, 7.0),
+                               rng.uniform(1.0, 3.0)])
             events.sort()
         d = world.lane_plan(s) * LANE_WIDTH
         agents.append(_route_agent(nid(), "lead", traffic, s, d, v0 * p.speed_factor, p, rng,
