@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -14,7 +15,7 @@ from mindvla_jax.data.labels import FrameLabels, LabelError, read_labels, write_
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.frames import SPLITS, cluster_of, generate_sequence
 from mindvla_jax.data.synthetic.alternatives import state_class
-from mindvla_jax.data.synthetic.planner import OBSTACLES, LaneShift, replay_seen, rollout
+from mindvla_jax.data.synthetic.planner import EGO_FRONT, OBSTACLES, LaneShift, replay_seen, rollout
 from mindvla_jax.data.synthetic.rating import HORIZON_STEPS
 from mindvla_jax.data.synthetic.render import CameraRig
 from mindvla_jax.data.synthetic.road import LANE_WIDTH, Closure, World, path_from_points
@@ -133,11 +134,10 @@ def test_histogram_covers_the_producible_classes():
 
 @pytest.fixture(scope="module")
 def multi_lane_seq():
-    """A multi-lane val sequence (two lanes: lane-change alternatives) with its world."""
-    for i in range(12):
-        if cluster_of(0, "val", i) == "multi_lane_maneuver":
-            return generate_sequence(0, "val", i, CameraRig(["FRONT"], (16, 16), 1), 60, keep_world=True)
-    raise AssertionError("no multi_lane_maneuver sequence in 12")
+    """Val sequence 7 (seed 0): two lanes, a box reached within its 10 s -- lane-change, turn and u-turn
+    alternatives (~6 s to generate with one 16x16 camera)."""
+    assert cluster_of(0, "val", 7) == "multi_lane_maneuver"
+    return generate_sequence(0, "val", 7, CameraRig(["FRONT"], (16, 16), 1), 100, keep_world=True)
 
 
 def _lane_change_state_class(res, f: int) -> str:
@@ -151,6 +151,21 @@ def _lane_change_state_class(res, f: int) -> str:
     rollout(st0, route, k * log.dt, HORIZON_STEPS, lambda j: log.snapshot(k + j), sc.ego_params, log.dt,
             seen=replay_seen(route.path, log, k, HORIZON_STEPS, log.ego[k, 5]), states=states)
     return state_class(states, sc.world, log.dt)
+
+
+def _turned_in_box(res, f: int, wp: np.ndarray) -> float:
+    """The final heading (deg, left > 0) of a future against the route's heading entering the box ahead, or
+    -inf where the future does not reach into that box (the state rule of a rolled-out turn)."""
+    log, world = res.log, res.scenario.world
+    k = res.steps[f]
+    s_front = log.ego[k, 5] + EGO_FRONT
+    it = world.next_intersection(s_front)
+    pts = np.concatenate([np.zeros((1, 2)), wp])
+    step = np.diff(pts, axis=0)
+    if it is None or np.linalg.norm(step, axis=1).sum() < it.s_entry - s_front + EGO_FRONT:
+        return -np.inf
+    last = step[np.linalg.norm(step, axis=1) > 0.05][-1]
+    return math.degrees(math.remainder(log.ego[k, 2] + math.atan2(last[1], last[0]) - it.heading_in, 2 * math.pi))
 
 
 def test_alternatives_adhere_to_their_intent(multi_lane_seq):
@@ -168,12 +183,20 @@ def test_alternatives_adhere_to_their_intent(multi_lane_seq):
         for name, wp in futures.items():
             assert wp.shape == (20, 2) and np.all(np.isfinite(wp))
             geometry = MINDLABEL_INTENTS[int(mindlabel_from_trajectory(wp[None], [v0])[0])]
-            if geometry != name:
-                assert name.startswith("lane_change") and _lane_change_state_class(res, f) == name, (f, name)
+            if geometry != name and name.startswith("lane_change"):
+                assert _lane_change_state_class(res, f) == name, (f, name)
+            elif geometry != name:
+                turned = _turned_in_box(res, f, wp)
+                if name == "u_turn":          # past 180 deg the heading wraps
+                    assert (turned + 360.0 if turned < -90.0 else turned) >= 100.0, f
+                else:
+                    assert turned * (-1.0 if name == "turning_right" else 1.0) >= L.TURN_DEG, (f, name)
             judged["geometry" if geometry == name else "state"] += 1
             assert MINDLABEL_INTENTS.index(name) != lab["intent20"]
             assert np.abs(wp - res.frames[f].future_states).max() > 0.5
     assert judged["geometry"] > 0, judged
+    kinds = {name for futures in res.intent_futures.values() for name in futures}
+    assert {"u_turn", "turning_right", "lane_change_right"} <= kinds, kinds
     assert res.stats["alternatives"] and sum(res.stats["alternatives"]) == sum(map(len, res.intent_futures.values()))
 
 
