@@ -118,8 +118,9 @@ def test_logged_states_label_a_generated_sequence():
 
 @pytest.mark.slow
 def test_histogram_covers_the_producible_classes():
-    """12 train sequences (simulation only, ~40 s on the shared machine): at least 16 of the 17 producible
-    classes occur, none takes more than a quarter of the frames, and the unproducible ones never do."""
+    """12 train sequences (simulation only, ~19 s on the loaded shared machine): at least 16 of the 17
+    producible classes occur, none takes more than a quarter of the frames, and the unproducible ones never
+    do (docs/synthetic.md, "Balance")."""
     counts = collections.Counter()
     for i in range(12):
         sc = build_scenario(np.random.default_rng([0, SPLITS["train"], i, 0]), cluster_of(0, "train", i),
