@@ -64,6 +64,9 @@ def test_state_rules_on_hand_built_scenes():
     # a lead vehicle binds the ego at a steady 10 m/s -> following; the same motion with nothing ahead cruises
     assert cls(_window(10.0), _bind("vehicle"), KEEP, world, DT) == "following"
     assert cls(_window(10.0), _bind("free"), KEEP, world, DT) == "cruising"
+    # ... and only within car-following range: a leader 45 m (4.5 s) ahead that still slows the IDM is cruising
+    assert cls(_window(10.0), _bind("vehicle"), KEEP, world, DT, np.array([18.0, 20.0, np.nan])) == "following"
+    assert cls(_window(10.0), _bind("vehicle"), KEEP, world, DT, np.array([45.0, 45.0, 45.0])) == "cruising"
     # slowing from 8 to 3 m/s: for a crossing pedestrian or an occupied box -> yielding, for nothing -> decelerating
     slow = _window(np.linspace(8.0, 3.0, W))
     assert cls(slow, _bind("pedestrian", 40), KEEP, world, DT) == "yielding"

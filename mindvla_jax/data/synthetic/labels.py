@@ -43,7 +43,9 @@ the paper's interaction classes are exactly those reasons. First matching rule w
    covers in the window (the junction option it executes; a u-turn option, were the route to take one, is
    ``u_turn``).
 7. ``stopping`` (first speed >= 1 m/s, last < 0.5 m/s); 8. ``starting`` (first < 1 m/s, and it moves).
-9. ``following``: a vehicle ahead binds the ego for >= 60 % of the window and it keeps moving (> 1 m/s).
+9. ``following``: a vehicle ahead binds the ego for >= 60 % of the window, it keeps moving (> 1 m/s), and the
+   vehicle is in its lane within a 2.5 s time headway at two of the window's start, middle and end (a leader
+   far ahead still slows the IDM a little; that is cruising).
 10. ``curve_left/right``: the route turns by >= 12 deg outside junction boxes over the covered arc length.
 11. ``accelerating`` / ``decelerating`` (last minus first speed >= +2 / <= -2 m/s); 12. ``creeping``
     (never above 3 m/s); 13. otherwise ``cruising``.
@@ -63,7 +65,7 @@ import numpy as np
 
 from mindvla_jax.data.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.prompt import DRIVING_QUESTION, INTENT_TOKENS, wod_intent_to_class
-from mindvla_jax.data.synthetic.planner import OBSTACLES
+from mindvla_jax.data.synthetic.planner import CORRIDOR, EGO_FRONT, OBSTACLES
 from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, LANE_WIDTH
 
 QUESTIONS = {
@@ -87,6 +89,7 @@ WINDOW_STEPS = 100        # 5 s at 20 Hz: the future the label describes
 HARD_BRAKE = 4.0          # m/s^2
 BIND_MIN_S = 0.5          # an obstacle "binds" the window when it binds this long
 FOLLOW_SHARE = 0.6        # share of the window a vehicle ahead binds for ``following``
+FOLLOW_HEADWAY_S = 2.5    # ... and it is within this time headway (at two of the window's start, middle, end)
 SHIFT_M = 1.0             # sideways motion of a lane shift inside the window
 TURN_DEG, CURVE_DEG = 20.0, 12.0
 
@@ -100,8 +103,40 @@ def interaction_intent(log, k: int, world) -> int:
     for i in j[::5]:
         sh = log.ego_states[i].shift
         shifts[(sh.s_start, sh.d_from, sh.d_to)] = sh
+    gaps = np.array([lead_gap(log, int(i), world) for i in (k, k + WINDOW_STEPS // 2, j[-1])])
     return MINDLABEL_INTENTS.index(interaction_class(log.ego[j], log.ego_binding[j], list(shifts.values()), world,
-                                                     log.dt))
+                                                     log.dt, gaps))
+
+
+def lead_gap(log, k: int, world) -> float:
+    """Bumper gap (m) from the ego to the nearest same-direction vehicle ahead in its lane corridor within 60 m
+    at log step ``k``, NaN if none (cached on the log: the windows of neighbouring frames overlap)."""
+    if k in log._lead_gaps:
+        return log._lead_gaps[k]
+    e = log.ego[k]
+    gap = math.nan
+    alive = np.nonzero(log.veh[k, :, 5] > 0.5)[0]
+    near = alive[np.linalg.norm(log.veh[k, alive, :2] - e[:2], axis=1) < 70.0] if len(alive) else alive
+    if len(near):
+        s, d = world.route.project(log.veh[k, near, :2], e[5], e[5] + 70.0)
+        aligned = np.cos(log.veh[k, near, 2] - world.route.heading_at(s)) > 0.7
+        g = s - log.veh_size[near, 0] / 2 - (e[5] + EGO_FRONT)
+        ok = aligned & (np.abs(d - e[6]) < CORRIDOR) & (g > -1.0) & (g <= 60.0)
+        if np.any(ok):
+            gap = max(float(g[ok].min()), 0.0)
+    log._lead_gaps[k] = gap
+    return gap
+
+
+def _close(gaps, v: np.ndarray) -> bool:
+    """The vehicle ahead is within car-following range: present at two of the three samples and at a time
+    headway <= FOLLOW_HEADWAY_S there (a leader far ahead still slows the IDM a little, but that is cruising)."""
+    if gaps is None:
+        return True
+    g = np.asarray(gaps, np.float64)
+    speed = np.maximum(v[np.linspace(0, len(v) - 1, len(g)).round().astype(int)], 1.0)
+    near = np.isfinite(g) & (g <= FOLLOW_HEADWAY_S * speed)
+    return int(near.sum()) >= 2
 
 
 def _heading_change(route, lo: float, hi: float) -> float:
@@ -112,11 +147,14 @@ def _heading_change(route, lo: float, hi: float) -> float:
     return math.degrees(math.remainder(float(h[1] - h[0]), 2 * math.pi))
 
 
-def interaction_class(ego: np.ndarray, binding: np.ndarray, shifts, world, dt: float) -> str:
+def interaction_class(ego: np.ndarray, binding: np.ndarray, shifts, world, dt: float,
+                      lead_gaps: np.ndarray | None = None) -> str:
     """The MindLabel class name of a window of the logged ego: ``ego [W, 7]`` (x, y, yaw, v, a, s, d_ref per
     20 Hz step, :class:`SimLog` layout), ``binding [W]`` (indices into ``planner.OBSTACLES``), the lane shifts
-    (``planner.LaneShift``) in force during it, and the ``world`` it drives (closures, junctions, route).
-    Separate from :func:`interaction_intent` so that a hand-built state can be labelled."""
+    (``planner.LaneShift``) in force during it, the ``world`` it drives (closures, junctions, route) and the
+    gaps to the vehicle ahead at the window's start, middle and end (NaN: none; None: not known, the binding
+    alone decides ``following``). Separate from :func:`interaction_intent` so that a hand-built state can be
+    labelled."""
     ego = np.asarray(ego, np.float64)
     if ego.ndim != 2 or ego.shape[1] != 7 or len(ego) < 2:
         raise ValueError(f"interaction_class: ego must be [W >= 2, 7] (x, y, yaw, v, a, s, d_ref), got {ego.shape}")
@@ -159,7 +197,7 @@ def interaction_class(ego: np.ndarray, binding: np.ndarray, shifts, world, dt: f
         return "stopping"
     if v0 < 1.0:
         return "starting"
-    if bound("vehicle") >= FOLLOW_SHARE * (len(v) - 1) * dt and float(v.min()) > 1.0:
+    if bound("vehicle") >= FOLLOW_SHARE * (len(v) - 1) * dt and float(v.min()) > 1.0 and _close(lead_gaps, v):
         return "following"
     curve = _heading_change(world.route, lo, hi) - in_boxes
     if abs(curve) >= CURVE_DEG:

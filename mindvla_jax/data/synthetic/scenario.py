@@ -145,16 +145,21 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
     # (fewer leads in the pedestrian and multi-lane clusters than there were: a lead makes most of a sequence
     # ``following``, and the MindLabel classes are balanced by the clusters' draws, docs/synthetic.md; the
     # other clusters keep theirs, which tests/test_probes.py's approach frames were calibrated on)
-    n_lead = {"single_lane_maneuver": 2, "multi_lane_maneuver": int(rng.integers(1, 3)),
-              "pedestrian": int(rng.integers(0, 2))}.get(cluster, int(rng.integers(0, 2)))
+    # (two draws, in this order, whatever the cluster: the other clusters' worlds stay those of generator 2)
+    pair, single = int(rng.integers(1, 3)), int(rng.integers(0, 2))
+    n_lead = {"single_lane_maneuver": 2, "multi_lane_maneuver": 1 + single, "pedestrian": pair - 1}.get(cluster,
+                                                                                                         single)
     s = EGO_START_S + rng.uniform(30.0, 70.0)
     for n in range(n_lead):
         p = DriverParams(speed_factor=rng.uniform(0.88, 1.05), headway=rng.uniform(1.2, 1.8))
         events = []
         if cluster == "single_lane_maneuver" or rng.uniform() < 0.3:
             for _ in range(int(rng.integers(1, 3))):
-                # up to 7 m/s^2: an emergency stop ahead makes the ego brake hard (``braking``)
-                events.append([rng.uniform(5.0, max(6.0, duration - 9.0)), rng.uniform(3.0, 7.0),
+                # single_lane_maneuver's leads stop at up to 7 m/s^2: an emergency stop ahead makes the ego
+                # brake hard (``braking``); the other clusters keep 3-5 (tests/test_rating.py's junction
+                # approaches are drawn from them)
+                events.append([rng.uniform(5.0, max(6.0, duration - 9.0)),
+                               rng.uniform(3.0, 7.0 if cluster == "single_lane_maneuver" else 5.0),
                                rng.uniform(1.0, 3.0)])
             events.sort()
         d = world.lane_plan(s) * LANE_WIDTH

@@ -43,6 +43,8 @@ class SimLog:
     ped_colour: np.ndarray        # [M, 3]
     # snapshots built so far: every rated frame's candidates and every counterfactual replay the same steps
     _snapshots: dict = field(default_factory=dict, repr=False, compare=False)
+    # gap to the vehicle ahead per step, shared by the state labels of overlapping frame windows
+    _lead_gaps: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def steps(self) -> int:
