@@ -253,11 +253,12 @@ def _synth_tiny() -> TrainConfig:
     # to window: it is full from the second window on, spans 2 s of direct history, and a cue seen earlier
     # reaches later frames only by being re-written, which the carried state lets training learn.
     # The main job's budget (20 minutes from a fresh clone, docs/training.md "Main job budget"): 8 cameras
-    # cost 1.26x a step, so 1400 steps (1500 ran 20.3 min); the val split it generates and evaluates is 48
+    # cost 1.26x a step and the two intent vocabularies 1.17x more (0.415 s/step), so 1000 steps (1500 ran
+    # 20.3 min before issue 15, 1400 ran 22.1 min after it); the val split it generates and evaluates is 48
     # sequences (of the benchmark's 288), streamed only where a frame is rated (480 RFS frames, one stream in
     # ten at 1 s).
     return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
-                       batch_size=8, window=2, frame_step_s=1.0, steps=1400, lr=1e-3, warmup_steps=100,
+                       batch_size=8, window=2, frame_step_s=1.0, steps=1000, lr=1e-3, warmup_steps=100,
                        qa_mode="mixed", synth_eval_sequences=48, eval_frames="rated",
                        stats_windows=256, log_every=10, checkpoint_every=250, eval_every=0, eval_sequences=48)
 
