@@ -14,7 +14,7 @@ import collections
 
 import numpy as np
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.frames import SPLITS, cluster_of
 from mindvla_jax.data.synthetic.scenario import build_scenario

@@ -187,11 +187,11 @@ class ActionConfig:
     horizon: int = 20
     dim: int = 6
     num_past: int = 16
-    # The two intent vocabularies of one checkpoint (mindvla_jax.data.intents; docs/architecture.md "Intent
+    # The two intent vocabularies of one checkpoint (mindvla_jax.intents; docs/architecture.md "Intent
     # rows"): the intent embedding has rows [0, num_intents) for WOD-E2E's 3 classes, then
     # [num_intents, num_intents + mindlabel_intents) for MindLabel's 20, then one unconditional row.
     num_intents: int = 3  # WOD-E2E: straight / left / right (the deployed vocabulary: the answer's first token)
-    mindlabel_intents: int = 20  # MindLabel (data.intents.MINDLABEL_INTENTS); 0 = the WOD vocabulary only
+    mindlabel_intents: int = 20  # MindLabel (mindvla_jax.intents.MINDLABEL_INTENTS); 0 = the WOD vocabulary only
     # Per training sample with a MindLabel label (``intent20 >= 0``), the chance that the action is conditioned
     # on its MindLabel row instead of its WOD row, so that the action head follows both vocabularies.
     mindlabel_prob: float = 0.5

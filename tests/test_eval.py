@@ -243,7 +243,7 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     # the Intent-CFG fan-out: both vocabularies, the unconditional row last, one noise (scale 0: every intent
     # is the unconditional plan), adherence with intervals, the figure
     from mindvla_jax.commands import fanout as fanout_cmd
-    from mindvla_jax.data.intents import MINDLABEL_INTENTS, WOD_INTENTS
+    from mindvla_jax.intents import MINDLABEL_INTENTS, WOD_INTENTS
 
     fan = tmp_path / "fan"
     assert fanout_cmd.cli(["--workdir", str(work), "--frames", "rated", "--max-frames", "2", "--scales", "0,1.5",

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mindvla_jax import config as C
-from mindvla_jax.data.intents import MINDLABEL_INTENTS, WOD_INTENTS, mindlabel_from_trajectory
+from mindvla_jax.intents import MINDLABEL_INTENTS, WOD_INTENTS, mindlabel_from_trajectory
 from mindvla_jax.model import action as act
 from mindvla_jax.model import model as M
 from mindvla_jax.model import sampling

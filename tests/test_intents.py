@@ -4,7 +4,7 @@ import pytest
 
 import numpy as np
 
-from mindvla_jax.data.intents import (MINDLABEL_INTENTS, VOCABULARIES, WOD_INTENTS, intent_index,
+from mindvla_jax.intents import (MINDLABEL_INTENTS, VOCABULARIES, WOD_INTENTS, intent_index,
                                   mindlabel_from_trajectory)
 from mindvla_jax.data.prompt import wod_intent_to_class
 

@@ -9,7 +9,7 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parents[1] / "mindvla_jax"
 
 # A package may import only what is listed for it (besides itself and the foundation modules).
-FOUNDATION = {"config", "nn", "sharding", "geometry"}
+FOUNDATION = {"config", "nn", "sharding", "geometry", "intents"}
 ALLOWED = {
     "metrics": set(),
     "data": {"metrics"},   # the synthetic world's reference report and frame view use the official metric

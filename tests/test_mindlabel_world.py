@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS, mindlabel_from_trajectory
+from mindvla_jax.intents import MINDLABEL_INTENTS, mindlabel_from_trajectory
 from mindvla_jax.data.labels import FrameLabels, LabelError, read_labels, write_labels
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.frames import SPLITS, cluster_of, generate_sequence

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.prompt import DRIVING_QUESTION, INTENT_TOKENS, SPECIAL_TOKENS, wod_intent_to_class
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.frames import (PROBE_SPLIT_M, READABLE_PX, cluster_of, command,

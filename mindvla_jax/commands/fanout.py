@@ -33,7 +33,7 @@ import numpy as np
 
 from mindvla_jax import evaluation
 from mindvla_jax.commands.eval import add_bootstrap_args
-from mindvla_jax.data.intents import VOCABULARIES, mindlabel_from_trajectory
+from mindvla_jax.intents import VOCABULARIES, mindlabel_from_trajectory
 from mindvla_jax.model import action as act
 from mindvla_jax.model.sampling import FANOUT_ORDERINGS
 

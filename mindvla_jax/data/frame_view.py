@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.schema import CAMERA_NAMES, INTENT_NAMES, DrivingFrame
 
 _LAYOUT = (("FRONT_LEFT", "FRONT", "FRONT_RIGHT"), ("SIDE_LEFT", None, "SIDE_RIGHT"),

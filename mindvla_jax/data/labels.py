@@ -13,7 +13,7 @@ a JSON Lines file next to the TFRecord shards. One object per line, keyed by the
 
 ``alternatives`` are futures the logged driver would have driven under other MindLabel intents (the
 synthetic world rolls its planner out from the frame's state, :mod:`mindvla_jax.data.synthetic.alternatives`):
-the ground truth of an Intent-CFG fan-out. Names must be :data:`~mindvla_jax.data.intents.MINDLABEL_INTENTS`,
+the ground truth of an Intent-CFG fan-out. Names must be :data:`~mindvla_jax.intents.MINDLABEL_INTENTS`,
 each value 20 finite (x, y) waypoints at 4 Hz in the frame's ego frame, metres.
 
 Blank lines are ignored; unknown keys, wrong types, and a frame listed twice are errors naming the file and line.
@@ -32,7 +32,7 @@ from typing import Mapping
 
 import numpy as np
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 
 LABELS_FILENAME = "labels.jsonl"
 _KEYS = {"frame", "cluster", "probes", "intent20", "qa", "alternatives"}

@@ -6,7 +6,7 @@ the answer ids ``[<|answer|>, <WOD intent token>, (<MindLabel intent token>,) an
 answer-start slot is the query that predicts the WOD intent token (the deployed, 3-class intent of the paper),
 so it is predicted after the question in ``vqa_first`` and after the trajectory in ``action_first``. Where the
 label sidecar gives the frame a MindLabel intent (``intent20``, an index into
-:data:`mindvla_jax.data.intents.MINDLABEL_INTENTS`), its token follows the WOD token, so the WOD token's slot
+:data:`mindvla_jax.intents.MINDLABEL_INTENTS`), its token follows the WOD token, so the WOD token's slot
 predicts it; where there is none (``-1``) the token is left out and nothing is learned about it (no target).
 """
 
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 
 # Order matters: the synthetic tokenizer assigns ids 0.. in this order, and the synth presets hard-code them.
 # The MindLabel intent tokens are appended (ids 9..28), so the ids of the first nine never move.

@@ -11,7 +11,7 @@ dataset statistics (``params["action_stats"]``, saved with every checkpoint and 
 Flow matching (t = 1 is noise): x_t = t * eps + (1 - t) * x0, target u = eps - x0, t ~ Beta(1.5, 1).
 Inference integrates dx/dt = v from t = 1 to t = 0 with Euler steps.
 
-Intent conditioning: one embedding table serves both intent vocabularies (mindvla_jax.data.intents):
+Intent conditioning: one embedding table serves both intent vocabularies (mindvla_jax.intents):
 
     rows [0, 3)      WOD-E2E classes straight, left, right               (:func:`wod_rows`)
     rows [3, 23)     MindLabel classes cruising .. reversing             (:func:`mindlabel_rows`)
@@ -34,7 +34,7 @@ import numpy as np
 
 from mindvla_jax import nn
 from mindvla_jax.config import ModelConfig
-from mindvla_jax.data.intents import mindlabel_from_trajectory
+from mindvla_jax.intents import mindlabel_from_trajectory
 
 STATE_HZ = 4.0
 # Fixed scales that bring raw ego states to O(1) before the state MLPs (metres, m/s, m/s^2).
@@ -241,7 +241,7 @@ def velocity(p: nn.Params, h_action):
 def trajectory_intent(future_xy, lateral_threshold: float = 4.0):
     """Trajectory-derived WOD intent class [B] from the future's geometry (the ``trajectory`` conditioning
     source): a final lateral offset beyond ``lateral_threshold`` metres is a turn (left positive y), else
-    straight. Returns class indices of :data:`mindvla_jax.data.intents.WOD_INTENTS` (0 straight, 1 left,
+    straight. Returns class indices of :data:`mindvla_jax.intents.WOD_INTENTS` (0 straight, 1 left,
     2 right), not WOD EgoIntent ids: rows come from :func:`class_rows` whatever the vocabulary size."""
     y = future_xy[..., -1, 1]
     return jnp.where(y > lateral_threshold, 1, jnp.where(y < -lateral_threshold, 2, 0)).astype(jnp.int32)
@@ -249,7 +249,7 @@ def trajectory_intent(future_xy, lateral_threshold: float = 4.0):
 
 def trajectory_mindlabel(future_xy, past_states):
     """Trajectory-derived MindLabel class [B] of futures [B, 20, 2] (ego frame): the geometry labeller
-    :func:`mindvla_jax.data.intents.mindlabel_from_trajectory`, at the current speed ``|v|`` of the last past
+    :func:`mindvla_jax.intents.mindlabel_from_trajectory`, at the current speed ``|v|`` of the last past
     state. A host callback, so it runs inside a jitted sampler (numpy rules, one labeller everywhere)."""
     v0 = jnp.linalg.norm(past_states[:, -1, 2:4].astype(jnp.float32), axis=-1)
     out = jax.ShapeDtypeStruct(future_xy.shape[:1], jnp.int32)

@@ -42,7 +42,7 @@ import numpy as np
 
 from mindvla_jax import nn
 from mindvla_jax.config import INTENT_SOURCES, ModelConfig
-from mindvla_jax.data.intents import VOCABULARIES, intent_index
+from mindvla_jax.intents import VOCABULARIES, intent_index
 from mindvla_jax.model import action as act
 from mindvla_jax.model import backbone, tokens
 from mindvla_jax.model import model as M
@@ -171,7 +171,7 @@ def _select_intent(cfg, batch, intent_source, predicted=None, vocabulary: str = 
 
     * ``none``: the unconditional row;
     * ``trajectory``: the class of the GT future's geometry (WOD: :func:`act.trajectory_intent`; MindLabel:
-      :func:`mindvla_jax.data.intents.mindlabel_from_trajectory`);
+      :func:`mindvla_jax.intents.mindlabel_from_trajectory`);
     * ``gt``: the label (WOD: ``batch["intent"]``; MindLabel: the sidecar's ``batch["intent20"]``; no label:
       unconditional);
     * ``predicted``: the model's own intent token, ``predicted[vocabulary]`` (rows the sampler produced)."""
@@ -456,7 +456,7 @@ def plan_conditions(params, cfg: ModelConfig, batch, memory_tokens, rng, conditi
     only by their condition. The function the Intent-CFG fan-out calls.
 
     ``conditions``: (vocabulary, class) pairs, vocabulary 'wod' or 'mindlabel' and class an index into
-    :data:`mindvla_jax.data.intents.VOCABULARIES` (or a name in it); class None is the unconditional row.
+    :data:`mindvla_jax.intents.VOCABULARIES` (or a name in it); class None is the unconditional row.
     ``ordering``: ``action_only`` (no answer) or ``vqa_first`` (the answer decoded by the model first, then
     the action forced onto each condition). At scale s the velocity is v_u + s (v_c - v_u): s = 0 is the
     unconditional plan for every condition, s = 1 the conditional one. The prefix (and a decoded answer) is

@@ -17,7 +17,7 @@ rated candidates are (:func:`rating.candidate_pool`), under:
   stand within 5 s (the judge says ``decelerating``).
 
 Each rollout is kept only where its *own* label equals the intent it was rolled out under: the geometry label
-(:func:`mindvla_jax.data.intents.mindlabel_from_trajectory`, the fan-out's judge) or the state rules of
+(:func:`mindvla_jax.intents.mindlabel_from_trajectory`, the fan-out's judge) or the state rules of
 :mod:`.labels` applied to the rollout -- a turn option executed into the box, its final heading >=
 ``TURN_DEG`` from the heading entering the box (the logged ego's rule 6), the u-turn option executed and
 turned by >= ``U_TURN_MIN_DEG`` (more than any left turn; the whole 180 deg take ~6 s at the 3.2 m/s the turn
@@ -37,7 +37,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS, mindlabel_from_trajectory
+from mindvla_jax.intents import MINDLABEL_INTENTS, mindlabel_from_trajectory
 from mindvla_jax.data.synthetic.labels import TURN_DEG, interaction_class
 from mindvla_jax.data.synthetic.planner import EGO_FRONT, OBSTACLES, Route, replay_seen, rollout, route_for
 from mindvla_jax.data.synthetic.rating import HORIZON_STEPS, to_waypoints

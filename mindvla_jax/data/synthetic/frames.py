@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from PIL import Image
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.alternatives import ALTERNATIVES, TURN_REACH_S, alternative_futures

@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.synthetic.frames import PROBES, SPLITS, SequenceResult, generate_sequence
 from mindvla_jax.data.synthetic.render import CAMERA_YAW_DEG, CameraRig
 

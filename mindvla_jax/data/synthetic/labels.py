@@ -22,7 +22,7 @@ The language is closed: :func:`language_corpus` enumerates every question and ev
 produce, which is what the tokenizer is trained on.
 
 The 20-class intent (``intent20`` in the sidecar: an index into
-:data:`mindvla_jax.data.intents.MINDLABEL_INTENTS`) is labelled by :func:`interaction_intent` from the
+:data:`mindvla_jax.intents.MINDLABEL_INTENTS`) is labelled by :func:`interaction_intent` from the
 simulation's own state over the frame's next 5 s (log steps ``k .. k + 100``), not from the trajectory's
 geometry: the logged ego's planner binding (``planner.OBSTACLES``: what its IDM reacts to), its logged
 acceleration and speed, its lane shifts (``MoverState.shift``) and why they happen (a closure ahead in its
@@ -63,7 +63,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mindvla_jax.data.intents import MINDLABEL_INTENTS
+from mindvla_jax.intents import MINDLABEL_INTENTS
 from mindvla_jax.data.prompt import DRIVING_QUESTION, INTENT_TOKENS, wod_intent_to_class
 from mindvla_jax.data.synthetic.planner import CORRIDOR, EGO_FRONT, OBSTACLES
 from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, LANE_WIDTH

@@ -11,6 +11,9 @@ Dreaming").
   not from trajectory geometry alone; on real data without such labels the trajectory-derived labeller
   stands in.
 
+A foundation module (beside ``config``): the model's intent rows, the data's labels and the evaluation's
+fan-out all read these tuples, and the model may import nothing of the data package.
+
 The class index of a name is its position in the tuple; the unconditional row of the intent embedding comes
 after every class of both vocabularies. These tuples are public: changing an order changes what a
 checkpoint's embedding rows mean.
