@@ -92,9 +92,14 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
     n = len(intents)
     cols = 6 if n > 8 else 4
     rows = -(-n // cols)
-    fig = plt.figure(figsize=(4.2 + 2.3 * cols, max(6.0, 2.3 * rows + 1.0)))
-    grid = fig.add_gridspec(max(rows, 2), cols + 2)
-    colours = plt.get_cmap("tab20" if n > 10 else "tab10")
+    fig = plt.figure(figsize=(6.5 + 2.3 * cols, max(6.0, 2.3 * rows + 1.0)))
+    grid = fig.add_gridspec(max(rows, 2), cols + 3)
+    # tab20 (tab10 for few intents) without its greys, then tab20b: 20 distinct colours, none grey (the
+    # unconditional plan's) or black (the logged future's)
+    base = plt.get_cmap("tab20" if n > 10 else "tab10").colors
+    palette = [c for i, c in enumerate(base) if i not in ((14, 15) if n > 10 else (7,))] + \
+        list(plt.get_cmap("tab20b").colors[::4])
+    colours = lambda i: palette[i % len(palette)]
     s_idx = int(np.argmin(np.abs(np.asarray(scales) - PAPER_SCALE)))
     future = frame["future_xy"] if frame["has_future"] else None
 
@@ -114,24 +119,25 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
 
     for i, name in enumerate(intents):
         t = traj[i, s_idx]
-        style = dict(color="0.4", ls="--") if name == "unconditional" else dict(color=colours(i % 20))
+        style = dict(color="0.4", ls="--") if name == "unconditional" else dict(color=colours(i))
         bev.plot(np.r_[0.0, t[:, 1]], np.r_[0.0, t[:, 0]], lw=1.4, label=name, **style)
-    if future is not None:
-        bev.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="green", lw=2.5, label="logged future (GT)")
+    if future is not None:        # black: no intent colour (tab10 / tab20) is black or grey
+        bev.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="black", lw=2.5,
+                 label="logged future (GT)")
     past = frame["past_states"][:, :2]
-    bev.plot(past[:, 1], past[:, 0], color="black", lw=1.0, label="past")
+    bev.plot(past[:, 1], past[:, 0], color="0.7", lw=1.0, label="past")
     bev_axes(bev, f"every intent at s = {float(scales[s_idx]):g}")
-    bev.legend(fontsize=6, ncol=2, loc="upper left", bbox_to_anchor=(0.0, -0.12))
+    bev.legend(fontsize=6, ncol=1, loc="upper left", bbox_to_anchor=(1.02, 1.0))
 
     styles = ["-", "--", ":", "-."]
     for i, name in enumerate(intents):
-        ax = fig.add_subplot(grid[i // cols, 2 + i % cols])
+        ax = fig.add_subplot(grid[i // cols, 3 + i % cols])
         for s in range(traj.shape[1]):
             t = traj[i, s]
             ax.plot(np.r_[0.0, t[:, 1]], np.r_[0.0, t[:, 0]], ls=styles[s % 4], color="tab:blue", lw=1.2,
                     label=f"s = {float(scales[s]):g}")
         if future is not None:
-            ax.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="green", lw=1.5, label="GT")
+            ax.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="black", lw=1.5, label="GT")
         bev_axes(ax, name)
         if i == 0:
             ax.legend(fontsize=6)
