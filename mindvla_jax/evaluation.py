@@ -286,8 +286,7 @@ def fanout(params, cfg: ModelConfig, source, frame_names, rows, scales=FANOUT_SC
     is the last of its row and one batch shape serves all. The frames before the target run the deployed
     step of ``ordering`` with its default intent source; the target runs
     ``sampling.sample(..., fanout=(rows, scales))`` (one prefix, one noise for all plans).
-    Returns ``trajectory`` [R, S, F, N, 2] (ego frame, metres), ``deployed`` [F, N, 2] (the plan under the
-    deployed settings), the targets' ``images`` [F, V, H, W, 3] and their per-frame fields (past, future,
+    Returns ``trajectory`` [R, S, F, N, 2] (ego frame, metres), the targets' ``images`` [F, V, H, W, 3] and their per-frame fields (past, future,
     intents, identity)."""
     data_cfg = data_cfg or DataConfig()
     settings = resolve_settings(cfg, ordering)
@@ -329,9 +328,7 @@ def fanout(params, cfg: ModelConfig, source, frame_names, rows, scales=FANOUT_SC
         frame = {k: jnp.asarray(batch[k][:, -1]) for k in MODEL_KEYS if k in batch}
         M.check_batch(cfg, frame)
         rng, key = jax.random.split(rng)
-        traj, deployed = plan(params, channel, frame, key)
-        got.setdefault("trajectory", []).append(np.asarray(traj)[:, :, :n_real])
-        got.setdefault("deployed", []).append(np.asarray(deployed)[:n_real])
+        got.setdefault("trajectory", []).append(np.asarray(plan(params, channel, frame, key))[:, :, :n_real])
         for k in ("images", "past_states", "future_xy", "has_future", "intent", "intent20", "frame_name",
                   "sequence_id", "cluster", "frame_index"):
             if k in batch:

@@ -117,8 +117,8 @@ def make_deployed_step(cfg: ModelConfig, ordering: str, intent_source: str, cfg_
 
 
 def make_fanout_step(cfg: ModelConfig, ordering: str, rows, scales, steps: int):
-    """The Intent-CFG fan-out at one frame, jitted: ``plan(params, channel, frame, rng) -> (trajectory
-    [R, S, B, N, 2], deployed trajectory [B, N, 2])``: read the channel (the memory streamed up to this
+    """The Intent-CFG fan-out at one frame, jitted: ``plan(params, channel, frame, rng) -> trajectory
+    [R, S, B, N, 2]``: read the channel (the memory streamed up to this
     frame), then plan under every embedding row of ``rows`` and guidance scale of ``scales`` from one prefix
     and one noise (``sampling.sample(..., fanout=...)``). The channel is not advanced: the fan-out frame is
     the last one a row plans."""
@@ -129,7 +129,7 @@ def make_fanout_step(cfg: ModelConfig, ordering: str, rows, scales, steps: int):
         fn = lambda m, f, k: sampling.sample(params, cfg, f, m, k, ordering=ordering, intent_source="none",
                                              steps=steps, fanout=(f_rows, f_scales))
         _, out = mem.stream_step(params.get("memory"), cfg, channel, frame, fn, rng)
-        return out["fanout_trajectory"], out["trajectory"]
+        return out["fanout_trajectory"]
 
     return plan
 

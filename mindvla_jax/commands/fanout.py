@@ -33,6 +33,7 @@ import numpy as np
 
 from mindvla_jax import evaluation
 from mindvla_jax.commands.eval import add_bootstrap_args
+from mindvla_jax.data.prompt import wod_intent_to_class
 from mindvla_jax.intents import VOCABULARIES, mindlabel_from_trajectory
 from mindvla_jax.model import action as act
 from mindvla_jax.model.sampling import FANOUT_ORDERINGS
@@ -49,12 +50,11 @@ def vocab_rows(cfg, vocabulary: str) -> list[int]:
 
 def trajectory_labels(vocabulary: str, traj: np.ndarray, init_speed: np.ndarray) -> np.ndarray:
     """Class of each trajectory ``[..., F, 20, 2]`` by the trajectory labeller of ``vocabulary``."""
-    flat = traj.reshape(-1, *traj.shape[-3:])
-    if vocabulary == "wod":
-        lab = np.stack([np.asarray(act.trajectory_intent(t)) for t in flat])
-    else:
-        lab = np.stack([mindlabel_from_trajectory(t, init_speed) for t in flat])
-    return lab.reshape(traj.shape[:-2])
+    if vocabulary == "wod":            # the rule reads the last waypoint: any leading axes
+        return np.asarray(act.trajectory_intent(traj))
+    frames = traj.shape[-3]
+    speed = np.broadcast_to(np.asarray(init_speed, np.float64), (traj.size // (frames * 40), frames)).reshape(-1)
+    return mindlabel_from_trajectory(traj.reshape(-1, *traj.shape[-2:]), speed).reshape(traj.shape[:-2])
 
 
 def adherence(vocabulary: str, traj: np.ndarray, scales, init_speed, sequence_ids, clusters, replicates: int,
@@ -205,7 +205,7 @@ def cli(argv: list[str]) -> int:
         offset += n
         traj = got["trajectory"][sel]
         intents = list(VOCABULARIES[v][:n]) + ["unconditional"]
-        label = (np.asarray([{1: 0, 2: 1, 3: 2}.get(int(i), -1) for i in got["intent"]]) if v == "wod"
+        label = (np.asarray([wod_intent_to_class(i) for i in got["intent"]]) if v == "wod"
                  else np.asarray(got.get("intent20", np.full(len(names), -1))))
         np.savez(out / f"fanout_{v}.npz", trajectory=traj.astype(np.float32), intents=np.asarray(intents),
                  scales=np.asarray(scales, np.float32), frame_name=np.asarray(names), future_xy=got["future_xy"],
