@@ -10,6 +10,8 @@ Presets (``get_model_config(name)``):
   * ``synth-tiny-nointent`` -- the paper's no-intent baseline: ``synth-tiny`` whose action head is never
                       conditioned on an intent (``action.intent_conditioning=False``: every training sample and
                       every plan uses the unconditional row), at synth-tiny's cost.
+  * ``synth-tiny-proto`` -- ``synth-tiny`` with the prototype-grounded intent rows
+                      (``action.intent_prototypes``), for their ablation against the plain table.
   * ``synth-tiny-ego`` -- the ego-only baseline (``planner="ego_mlp"``): an MLP from the 16 past ego states to
                       the 20 future waypoints, no vision, language or memory (:mod:`mindvla_jax.model.ego`).
   * ``qwen3vl-2b`` -- the paper's dimensions (Qwen3-VL-2B text and vision sizes, 128 memory tokens, 20x6
@@ -203,6 +205,10 @@ class ActionConfig:
     euler_steps: int = 2
     cfg_scale: float = 1.5
     head_hidden: int = 0  # 0 = text hidden size
+    # The prototype-grounded intent embedding (the paper names the refinement without details; this is the
+    # project's design, docs/architecture.md "Prototype-grounded intent rows"): each class row adds a learned
+    # projection of its class prototype, the mean normalised 20 x 6 action of the class's training frames.
+    intent_prototypes: bool = False
 
     def validate(self) -> None:
         _check(self.dim == 6, "action.dim", f"the action is (x, y, vx, vy, ax, ay); got dim={self.dim}")
@@ -492,8 +498,15 @@ def _synth_tiny_nointent() -> ModelConfig:
     return base.replace(action=replace(base.action, intent_conditioning=False))
 
 
+def _synth_tiny_proto() -> ModelConfig:
+    # The prototype-grounded intent rows (action.intent_prototypes), otherwise synth-tiny exactly: its
+    # ablation against the plain table (docs/architecture.md).
+    base = _synth_tiny()
+    return base.replace(action=replace(base.action, intent_prototypes=True))
+
+
 MODEL_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-nointent": _synth_tiny_nointent,
-                 "synth-tiny-ego": _synth_tiny_ego,
+                 "synth-tiny-proto": _synth_tiny_proto, "synth-tiny-ego": _synth_tiny_ego,
                  "qwen3vl-2b": _qwen3vl_2b}
 
 

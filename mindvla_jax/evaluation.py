@@ -53,6 +53,7 @@ from mindvla_jax import streaming
 from mindvla_jax.config import (INTENT_SOURCES, ORDERINGS, DataConfig, ModelConfig, default_ordering,
                                 runnable_orderings)
 from mindvla_jax.data import pipeline
+from mindvla_jax.data.roads import frame_roads
 from mindvla_jax.data.wod import describe_data
 from mindvla_jax.memory import empty_channel
 from mindvla_jax.metrics import baselines, report
@@ -123,6 +124,17 @@ def model_row_name(cfg: ModelConfig, trained_orderings: tuple[str, ...] = ORDERI
     if all(o == "action_only" for o in trained_orderings):
         return "VA (action_only)"
     return "MindVLA-U1 (ours)"
+
+
+def channel_like(params, cfg: ModelConfig, batch: int):
+    """An empty memory channel placed like ``params`` (replicated on their mesh). Why: the deployed step
+    returns the channel on the parameters' mesh (a checkpoint is restored onto one), and a fresh channel on
+    the default device is another input sharding to jit, so the second frame would compile the step again."""
+    channel = empty_channel(cfg, batch)
+    sharding = getattr(jax.tree.leaves(params)[0], "sharding", None)
+    if isinstance(sharding, jax.sharding.NamedSharding):
+        channel = jax.device_put(channel, jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec()))
+    return channel
 
 
 @functools.lru_cache(maxsize=16)
@@ -209,7 +221,7 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
         real = np.arange(bs) < len(streams[lo:lo + bs])
         batch = _load_streams(source, chunk, length, decode, prompt, seed)
         b, w = batch["valid"].shape[:2]
-        channel = empty_channel(cfg, b)
+        channel = channel_like(params, cfg, b)
         for i in range(w):
             frame = {k: jnp.asarray(batch[k][:, i]) for k in MODEL_KEYS if k in batch}
             if n_batch == 0 and i == 0:
@@ -237,6 +249,52 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     # Frames in (sequence, frame index) order, whatever the stream order.
     order = np.lexsort((frames["frame_index"], frames["sequence_id"]))
     return {k: v[order] for k, v in frames.items()}
+
+
+# ------------------------------------------------------------------------------ one sequence, traced
+def trace_sequence(params, cfg: ModelConfig, source, sequence: int, *, data_cfg: DataConfig | None = None,
+                   prompt_encoder=None, ordering=None, seed: int = 0, max_frames: int | None = None) -> dict:
+    """Stream sequence number ``sequence`` of ``source`` through the deployed step (the first evaluation stream
+    of the sequence, at the trained frame spacing, as :func:`predict` streams it) and keep what the memory
+    does: per frame ``pred_xy`` [F, N, 2] (the plan with the carried memory), ``pred_xy_no_memory`` (the same
+    frame, key and settings from an empty channel: what the memory changes), the channel after the frame's
+    write (``channel_valid`` [F, N_g], ``channel_time`` [F, N_g], ``channel_tokens`` [F, N_g, N_m, H]), and the
+    frame's fields (``frame_name``, ``time``, ``pose``, ``past_states``, ``future_xy``, ``has_future``, the
+    front camera ``image``). What ``streaming_demo`` shows."""
+    data_cfg = data_cfg or DataConfig()
+    settings = resolve_settings(cfg, ordering)
+    index = source.index
+    if not 0 <= sequence < len(index.sequences):
+        raise ValueError(f"trace_sequence: sequence {sequence} is not in the data ({len(index.sequences)} sequences)")
+    streams = [st for st in eval_streams(index, index.frame_step) if st[0] == sequence]
+    q, pos = streams[0]
+    pos = pos[:max_frames] if max_frames else pos
+    cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
+    decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
+    prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+    batch = _load_streams(source, [(q, pos)], len(pos), decode, prompt, seed)
+    step = make_stream_step(cfg, settings["ordering"], settings["intent_source"], settings["cfg_scale"],
+                            settings["euler_steps"])
+    channel = empty = channel_like(params, cfg, 1)
+    rng = jax.random.PRNGKey(seed)
+    got: dict[str, list] = {}
+    for i in range(len(pos)):
+        frame = {k: jnp.asarray(batch[k][:, i]) for k in MODEL_KEYS if k in batch}
+        if i == 0:
+            M.check_batch(cfg, frame)
+        rng, key = jax.random.split(rng)
+        channel, out = step(params, channel, frame, key)
+        _, alone = step(params, empty, frame, key)
+        rec = {"pred_xy": out["trajectory"][0], "pred_xy_no_memory": alone["trajectory"][0],
+               "channel_valid": channel.valid[0], "channel_time": channel.time[0], "channel_tokens": channel.tokens[0],
+               "image": batch["images"][0, i, 0]}
+        rec.update({k: batch[k][0, i] for k in ("frame_name", "time", "pose", "past_states", "future_xy",
+                                                "has_future") if k in batch})
+        for k, v in rec.items():
+            got.setdefault(k, []).append(np.asarray(v))
+    out = {k: np.stack(v) for k, v in got.items()}
+    out["sequence_id"] = index.sequences[q].sequence_id
+    return out
 
 
 # ------------------------------------------------------------------------------------- Intent-CFG fan-out
@@ -320,7 +378,7 @@ def fanout(params, cfg: ModelConfig, source, frame_names, rows, scales=FANOUT_SC
             [np.full(length - len(pos), -1), pos]))), np.random.default_rng([seed, q, int(pos[-1])]))
             for q, pos in chunk]
         batch = {k: np.stack([r[k] for r in rows_in]) for k in rows_in[0]}
-        channel = empty_channel(cfg, bs)
+        channel = channel_like(params, cfg, bs)
         for i in range(length - 1):
             frame = {k: jnp.asarray(batch[k][:, i]) for k in MODEL_KEYS if k in batch}
             rng, key = jax.random.split(rng)
@@ -335,6 +393,8 @@ def fanout(params, cfg: ModelConfig, source, frame_names, rows, scales=FANOUT_SC
                 got.setdefault(k, []).append(np.asarray(batch[k][:n_real, -1]))
     out = {k: np.concatenate(v, axis=2 if k == "trajectory" else 0) for k, v in got.items()}
     out["scales"] = np.asarray(scales, np.float32)
+    # the road around each frame where the data has one (the synthetic world's roads.jsonl), for the figure
+    out["road"] = frame_roads(Path(index.paths[0]).parent, index, list(frame_names))
     return out
 
 

@@ -66,15 +66,30 @@ if __name__ == "__main__":
 import functools  # noqa: E402
 import os  # noqa: E402
 import tempfile  # noqa: E402
+import uuid  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @functools.lru_cache(maxsize=None)
+def session_dir() -> Path:
+    """Scratch space for one test run, shared by every pytest-xdist worker of the run and new for the next.
+    The run's id is set in the environment by the first process that asks (the controller, when conftest is
+    imported, before it starts the workers, which inherit it); the controller removes the directory at the
+    end (conftest.pytest_sessionfinish)."""
+    run = os.environ.setdefault("MINDVLA_TEST_RUN", f"{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    path = Path(tempfile.gettempdir()) / f"mindvla-test-{run}"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+@functools.lru_cache(maxsize=None)
 def compile_cache() -> str:
-    """One persistent XLA cache per test session, shared with the subprocesses, so a train step that one
-    process compiled is loaded, not recompiled, by the next."""
-    return tempfile.mkdtemp(prefix="mindvla-test-xla-cache-")
+    """One persistent XLA cache per test run, shared with the subprocesses and the other workers, so a
+    program that one process compiled is loaded, not recompiled, by the next."""
+    path = session_dir() / "xla-cache"
+    path.mkdir(exist_ok=True)
+    return str(path)
 
 
 # The tests compile many small programs and run each a few times, so compile time dominates: LLVM's
@@ -115,21 +130,23 @@ class Recorder:
 
 
 @functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=None)
 def straight_run():
-    """The reference: the ``tiny`` preset trained for its 6 steps in one go on one device, in this process.
+    """The reference: the ``tiny`` preset trained for its 6 steps in one go on one device, in this process,
+    once per test process (the tests only read it; one that needs to change it copies the directory first).
     Returns (workdir, metrics records, batch fingerprints)."""
     from mindvla_jax.train import trainer
     from mindvla_jax.train.config import get_train_config
     from mindvla_jax.train.logging import read_jsonl
 
     tcfg = get_train_config("tiny")
-    workdir = Path(tempfile.mkdtemp(prefix="mindvla-test-straight-"))
+    workdir = Path(tempfile.mkdtemp(prefix="straight-", dir=session_dir()))
     src = Recorder(trainer.make_source(tcfg, tcfg.model_config()))
     import jax
 
     trainer.train(tcfg, workdir, mesh_spec="fsdp=1", devices=jax.devices()[:1], source=src, progress=False,
                   compilation_cache=compile_cache())
-    return workdir, read_jsonl(workdir / "metrics.jsonl"), tuple(src.seen)
+    return workdir, tuple(read_jsonl(workdir / "metrics.jsonl")), tuple(src.seen)
 
 
 def rel(a: float, b: float) -> float:

@@ -10,8 +10,9 @@ compiled module's fingerprint) does. It is the same directory the training subpr
 from __future__ import annotations
 
 import os
+import shutil
 
-from _train_helpers import TEST_XLA_FLAGS, compile_cache
+from _train_helpers import TEST_XLA_FLAGS, compile_cache, session_dir
 
 # before jax initialises its backend: every program of the session (and of its subprocesses) compiles at
 # the tests' XLA optimisation level
@@ -23,3 +24,17 @@ from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", compile_cache())
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 compilation_cache.reset_cache()
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Modules with slow tests first, each module's own order kept: pytest-xdist hands whole modules to its
+    workers (``--dist loadfile``), so starting the longest ones first keeps the workers' loads even."""
+    first = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.module.__name__ not in first)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The controller (not an xdist worker) removes the run's scratch space: the XLA cache and the reference
+    runs."""
+    if not hasattr(session.config, "workerinput"):
+        shutil.rmtree(session_dir(), ignore_errors=True)

@@ -204,3 +204,50 @@ def test_eval_frames_carry_the_decoded_mindlabel_class():
     np.testing.assert_array_equal(out["intent_pred"], [2, 0])
     np.testing.assert_array_equal(out["intent20_pred"], [7, -1])
     assert {"intent20", "intent20_pred"} <= set(evaluation.FRAME_FIELDS)
+
+
+def test_prototypes_are_normalised_shrunk_class_means_and_the_unconditional_row_is_empty():
+    """prototype_moments adds each frame to its WOD row and its MindLabel row; intent_prototypes normalises
+    the class means with the dataset statistics and shrinks them by n / (n + 1); rows without frames and the
+    unconditional row are 0, so they carry no class information."""
+    from mindvla_jax.train import state as S
+
+    batch = _batch()
+    window = {k: np.asarray(v)[:, None] for k, v in batch.items()}   # [B, W=1, ...]
+    sums, counts = S.prototype_moments([window], CFG)
+    assert sums.shape == (24, 20, 6)
+    np.testing.assert_array_equal(np.nonzero(counts)[0], [0, 1, 3 + 4])   # straight, left; MindLabel 4
+    raw = np.asarray(act.action_targets(jnp.asarray(batch["future_xy"]), jnp.asarray(batch["past_states"])))
+    np.testing.assert_allclose(sums[1], raw[1], rtol=1e-6)             # the left-turn frame alone
+    np.testing.assert_allclose(sums[3 + 4], raw[0], rtol=1e-6)         # the frame with MindLabel class 4
+    mean, std = raw.reshape(-1, 6).mean(0), raw.reshape(-1, 6).std(0) + 0.1
+    protos = act.intent_prototypes(sums, counts, mean, std)
+    np.testing.assert_allclose(protos[1].reshape(20, 6), 0.5 * (raw[1] - mean) / std, rtol=1e-5, atol=1e-6)
+    assert not protos[UNCOND].any() and not protos[2].any()
+
+
+def test_prototype_rows_condition_the_action_and_are_never_trained(setup):
+    """With action.intent_prototypes a row's embedding is its table row plus prototype_in of its prototype:
+    changing one class's prototype moves the plans conditioned on that class and no other, the prototypes
+    sit in the statistics outside the optimizer, and the frame loss trains prototype_in."""
+    _, batch, mem = setup
+    cfg = CFG.replace(action=dataclasses.replace(CFG.action, intent_prototypes=True))
+    params, _ = M.init_params(jax.random.PRNGKey(0), cfg)
+    protos = np.zeros(params["action_stats"]["prototypes"].shape, np.float32)
+    protos[:3] = np.random.default_rng(2).normal(size=(3, protos.shape[1]))
+    params["action_stats"] = {**params["action_stats"], "prototypes": jnp.asarray(protos)}
+    assert not M.trainable_mask(cfg, params)["action_stats"]["prototypes"]
+    rows = jnp.array([0, 1])
+    x, t = jnp.ones((B, 20, 6)), jnp.full((B,), 0.5)
+
+    def tokens(ps):
+        return M.compute_params({**params, "action_stats": {**params["action_stats"], "prototypes": ps}}, cfg)
+
+    base = act.embed_actions(tokens(jnp.asarray(protos))["action"], cfg, x, t, rows)
+    moved = protos.copy()
+    moved[1] += 1.0
+    after = act.embed_actions(tokens(jnp.asarray(moved))["action"], cfg, x, t, rows)
+    np.testing.assert_array_equal(after[0], base[0])                  # row 0 untouched
+    assert float(jnp.abs(after[1] - base[1]).max()) > 1e-4            # row 1 follows its prototype
+    grads = jax.grad(lambda p: M.frame_loss(p, cfg, batch, mem, "vqa_first", jax.random.PRNGKey(3))[0])(params)
+    assert float(jnp.abs(grads["action"]["prototype_in"]["kernel"]).sum()) > 0

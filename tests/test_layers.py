@@ -21,6 +21,7 @@ ALLOWED = {
     "evaluation": {"streaming", "model", "memory", "data", "metrics"},
     "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf"},
     "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf"},
+    "notebook": set(),   # what the notebooks share (finding the work directory); they import the rest themselves
 }
 
 

@@ -346,3 +346,47 @@ def test_generate_dataset_writes_the_splits_the_trainer_reads(tmp_path):
                            frames_per_sequence=10, workers=1, supersample=1, report=False)
     assert set(out) == {"train", "val"} and all(v["frames"] == 10 for v in out.values())
     assert split_data(tmp_path, "val") and (tmp_path / "tokenizer" / "tokenizer.json").is_file()
+
+
+def test_every_frame_sits_on_its_road_between_the_edges(data):
+    """roads.jsonl places the road in each sequence's first ego frame: moved to any frame by WindowIndex's
+    pose -- or by the record's own world pose, the same lines -- the ego stands between a left and a right
+    edge line of its road, the centre line on its left (right-hand traffic), the lanes 3.5 m apart."""
+    from mindvla_jax.data.roads import frame_roads, read_roads
+    from mindvla_jax.data.streams import WindowIndex
+    from mindvla_jax.data.wod import list_shards, read_shard
+
+    root, _ = data
+    split = root / "train"
+    roads = read_roads(split)
+    index = WindowIndex(list_shards(split))
+    assert set(roads) == {s.sequence_id for s in index.sequences}
+    records = {fr.name: fr for shard in list_shards(split) for fr in read_shard(shard)}
+    for seq in index.sequences:
+        names = list(seq.names)
+        around = frame_roads(split, index, names)
+        for name, lines in zip(names, around):
+            by_world = roads[seq.sequence_id].around_world(records[name].pose)
+            for (k1, a), (k2, b) in zip(lines, by_world):
+                assert k1 == k2 and np.abs(a - b).max() < 0.05
+            # the lateral offsets of each kind of line where it passes the ego (|x| < 2 m)
+            ys = {k: np.concatenate([xy[np.abs(xy[:, 0]) < 2.0, 1] for kk, xy in lines if kk == k] or [[]])
+                  for k in ("edge", "centre", "lane")}
+            assert (ys["edge"] > 0).any() and (ys["edge"] < 0).any(), name
+            assert (ys["centre"] > 0).all() and len(ys["centre"]), name
+            assert ys["edge"][ys["edge"] > 0].min() > ys["centre"].max(), name   # both carriageways inside
+
+
+def test_a_damaged_road_record_names_its_file_and_line(tmp_path):
+    from mindvla_jax.data.roads import SequenceRoad, read_roads, write_roads
+
+    road = SequenceRoad([("edge", np.array([[0.0, 1.0], [5.0, 1.0]]))], (10.0, -2.0, 0.5))
+    write_roads(tmp_path / "roads.jsonl", {"seq-a": road, "seq-b": road})
+    back = read_roads(tmp_path)
+    assert set(back) == {"seq-a", "seq-b"} and back["seq-a"].origin == (10.0, -2.0, 0.5)
+    np.testing.assert_allclose(back["seq-b"].lines[0][1], road.lines[0][1])
+    lines = (tmp_path / "roads.jsonl").read_text().splitlines()
+    (tmp_path / "roads.jsonl").write_text(lines[0] + "\n" + lines[1].replace('"edge"', '"kerb"') + "\n")
+    with pytest.raises(ValueError, match=r"roads.jsonl:2: bad road record .*lines\[0\].*'kerb'"):
+        read_roads(tmp_path)
+    assert read_roads(tmp_path / "nowhere") == {}

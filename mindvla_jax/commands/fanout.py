@@ -18,7 +18,8 @@ differ only by their condition. Writes into ``--out`` (default ``W/fanout/<split
   a 95 % bootstrap interval over the frames' sequences, chance (1 / classes), and the spread (mean pairwise
   distance of the intents' end points);
 * ``fanout_wod.png`` / ``fanout_mindlabel.png``: the first frame's front camera, a BEV of every intent at
-  the paper's scale (1.5), and one panel per intent with its plan at every scale.
+  the paper's scale (1.5), and one panel per intent with its plan at every scale, over the road around the
+  ego where the data has one (the synthetic world's ``roads.jsonl``).
 """
 
 from __future__ import annotations
@@ -81,6 +82,18 @@ def adherence(vocabulary: str, traj: np.ndarray, scales, init_speed, sequence_id
     return out
 
 
+def _fit(ax, arrays, margin: float = 6.0, min_span: float = 30.0) -> None:
+    """Limit a BEV axis to the plans (plus margin, at least ``min_span`` m across, and 10 m behind the ego for
+    the start of the past), so that the road lines, which run far beyond them, do not shrink the plans to a
+    dot. x is lateral (inverted), y forward."""
+    pts = np.concatenate([np.array([[-10.0, 0.0]])] + [np.asarray(a).reshape(-1, 2) for a in arrays if a is not None])
+    lo, hi = pts.min(0) - margin, pts.max(0) + margin
+    grow = np.maximum(min_span - (hi - lo), 0.0) / 2
+    lo, hi = lo - grow, hi + grow
+    ax.set_ylim(lo[0], hi[0])
+    ax.set_xlim(hi[1], lo[1])        # inverted: left of the ego on the left
+
+
 def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, intents: list[str]) -> None:
     """The paper-style figure of one frame: front camera, BEV of every intent at s = 1.5, one panel per
     intent with its plan at every scale. ``traj`` [I + 1, S, 20, 2] (unconditional last)."""
@@ -109,6 +122,19 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
     img_ax.axis("off")
     bev = fig.add_subplot(grid[1:, :2])
 
+    road = frame.get("road") or []
+    road_style = {"edge": dict(color="0.35", lw=1.2), "centre": dict(color="#c8961e", lw=0.9),
+                  "lane": dict(color="0.7", lw=0.8, ls="--")}
+    road_label = {"edge": "road edge", "centre": "centre line", "lane": "lane divider"}
+
+    def draw_road(ax, labelled: bool):
+        """The road around the ego (where the data has one), clipped to the plans' extent."""
+        shown = set()
+        for kind, xy in road:
+            label = road_label[kind] if labelled and kind not in shown else None
+            shown.add(kind)
+            ax.plot(xy[:, 1], xy[:, 0], label=label, zorder=0, **road_style[kind])
+
     def bev_axes(ax, title):
         ax.set_aspect("equal")
         ax.set_xlabel("lateral y (m, left +)")
@@ -117,6 +143,7 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
         ax.grid(True, color="0.9")
         ax.set_title(title, fontsize=8)
 
+    draw_road(bev, labelled=True)
     for i, name in enumerate(intents):
         t = traj[i, s_idx]
         style = dict(color="0.4", ls="--") if name == "unconditional" else dict(color=colours(i))
@@ -127,11 +154,13 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
     past = frame["past_states"][:, :2]
     bev.plot(past[:, 1], past[:, 0], color="0.7", lw=1.0, label="past")
     bev_axes(bev, f"every intent at s = {float(scales[s_idx]):g}")
+    _fit(bev, [traj[:, s_idx], future])
     bev.legend(fontsize=6, ncol=1, loc="upper left", bbox_to_anchor=(1.02, 1.0))
 
     styles = ["-", "--", ":", "-."]
     for i, name in enumerate(intents):
         ax = fig.add_subplot(grid[i // cols, 3 + i % cols])
+        draw_road(ax, labelled=False)
         for s in range(traj.shape[1]):
             t = traj[i, s]
             ax.plot(np.r_[0.0, t[:, 1]], np.r_[0.0, t[:, 0]], ls=styles[s % 4], color="tab:blue", lw=1.2,
@@ -139,6 +168,7 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
         if future is not None:
             ax.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="black", lw=1.5, label="GT")
         bev_axes(ax, name)
+        _fit(ax, [traj[i], future])
         if i == 0:
             ax.legend(fontsize=6)
     fig.suptitle(f"Intent-CFG fan-out ({vocabulary}, {n - 1} intents + unconditional), frame {frame['name']}; "
@@ -148,10 +178,72 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
     plt.close(fig)
 
 
-def cli(argv: list[str]) -> int:
+def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "probe:intent", max_frames: int = 6,
+        scales=evaluation.FANOUT_SCALES, ordering: str = "action_only", euler_steps: int | None = None,
+        seed: int = 0, out=None, plot: bool = True, replicates: int = 2000, bootstrap_seed: int = 0,
+        log=print) -> dict:
+    """The fan-out of ``workdir`` (what ``mindvla fanout`` runs; a notebook calls it directly). Writes the
+    files described in the module docstring into ``out`` (default ``W/fanout/<split>/step_<N>/``) and returns
+    ``{"doc": fanout.json's content, "out": the directory, "trajectory": {vocabulary: [I, S, F, 20, 2]},
+    "intents": {vocabulary: names}, "frames": the targets' per-frame fields (images, past, future, road)}``.
+    Raises ValueError / FileNotFoundError with a clear message for a work directory it cannot fan out."""
     from mindvla_jax.data import pipeline
     from mindvla_jax.train import checkpoint as ckpt
 
+    scales = [float(v) for v in scales]
+    b = ckpt.load_for_eval(workdir, split, step)
+    cfg = b.model_cfg
+    if cfg.planner != "vla":
+        raise ValueError(f"{workdir} is a {cfg.planner!r} planner: it takes no intent")
+    if b.data_dir is None:
+        raise ValueError(f"{workdir} trained on random data: there are no frames to plan")
+    source = pipeline.make_source(b.data_dir, dataclasses.replace(b.data_cfg, window=1, stride=1))
+    meta = evaluation.read_frames(b.data_dir, b.data_cfg, source=source)
+    picks = evaluation.fanout_frames(meta, source.probe_names, frames, max_frames)
+    vocabularies = [v for v in VOCABULARIES if act.vocabulary_size(cfg, v) > 0]
+    rows = [r for v in vocabularies for r in vocab_rows(cfg, v)] + [act.uncond_row(cfg)]
+    names = np.asarray(meta["frame_name"]).astype(str)[picks].tolist()
+    log(f"[fanout] {len(names)} frames x {len(rows)} rows x {len(scales)} scales ({ordering})")
+    got = evaluation.fanout(b.params, cfg, source, names, rows, scales, ordering=ordering, steps=euler_steps,
+                            seed=seed, data_cfg=b.data_cfg, prompt_encoder=b.prompt_encoder)
+    out = Path(out or Path(workdir) / "fanout" / split / f"step_{b.step}")
+    out.mkdir(parents=True, exist_ok=True)
+    speed = np.linalg.norm(got["past_states"][:, -1, 2:4], axis=-1)
+    doc = {"workdir": str(workdir), "step": int(b.step), "split": split, "ordering": ordering,
+           "frames": names, "scales": scales, "vocabularies": {}}
+    result = {"doc": doc, "out": out, "trajectory": {}, "intents": {}, "frames": got}
+    offset = 0
+    for v in vocabularies:
+        n = act.vocabulary_size(cfg, v)
+        sel = list(range(offset, offset + n)) + [len(rows) - 1]
+        offset += n
+        traj = got["trajectory"][sel]
+        intents = list(VOCABULARIES[v][:n]) + ["unconditional"]
+        result["trajectory"][v], result["intents"][v] = traj, intents
+        label = (np.asarray([wod_intent_to_class(i) for i in got["intent"]]) if v == "wod"
+                 else np.asarray(got.get("intent20", np.full(len(names), -1))))
+        np.savez(out / f"fanout_{v}.npz", trajectory=traj.astype(np.float32), intents=np.asarray(intents),
+                 scales=np.asarray(scales, np.float32), frame_name=np.asarray(names), future_xy=got["future_xy"],
+                 has_future=got["has_future"], label=label.astype(np.int32))
+        doc["vocabularies"][v] = adherence(v, traj, scales, speed, got["sequence_id"], got["cluster"], replicates,
+                                           bootstrap_seed)
+        if plot:
+            draw(out / f"fanout_{v}.png", v, traj[:, :, 0], scales, frame_view(got, 0), intents)
+        for sc, e in doc["vocabularies"][v]["scales"].items():
+            ad = e["adherence"]
+            log(f"  {v:9s} s={sc:>4}: adherence {ad['value']:.2f} [{ad['lo']:.2f}, {ad['hi']:.2f}] "
+                f"(chance {doc['vocabularies'][v]['chance']:.2f}), spread {e['spread_m']:.2f} m")
+    (out / "fanout.json").write_text(json.dumps(doc, indent=1, default=float))
+    return result
+
+
+def frame_view(got: dict, i: int) -> dict:
+    """What :func:`draw` needs of target frame ``i`` of :func:`mindvla_jax.evaluation.fanout`'s output."""
+    return {"image": got["images"][i, 0], "future_xy": got["future_xy"][i], "has_future": bool(got["has_future"][i]),
+            "past_states": got["past_states"][i], "name": str(got["frame_name"][i]), "road": got["road"][i]}
+
+
+def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="mindvla fanout", description="Intent-CFG fan-out of a trained work "
                                  "directory: every intent of both vocabularies at several guidance scales, "
                                  "with adherence and spread.")
@@ -174,53 +266,11 @@ def cli(argv: list[str]) -> int:
         print(f"mindvla fanout: --scales must be comma-separated numbers, got {a.scales!r}", file=sys.stderr)
         return 2
     try:
-        b = ckpt.load_for_eval(a.workdir, a.split, a.step)
-        cfg = b.model_cfg
-        if cfg.planner != "vla":
-            raise ValueError(f"{a.workdir} is a {cfg.planner!r} planner: it takes no intent")
-        if b.data_dir is None:
-            raise ValueError(f"{a.workdir} trained on random data: there are no frames to plan")
-        source = pipeline.make_source(b.data_dir, dataclasses.replace(b.data_cfg, window=1, stride=1))
-        meta = evaluation.read_frames(b.data_dir, b.data_cfg, source=source)
-        picks = evaluation.fanout_frames(meta, source.probe_names, a.frames, a.max_frames)
-        vocabularies = [v for v in VOCABULARIES if act.vocabulary_size(cfg, v) > 0]
-        rows = [r for v in vocabularies for r in vocab_rows(cfg, v)] + [act.uncond_row(cfg)]
-        names = np.asarray(meta["frame_name"]).astype(str)[picks].tolist()
-        print(f"[fanout] {len(names)} frames x {len(rows)} rows x {len(scales)} scales ({a.ordering})", flush=True)
-        got = evaluation.fanout(b.params, cfg, source, names, rows, scales, ordering=a.ordering,
-                                steps=a.euler_steps, seed=a.seed, data_cfg=b.data_cfg,
-                                prompt_encoder=b.prompt_encoder)
+        res = run(a.workdir, split=a.split, step=a.step, frames=a.frames, max_frames=a.max_frames, scales=scales,
+                  ordering=a.ordering, euler_steps=a.euler_steps, seed=a.seed, out=a.out, plot=not a.no_plot,
+                  replicates=a.replicates, bootstrap_seed=a.bootstrap_seed, log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
         print(f"mindvla fanout: {e}", file=sys.stderr)
         return 2
-    out = Path(a.out or Path(a.workdir) / "fanout" / a.split / f"step_{b.step}")
-    out.mkdir(parents=True, exist_ok=True)
-    speed = np.linalg.norm(got["past_states"][:, -1, 2:4], axis=-1)
-    doc = {"workdir": str(a.workdir), "step": int(b.step), "split": a.split, "ordering": a.ordering,
-           "frames": names, "scales": scales, "vocabularies": {}}
-    offset = 0
-    for v in vocabularies:
-        n = act.vocabulary_size(cfg, v)
-        sel = list(range(offset, offset + n)) + [len(rows) - 1]
-        offset += n
-        traj = got["trajectory"][sel]
-        intents = list(VOCABULARIES[v][:n]) + ["unconditional"]
-        label = (np.asarray([wod_intent_to_class(i) for i in got["intent"]]) if v == "wod"
-                 else np.asarray(got.get("intent20", np.full(len(names), -1))))
-        np.savez(out / f"fanout_{v}.npz", trajectory=traj.astype(np.float32), intents=np.asarray(intents),
-                 scales=np.asarray(scales, np.float32), frame_name=np.asarray(names), future_xy=got["future_xy"],
-                 has_future=got["has_future"], label=label.astype(np.int32))
-        doc["vocabularies"][v] = adherence(v, traj, scales, speed, got["sequence_id"], got["cluster"], a.replicates,
-                                           a.bootstrap_seed)
-        if not a.no_plot:
-            frame = {"image": got["images"][0, 0], "future_xy": got["future_xy"][0],
-                     "has_future": bool(got["has_future"][0]), "past_states": got["past_states"][0],
-                     "name": names[0]}
-            draw(out / f"fanout_{v}.png", v, traj[:, :, 0], scales, frame, intents)
-        for s, e in doc["vocabularies"][v]["scales"].items():
-            ad = e["adherence"]
-            print(f"  {v:9s} s={s:>4}: adherence {ad['value']:.2f} [{ad['lo']:.2f}, {ad['hi']:.2f}] "
-                  f"(chance {doc['vocabularies'][v]['chance']:.2f}), spread {e['spread_m']:.2f} m", flush=True)
-    (out / "fanout.json").write_text(json.dumps(doc, indent=1, default=float))
-    print(f"results in {out}/ (fanout_*.npz, fanout.json" + ("" if a.no_plot else ", fanout_*.png") + ")")
+    print(f"results in {res['out']}/ (fanout_*.npz, fanout.json" + ("" if a.no_plot else ", fanout_*.png") + ")")
     return 0

@@ -55,8 +55,9 @@ def find_frame(data: str | os.PathLike, name: str | None = None) -> tuple[Drivin
     return first
 
 
-def render_frame(frame: DrivingFrame, labels=None, scale: int = 3) -> Image.Image:
-    """The picture of ``frame`` (``labels``: its :class:`mindvla_jax.data.labels.FrameLabels` or None)."""
+def render_frame(frame: DrivingFrame, labels=None, scale: int = 3, road=None) -> Image.Image:
+    """The picture of ``frame`` (``labels``: its :class:`mindvla_jax.data.labels.FrameLabels` or None;
+    ``road``: the lines around it in its ego frame, :meth:`mindvla_jax.data.roads.SequenceRoad.around_world`)."""
     from mindvla_jax.metrics.bev import draw_bev
 
     by_name = {v: k for k, v in CAMERA_NAMES.items()}
@@ -73,7 +74,7 @@ def render_frame(frame: DrivingFrame, labels=None, scale: int = 3) -> Image.Imag
     rater_xy = np.stack([t for t, _ in frame.preference_trajectories]) if frame.preference_trajectories else None
     scores = np.array([s for _, s in frame.preference_trajectories]) if frame.preference_trajectories else None
     bev_frame = {"past_states": frame.past_states, "future_xy": frame.future_states, "rater_xy": rater_xy,
-                 "rater_scores": scores}
+                 "rater_scores": scores, "road": road}
     bev = draw_bev(None, {k: v for k, v in bev_frame.items() if v is not None}, size=3 * h - 24,
                    title=f"{frame.name}  scores {[round(float(s), 1) for s in scores] if scores is not None else '-'}")
     centre = [INTENT_NAMES.get(frame.intent, str(frame.intent)), f"v0 {float(np.hypot(*frame.past_states[-1, 2:4])):.1f} m/s"]
@@ -101,9 +102,12 @@ def inspect_frame(data: str | os.PathLike, name: str | None, out_png: str | os.P
     """Find a frame (see :func:`find_frame`), draw it with its sidecar labels and save the PNG."""
     from mindvla_jax.data.labels import find_labels, read_labels
 
+    from mindvla_jax.data.roads import read_roads
+
     frame, shard_dir = find_frame(data, name)
     lab_path = find_labels(shard_dir)
     labels = read_labels(lab_path).get(frame.name) if lab_path is not None else None
+    road = read_roads(shard_dir).get(frame.sequence_id)
     out_png = Path(out_png)
-    render_frame(frame, labels, scale).save(out_png)
+    render_frame(frame, labels, scale, None if road is None else road.around_world(frame.pose)).save(out_png)
     return out_png

@@ -1,9 +1,10 @@
 """Bird's-eye-view pictures of one frame (pillow only): the first thing to look at when a metric surprises.
 
 The view is the frame's ego frame with x (forward) pointing up and y (left) pointing left, the ego box at the
-origin (the rear axle), a 10 m grid, the past (grey), the logged future (blue), the rated trajectories
-coloured by score (red 0 -> yellow 5 -> green 10) with their 3 s / 5 s trust-region boxes, and the
-prediction (magenta).
+origin (the rear axle), a 10 m grid, the road where the data has one (edges dark grey, the centre line
+ochre, lane dividers light grey; mindvla_jax.data.roads), the past (grey), the logged future (blue), the
+rated trajectories coloured by score (red 0 -> yellow 5 -> green 10) with their 3 s / 5 s trust-region boxes,
+and the prediction (magenta). A legend row under the view names every colour.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ FUTURE = (40, 90, 230)
 PRED = (220, 0, 200)
 EGO = (30, 30, 30)
 GRID = (232, 232, 232)
+ROAD = {"edge": (95, 95, 95), "centre": (200, 150, 30), "lane": (175, 175, 175)}
 
 
 def score_colour(score: float) -> tuple[int, int, int]:
@@ -37,8 +39,9 @@ def draw_bev(path_png, frame: Mapping, pred_xy=None, *, size: int = 512, title: 
 
     ``frame``: a mapping with any of ``past_states`` [16, 6] (or ``past_xy`` [16, 2]), ``future_xy`` [20, 2]
     with ``has_future``, ``rater_xy`` [R, 20, 2] with ``rater_scores`` [R] (negative = absent) and
-    ``init_speed`` (else taken from the last past state; sizes the trust regions). ``pred_xy``: [20, 2] or
-    [K, 20, 2]. The title line reports the prediction's RFS when raters are present.
+    ``init_speed`` (else taken from the last past state; sizes the trust regions), and ``road``: ``(kind,
+    xy [N, 2])`` lines in the ego frame (:meth:`mindvla_jax.data.roads.SequenceRoad.around`). ``pred_xy``:
+    [20, 2] or [K, 20, 2]. The title line reports the prediction's RFS when raters are present.
     """
     def arr(key):
         v = frame.get(key)
@@ -61,11 +64,15 @@ def draw_bev(path_png, frame: Mapping, pred_xy=None, *, size: int = 512, title: 
     if speed is None:
         speed = np.linalg.norm(states[-1, 2:4]) if states is not None else 0.0
 
+    road = frame.get("road") or []
     pts = [np.zeros((1, 2))] + [p.reshape(-1, 2) for p in (past, future, raters, preds) if p is not None]
     allp = np.concatenate(pts)
     lo, hi = allp.min(0) - 5.0, allp.max(0) + 5.0
+    if road:   # enough of the road to read the lane: at least 40 m across the view
+        grow = np.maximum(40.0 - (hi - lo), 0.0) / 2
+        lo, hi = lo - grow, hi + grow
     span = float(max(hi - lo))
-    header = 24
+    header, footer = 24, 32
     scale = (size - 20) / span
     cx, cy = (lo + hi) / 2
 
@@ -75,11 +82,13 @@ def draw_bev(path_png, frame: Mapping, pred_xy=None, *, size: int = 512, title: 
         v = header + (size - header) / 2 - (p[:, 0] - cx) * scale
         return [(float(a), float(b)) for a, b in zip(u, v)]
 
-    img = Image.new("RGB", (size, size + header), "white")
+    img = Image.new("RGB", (size, size + header + footer), "white")
     d = ImageDraw.Draw(img)
     for g in np.arange(np.floor(lo.min() / 10) * 10, hi.max() + 10, 10.0):
         d.line(px([[g, lo[1] - 50], [g, hi[1] + 50]]), fill=GRID)
         d.line(px([[lo[0] - 50, g], [hi[0] + 50, g]]), fill=GRID)
+    for kind, xy in road:
+        d.line(px(xy), fill=ROAD[kind], width=2 if kind == "edge" else 1)
 
     if raters is not None and len(raters) and trust_regions:
         lat_thr = float(threshold_scale(speed)) * np.asarray(BASE_LAT_THRESHOLDS)
@@ -118,6 +127,22 @@ def draw_bev(path_png, frame: Mapping, pred_xy=None, *, size: int = 512, title: 
         text = f"{text}  RFS {float(res['rfs'][0]):.2f}".strip()
     text = f"{text}  v={float(speed):.1f} m/s  grid 10 m".strip()
     d.text((6, 6), text, fill=(0, 0, 0))
+    legend = [("past", PAST), ("logged future", FUTURE)]
+    legend += [("prediction", PRED)] if preds is not None else []
+    legend += [("rated 0/5/10", None)] if raters is not None and len(raters) else []
+    legend += [("road edge", ROAD["edge"]), ("centre", ROAD["centre"]), ("lane", ROAD["lane"])] if road else []
+    x, y = 6, size + header + 3
+    for label, colour in legend:
+        width = (20 if colour is None else 18) + int(d.textlength(label)) + 10
+        if x + width > size and x > 6:     # wrap to the legend's second row
+            x, y = 6, y + 14
+        if colour is None:        # the rater scale: three swatches, red 0 -> yellow 5 -> green 10
+            for j, sc in enumerate((0.0, 5.0, 10.0)):
+                d.rectangle([x + 6 * j, y + 3, x + 6 * j + 5, y + 9], fill=score_colour(sc))
+        else:
+            d.line([(x, y + 6), (x + 14, y + 6)], fill=colour, width=3)
+        d.text((x + width - 10 - int(d.textlength(label)), y), label, fill=(0, 0, 0))
+        x += width
     if path_png is not None:
         img.save(path_png)
     return img

@@ -54,13 +54,33 @@ def init_action_modules(key, cfg: ModelConfig) -> nn.Params:
         "time_mlp": nn.init_mlp(k[4], (2 * h, h, h), ("mlp", "mlp", "embed")),
         "intent_embed": nn.param(k[5], (num_rows(cfg), h), ("intent", "embed")),
         "intent_proj": nn.init_dense(k[6], h, h, ("mlp", "embed"), bias=True),
+        **({"prototype_in": nn.init_dense(jax.random.fold_in(k[5], 1), a.horizon * a.dim, h, ("action", "embed"))}
+           if a.intent_prototypes else {}),
         # The thin velocity head: 2-layer SiLU MLP.
         "action_out": nn.init_mlp(k[7], (h, hid, a.dim), ("embed", "mlp", "action")),
     }
 
 
-def init_action_stats(dim: int = 6) -> nn.Params:
-    return {"mean": nn.param(None, (dim,), ("action",), "zeros"), "std": nn.param(None, (dim,), ("action",), "ones")}
+def init_action_stats(dim: int = 6, cfg: ModelConfig | None = None) -> nn.Params:
+    """Dataset statistics (never trained): the per-channel ``mean`` and ``std`` of the raw action and, with
+    ``action.intent_prototypes``, the ``prototypes`` [rows, horizon * dim] of :func:`intent_prototypes`."""
+    out = {"mean": nn.param(None, (dim,), ("action",), "zeros"), "std": nn.param(None, (dim,), ("action",), "ones")}
+    if cfg is not None and cfg.action.intent_prototypes:
+        out["prototypes"] = nn.param(None, (num_rows(cfg), cfg.action.horizon * dim), ("intent", None), "zeros")
+    return out
+
+
+def intent_prototypes(sums: np.ndarray, counts: np.ndarray, mean, std, shrink: float = 1.0) -> np.ndarray:
+    """Class prototypes [rows, N * 6] from per-row sums of the raw action [rows, N, 6] and frame counts
+    [rows]: the class mean, normalised with the dataset statistics, shrunk towards the dataset mean (0) by
+    ``count / (count + shrink)`` so that a class seen once does not get a prototype as large as a common one.
+    Rows without frames (and the unconditional row) get 0: no class information."""
+    counts = np.asarray(counts, np.float64)
+    raw = np.asarray(sums, np.float64) / np.maximum(counts, 1.0)[:, None, None]
+    z = (raw - np.asarray(mean, np.float64)) / np.asarray(std, np.float64)
+    z = z * (counts / (counts + shrink))[:, None, None]
+    z[counts == 0] = 0.0
+    return z.reshape(z.shape[0], -1).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------------ ego state
@@ -221,13 +241,28 @@ def conditioning_rows(cfg: ModelConfig, ordering: str, rows):
     return jnp.asarray(rows, jnp.int32)
 
 
+def intent_table(p: nn.Params, cfg: ModelConfig):
+    """The intent embedding [rows, H] that conditions the action tokens. Plain: the learned table. With
+    ``action.intent_prototypes`` each row adds ``prototype_in`` applied to its class prototype (``p`` carries
+    the statistics' ``prototypes`` as ``intent_prototypes``, :func:`mindvla_jax.model.model.compute_params`).
+    Why: the 20 MindLabel rows are trained on few frames each and, with the action also visible through
+    vision and ego state, a free row has little reason to move; a row tied to what its class's trajectories
+    look like starts apart from the others and shares one learned map with every class, so a rare class is
+    placed by its prototype rather than by its handful of frames. The unconditional row's prototype is 0."""
+    table = p["intent_embed"]
+    if cfg.action.intent_prototypes:
+        protos = p["intent_prototypes"].astype(table.dtype)
+        table = table + nn.dense(p["prototype_in"], protos)
+    return table
+
+
 def embed_actions(p: nn.Params, cfg: ModelConfig, x_t, t, intent_cls):
     """Action tokens: x_t [B, N, 6] normalised noisy action, t [B], intent_cls [B] embedding rows
     (:func:`class_rows`; :func:`uncond_row` = unconditional)."""
     h = cfg.hidden
     dtype = x_t.dtype
     time_emb = nn.sinusoidal_embedding(t, h)  # [B, H]
-    cond = time_emb + nn.dense(p["intent_proj"], jnp.take(p["intent_embed"], intent_cls, axis=0))
+    cond = time_emb + nn.dense(p["intent_proj"], jnp.take(intent_table(p, cfg), intent_cls, axis=0))
     a = nn.dense(p["action_in"], x_t)
     cond = jnp.broadcast_to(cond[:, None, :].astype(a.dtype), a.shape)
     return nn.mlp(p["time_mlp"], jnp.concatenate([a, cond], axis=-1)).astype(dtype)

@@ -37,8 +37,20 @@ def init_boxed(key, cfg: ModelConfig) -> nn.Params:
         "text": backbone.init_backbone(k_text, cfg),
         "vision": vision.init_vision(k_vis, cfg.vision),
         "action": act.init_action_modules(k_act, cfg),
-        "action_stats": act.init_action_stats(cfg.action.dim),
+        "action_stats": act.init_action_stats(cfg.action.dim, cfg),
     }
+
+
+def compute_params(params, cfg: ModelConfig):
+    """The parameters a forward pass computes with: everything but the dataset statistics, cast to the
+    compute dtype; with ``action.intent_prototypes`` the statistics' class prototypes ride along in the
+    action subtree (``action/intent_prototypes``), since the intent table is built from them. One function
+    for the training forward and every sampler."""
+    dtype = nn.DTYPES[cfg.dtype]
+    p = nn.cast({k: v for k, v in params.items() if k != "action_stats"}, dtype)
+    if cfg.action.intent_prototypes:
+        p["action"] = {**p["action"], "intent_prototypes": params["action_stats"]["prototypes"]}
+    return p
 
 
 def init_params(key, cfg: ModelConfig):
@@ -149,7 +161,7 @@ def frame_forward(params, cfg: ModelConfig, batch, memory_tokens, ordering: str,
     slots, if the ordering has an answer) and ``velocity`` [B, N, 6] (if it has action tokens).
     """
     dtype = nn.DTYPES[cfg.dtype]
-    p = nn.cast({k: v for k, v in params.items() if k != "action_stats"}, dtype)
+    p = compute_params(params, cfg)
     seg, deep = prefix_embeddings(p, cfg, batch, memory_tokens, dtype)
     return embedded_forward(p, cfg, batch, ordering, seg, deep, x_t, t, intent_cls)
 

@@ -302,7 +302,7 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
     cfg_scale = cfg.action.cfg_scale if cfg_scale is None else cfg_scale
     layout = tokens.build_layout(cfg, ordering)
     dtype = nn.DTYPES[cfg.dtype]
-    p = nn.cast({k: v for k, v in params.items() if k != "action_stats"}, dtype)
+    p = M.compute_params(params, cfg)
     stats = params["action_stats"]
     b = batch["past_states"].shape[0]
     k_dec, k_noise, k_dec2 = jax.random.split(rng, 3)
@@ -400,7 +400,7 @@ def sample_naive(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: 
     steps = steps or cfg.action.euler_steps
     cfg_scale = cfg.action.cfg_scale if cfg_scale is None else cfg_scale
     dtype = nn.DTYPES[cfg.dtype]
-    p = nn.cast({k: v for k, v in params.items() if k != "action_stats"}, dtype)
+    p = M.compute_params(params, cfg)
     seg, deep = M.prefix_embeddings(p, cfg, batch, memory_tokens, dtype)
     b = batch["past_states"].shape[0]
     _, k_noise, _ = jax.random.split(rng, 3)

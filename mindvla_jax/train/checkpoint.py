@@ -653,6 +653,22 @@ def load_run_configs(workdir: str | Path, step: int | None = None):
     return C.from_dict(C.ModelConfig, conf["model"]), TC.from_dict(conf["train"]), int(step)
 
 
+def resolve_data_root(path: str | Path, workdir: str | Path) -> Path:
+    """A run's data root as its config names it, found from wherever the caller stands. A relative root (the
+    main job's ``data_cache/synth-tiny``) is relative to the directory training ran in, which need not be
+    today's working directory (a notebook starts in ``notebooks/``): it is tried against the working
+    directory, then against the work directory's ancestors (``runs/synth-tiny`` -> the project root)."""
+    path = Path(path)
+    if path.is_absolute() or path.exists():
+        return path
+    wd = Path(workdir).resolve()
+    tried = [Path.cwd() / path] + [base / path for base in wd.parents[:4]]
+    for cand in tried[1:]:
+        if cand.exists():
+            return cand
+    return path   # nowhere: as named (the caller's own data flag, or its clear "no shards" error)
+
+
 def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = None) -> EvalBundle:
     """Parameters (only), configs, data location and tokenizer of the latest (or ``step``) checkpoint of
     ``workdir``, on the local devices (replicated). A damaged step raises CheckpointCorruptError (no fallback:
@@ -680,8 +696,10 @@ def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = No
         params = ckpt.restore_params(step, target)
     finally:
         ckpt.close()
-    root = None if train_cfg.data == "random" else D.split_data(D.synthetic_dir(train_cfg) if train_cfg.data ==
-                                                                 "synthetic" else Path(train_cfg.data_dir), split)
+    root = None
+    if train_cfg.data != "random":
+        where = D.synthetic_dir(train_cfg) if train_cfg.data == "synthetic" else Path(train_cfg.data_dir)
+        root = D.split_data(resolve_data_root(where, workdir), split)
     tok = assets.get("tokenizer_dir")
     return EvalBundle(params=params, model_cfg=model_cfg, train_cfg=train_cfg, step=step, data_dir=root,
                       data_cfg=train_cfg.data_config(split), prompt_encoder=D.prompt_encoder(tok, model_cfg),

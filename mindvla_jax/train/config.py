@@ -11,6 +11,8 @@ Presets (``get_train_config(name)``):
                           generated into ``cache_dir`` on first use.
   * ``synth-tiny-nointent`` -- baseline: the paper's no-intent model, synth-tiny's data and schedule with the
                           ``synth-tiny-nointent`` model (no intent conditioning), evaluated unconditionally.
+  * ``synth-tiny-proto`` -- ablation: synth-tiny with the prototype-grounded intent rows
+                          (``action.intent_prototypes``), same data and schedule.
   * ``synth-tiny-ego`` -- baseline: the ego-only MLP (``synth-tiny-ego`` model) on the same data and schedule.
   * ``synth-tiny-va``  -- baseline: a VA model, the ``synth-tiny`` model trained with ``action_only`` alone (no
                           answer segment, so no language loss), evaluated with ``action_only``.
@@ -298,7 +300,13 @@ def _synth_tiny_nointent() -> TrainConfig:
     return _synth_tiny().replace(name="synth-tiny-nointent", model="synth-tiny-nointent", eval_intent_source="none")
 
 
+def _synth_tiny_proto() -> TrainConfig:
+    # The prototype-grounded intent rows: synth-tiny's recipe, data and schedule with the synth-tiny-proto model.
+    return _synth_tiny().replace(name="synth-tiny-proto", model="synth-tiny-proto")
+
+
 TRAIN_PRESETS = {"tiny": _tiny, "synth-tiny": _synth_tiny, "synth-tiny-nointent": _synth_tiny_nointent,
+                 "synth-tiny-proto": _synth_tiny_proto,
                  "synth-tiny-ego": _synth_tiny_ego,
                  "synth-tiny-va": _synth_tiny_va, "wod-qwen3vl-2b": _wod_qwen3vl_2b}
 

@@ -190,6 +190,35 @@ def action_moments(windows) -> np.ndarray:
     return out
 
 
+def prototype_moments(windows, cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Per intent row: the sum of the raw 20 x 6 action [rows, 20, 6] and the frame count [rows] over the frames
+    of ``windows`` that have a future (as :func:`action_moments`). A frame adds to its WOD row (``intent``)
+    and, where it has a MindLabel label (``intent20`` >= 0), to its MindLabel row; an unknown intent adds
+    nowhere, so the unconditional row stays empty. Sums from several processes simply add up."""
+    rows = act.num_rows(cfg)
+    sums, counts = np.zeros((rows, cfg.action.horizon, 6)), np.zeros(rows)
+    for wb in windows:
+        fut = np.asarray(wb["future_xy"], np.float32)
+        keep = np.asarray(wb.get("has_future", np.ones(fut.shape[:2], bool)), bool)
+        keep = keep & np.asarray(wb.get("valid", np.ones(fut.shape[:2], bool)), bool)
+        if not keep.any():
+            continue
+        vel = has_vel = None
+        if wb.get("future_vel") is not None:
+            vel = jnp.asarray(np.asarray(wb["future_vel"], np.float32)[keep])
+            has_vel = np.asarray(wb.get("has_future_vel", np.ones(keep.shape, bool)), bool)[keep]
+        a = np.asarray(act.action_targets(jnp.asarray(fut[keep]), jnp.asarray(np.asarray(wb["past_states"],
+                                          np.float32)[keep]), vel, has_vel), np.float64)
+        labels = [np.asarray(act.wod_rows(cfg, np.asarray(wb["intent"])[keep]))]
+        if cfg.action.mindlabel_intents and "intent20" in wb:
+            labels.append(np.asarray(act.mindlabel_rows(cfg, np.asarray(wb["intent20"])[keep])))
+        for r in labels:
+            has = r != act.uncond_row(cfg)
+            np.add.at(sums, r[has], a[has])
+            np.add.at(counts, r[has], 1.0)
+    return sums, counts
+
+
 def action_statistics(moments: np.ndarray, min_std: float = 1e-3) -> dict[str, np.ndarray]:
     """Per-channel mean / std from :func:`action_moments` (std floored at ``min_std``)."""
     n = moments[0]
@@ -203,8 +232,13 @@ def action_statistics(moments: np.ndarray, min_std: float = 1e-3) -> dict[str, n
 def set_action_stats(state, stats: dict[str, np.ndarray], shardings):
     """Put the statistics into ``params["action_stats"]`` (replicated), keeping everything else."""
     params = dict(state["params"])
+    missing = set(params["action_stats"]) - set(stats)
+    if missing:
+        raise ValueError(f"action statistics: missing {sorted(missing)} (the config's action_stats has "
+                         f"{sorted(params['action_stats'])})")
     params["action_stats"] = {k: host_to_global(np.asarray(stats[k], params["action_stats"][k].dtype),
-                                                shardings["params"]["action_stats"][k]) for k in ("mean", "std")}
+                                                shardings["params"]["action_stats"][k])
+                              for k in params["action_stats"]}
     return {**state, "params": params}
 
 

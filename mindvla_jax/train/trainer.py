@@ -118,14 +118,23 @@ def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
 
     src = make_source(tcfg, cfg, "train", seed_offset=104729)
     per_proc = max(1, math.ceil(tcfg.stats_windows / tcfg.batch_size))
-    moments = S.action_moments(next(src) for _ in range(per_proc))
+    windows = [next(src) for _ in range(per_proc)]
     if hasattr(src, "close"):
         src.close()  # its decode workers
+    moments = S.action_moments(windows)
+    protos = S.prototype_moments(windows, cfg) if cfg.action.intent_prototypes else None
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
         moments = np.asarray(multihost_utils.process_allgather(moments)).sum(0)
-    return S.action_statistics(moments)
+        if protos is not None:
+            protos = tuple(np.asarray(multihost_utils.process_allgather(x)).sum(0) for x in protos)
+    stats = S.action_statistics(moments)
+    if protos is not None:
+        from mindvla_jax.model import action as act
+
+        stats["prototypes"] = act.intent_prototypes(*protos, stats["mean"], stats["std"])
+    return stats
 
 
 def skip_counts(source) -> dict | None:
@@ -210,8 +219,10 @@ def param_bytes(params) -> dict:
 
 
 def _assets(cfg, tcfg: TrainConfig, stats: dict) -> dict:
+    import numpy as np
+
     return {"config.json": {"model": model_to_dict(cfg), "train": train_to_dict(tcfg)},
-            "action_stats.json": {k: [float(x) for x in v] for k, v in stats.items()}}
+            "action_stats.json": {k: np.asarray(v, np.float64).tolist() for k, v in stats.items()}}
 
 
 # -------------------------------------------------------------------------------------------------- train

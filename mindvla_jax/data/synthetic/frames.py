@@ -42,6 +42,7 @@ import numpy as np
 from PIL import Image
 
 from mindvla_jax.intents import MINDLABEL_INTENTS
+from mindvla_jax.data.roads import SequenceRoad
 from mindvla_jax.data.schema import NUM_FUTURE, NUM_PAST, DrivingFrame
 from mindvla_jax.data.synthetic import labels as L
 from mindvla_jax.data.synthetic.alternatives import ALTERNATIVES, TURN_REACH_S, alternative_futures
@@ -52,7 +53,7 @@ from mindvla_jax.data.synthetic.rating import KINDS as RATED_KINDS
 from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, barrier_boxes, rated_alternatives,
                                                to_waypoints)
 from mindvla_jax.data.synthetic.render import CameraRig
-from mindvla_jax.data.synthetic.road import GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms
+from mindvla_jax.data.synthetic.road import GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms, road_lines
 from mindvla_jax.data.synthetic.scenario import CLUSTERS, Scenario, build_scenario
 from mindvla_jax.data.synthetic.simulate import STATE_STEPS, SimLog, frame_step, sequence_duration, simulate
 from mindvla_jax.data.synthetic.texture import GroundTexture
@@ -93,6 +94,8 @@ class SequenceResult:
     counterfactual: dict = field(default_factory=dict)    # frame -> {intent: waypoints [20, 2]}
     alternatives: dict = field(default_factory=dict)      # frame -> [Alternative]
     occluded: dict = field(default_factory=dict)          # frame -> object ids behind the occlusion probe
+    # the painted road the sequence drove along, in its first ego frame (mindvla_jax.data.roads)
+    road: SequenceRoad | None = None
     intent_futures: dict = field(default_factory=dict)    # frame -> {MindLabel class: waypoints [20, 2]}
 
 
@@ -418,6 +421,10 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     metrics["has_future"] = np.full(frames, with_future)
     stats = _sequence_stats(sc, log, frames, metrics)
     res = SequenceResult(out_frames, out_labels, metrics, stats)
+    first = tuple(float(v) for v in log.ego[k0, :3])
+    s_last = float(log.ego[frame_step(frames - 1), 5])
+    res.road = SequenceRoad([(kind, _to_frame(xy, first)) for kind, xy in
+                             road_lines(world, float(log.ego[k0, 5]) - ROAD_BEHIND_M, s_last + ROAD_AHEAD_M)], first)
     if keep_world:
         res.scenario, res.log, res.visibility, res.steps = sc, log, visibility, steps
         res.counterfactual, res.alternatives, res.occluded = cf_all, alt_all, occ_all
@@ -426,6 +433,9 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
 
 
 PROBES = ("intent", "memory", "language", "occlusion")
+# How much road around the driven stretch a sequence's road file keeps: the BEV's reach behind the first frame
+# and ahead of the last (a 5 s future at motorway speed, plus margin).
+ROAD_BEHIND_M, ROAD_AHEAD_M = 30.0, 150.0
 
 
 class _Sightings:

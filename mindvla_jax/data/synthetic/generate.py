@@ -5,6 +5,7 @@ Layout under ``out_dir``::
     tokenizer/                       Hugging Face tokenizer (shared by all splits)
     <split>/<split>-00000-of-00006.tfrecord ...   E2EDFrame records, whole sequences per shard
     <split>/labels.jsonl             label sidecar (mindvla_jax.data.labels format)
+    <split>/roads.jsonl              the road of every sequence, for bird's-eye views (mindvla_jax.data.roads)
     <split>/report.json              reference numbers (constant velocity, logged future)
     <split>/stats.json               generation statistics and the driving self-checks (written last)
 
@@ -70,6 +71,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     Returns the statistics (also written to ``<split>/stats.json``), with the reference report under
     ``"report"`` when ``report`` is set (also written to ``<split>/report.json``)."""
     from mindvla_jax.data.labels import FrameLabels, check_alternatives, write_labels
+    from mindvla_jax.data.roads import ROADS_FILE, write_roads
     from mindvla_jax.data.synthetic.tokenizer import save_tokenizer
     from mindvla_jax.data.wod import write_shard
 
@@ -101,7 +103,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     n_shards = (n + sequences_per_shard - 1) // sequences_per_shard
     t0 = time.perf_counter()
     init = (cameras, tuple(image_size), supersample, seed, split, frames_per_sequence, rated_every)
-    labels, per_seq, metrics, shards = {}, [], [], []
+    labels, per_seq, metrics, shards, roads = {}, [], [], [], {}
     pending: list = []
 
     def flush(shard: int) -> None:
@@ -117,6 +119,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
                                                    tuple((p["q"], p["a"]) for p in lab["qa"]),
                                                    check_alternatives(lab.get("alternatives", {}), lab["frame"]))
             per_seq.append(r.stats)
+            roads[r.frames[0].sequence_id] = r.road
             metrics.append(r.metrics)
             pending.append(r)
             if len(pending) == sequences_per_shard or i == n - 1:
@@ -131,6 +134,7 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
         with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init) as pool:
             consume(pool.imap(_run, range(n)))
     write_labels(out / "labels.jsonl", labels)
+    write_roads(out / ROADS_FILE, roads)
     seconds = time.perf_counter() - t0
     merged = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
     stats = {"split": split, "generator_version": GENERATOR_VERSION, "seed": seed, "sequences": n, "frames": int(len(merged["has_future"])),

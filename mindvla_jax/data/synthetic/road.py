@@ -530,6 +530,62 @@ def arms(world: World) -> list[tuple[int, np.ndarray, float]]:
     return out
 
 
+ROAD_LINE_KINDS = ("edge", "centre", "lane")
+
+
+def _in_a_box(world: World, xy: np.ndarray) -> np.ndarray:
+    """[N] True where a point lies inside an intersection box (where no line is painted)."""
+    inside = np.zeros(len(xy), bool)
+    for it in world.intersections:
+        u = np.array([math.cos(it.heading_in), math.sin(it.heading_in)])
+        d = xy - it.centre
+        along, across = d @ u, d @ np.array([-u[1], u[0]])
+        inside |= (np.abs(along) < it.half_size) & (np.abs(across) < it.half_size)
+    return inside
+
+
+def _runs(xy: np.ndarray, keep: np.ndarray) -> list[np.ndarray]:
+    """The maximal runs of ``keep`` as separate polylines (at least two points each)."""
+    out, start = [], None
+    for i, k in enumerate(np.r_[keep, False]):
+        if k and start is None:
+            start = i
+        elif not k and start is not None:
+            if i - start >= 2:
+                out.append(xy[start:i])
+            start = None
+    return out
+
+
+def road_lines(world: World, s0: float, s1: float, step: float = 2.0, arm_length: float = 40.0
+               ) -> list[tuple[str, np.ndarray]]:
+    """The painted road along the route between arc lengths ``s0`` and ``s1`` (world frame, metres), for
+    bird's-eye views: ``(kind, xy [N, 2])`` polylines of :data:`ROAD_LINE_KINDS` -- the two outer ``edge``
+    lines, the ``centre`` line between the directions and the ``lane`` dividers of both directions -- broken
+    inside intersection boxes, plus the edges and centre line of every side arm (``arm_length`` m out of its
+    box) whose box lies in the range."""
+    s0, s1 = max(float(s0), 0.0), min(float(s1), float(world.route.s[-1]))
+    out: list[tuple[str, np.ndarray]] = []
+    if s1 - s0 < step:
+        return out
+    s = np.arange(s0, s1 + 1e-9, step)
+    c = -LANE_WIDTH / 2                                   # the centre line's offset from lane 0
+    offsets = [("edge", c - world.half_width), ("edge", c + world.half_width), ("centre", c)]
+    offsets += [("lane", c + sign * k * LANE_WIDTH) for k in range(1, world.lanes) for sign in (1, -1)]
+    for kind, d in offsets:
+        xy = np.asarray(world.route.point(s, d), np.float64).reshape(-1, 2)
+        out += [(kind, run) for run in _runs(xy, ~_in_a_box(world, xy))]
+    t = np.arange(0.0, arm_length + 1e-9, step)
+    for index, start, heading in arms(world):
+        it = world.intersections[index]
+        if not s0 - it.half_size <= it.s_entry <= s1 + it.half_size:
+            continue
+        u, r = np.array([math.cos(heading), math.sin(heading)]), right_normal(heading)
+        for kind, d in (("edge", -world.half_width), ("edge", world.half_width), ("centre", 0.0)):
+            out.append((kind, start[None] + t[:, None] * u[None] + d * np.asarray(r)[None]))
+    return out
+
+
 def road_centre(world: World, s0: float, s1: float, step: float = 2.0) -> np.ndarray:
     s = np.arange(s0, s1 + 1e-9, step)
     return world.route.point(s, -LANE_WIDTH / 2)
