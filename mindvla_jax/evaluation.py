@@ -170,13 +170,17 @@ def _load_streams(source: pipeline.WindowSource, streams, length: int, decode, p
 
 def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_encoder, *, ordering=None,
             intent_source=None, cfg_scale=None, steps=None, seed=0, max_sequences=None, source=None,
-            qa_mode=None, trained_orderings=ORDERINGS, frames="all"):
+            qa_mode=None, trained_orderings=ORDERINGS, frames="all", with_inputs=False):
     """Stream the model over every sequence of ``data_dir`` (every offset of the frame step, see
     :func:`eval_streams`; ``frames="rated"``: only the streams holding a rated frame); returns per-frame numpy
     arrays (valid frames only), in (sequence, frame index) order. ``pred_xy`` is absent for ``vqa_only``,
     ``answer_pred`` for ``action_only``. Settings left None are resolved by :func:`resolve_settings`
     (``trained_orderings``: the checkpoint's). ``source``: an already built window source of ``data_dir``.
-    ``qa_mode``: the question choice (``pipeline.QA_MODES``; default: ``data_cfg.qa_mode``)."""
+    ``qa_mode``: the question choice (``pipeline.QA_MODES``; default: ``data_cfg.qa_mode``).
+    ``with_inputs``: also keep each frame's ``images`` and the memory channel it read (``channel_tokens``,
+    ``channel_pose``, ``channel_time``, ``channel_valid``: the channel before the frame), so a frame can be
+    planned again later with the memory this stream gave it (RL post-training's rollouts,
+    :mod:`mindvla_jax.rl`)."""
     settings = resolve_settings(cfg, ordering, intent_source, cfg_scale, steps, trained_orderings)
     ordering = settings["ordering"]
     if source is None:
@@ -215,11 +219,14 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
             if n_batch == 0 and i == 0:
                 M.check_batch(cfg, frame)  # a wrong shape or dtype names the field before tracing
             rng, key = jax.random.split(rng)
+            before = channel
             channel, out = step(params, channel, frame, key)
             keep = np.asarray(batch["valid"][:, i]) & real
             if not keep.any():
                 continue
-            rec = {k: np.asarray(batch[k][:, i])[keep] for k in batch if k != "images"}
+            rec = {k: np.asarray(batch[k][:, i])[keep] for k in batch if k != "images" or with_inputs}
+            if with_inputs:
+                rec.update({f"channel_{f}": np.asarray(getattr(before, f))[keep] for f in before._fields})
             if "trajectory" in out:          # every ordering but vqa_only
                 rec["pred_xy"] = np.asarray(out["trajectory"])[keep]
             if "intent" in out:              # not the ego-only planner: it takes no intent

@@ -273,7 +273,7 @@ def _answer_logits_fn(p, cfg, layout, cache, valid, pos):
 def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = "vqa_first",
            intent_source: str = "predicted", cfg_scale: float | None = None, steps: int | None = None,
            temperature: float = 0.0, answer: str = "decode", max_answer_len: int | None = None,
-           batched_cfg: bool = True, vocabulary: str = "wod", intent_rows=None, fanout=None):
+           batched_cfg: bool = True, vocabulary: str = "wod", intent_rows=None, fanout=None, denoise=None):
     """Cached sampling. Returns a dict with ``action`` [B, N, 6] (raw units), ``trajectory`` [B, N, 2],
     ``intent`` [B] (the embedding row used, :mod:`mindvla_jax.model.action`; ``act.uncond_row`` =
     unconditional) and, with an answer, ``answer_ids`` / ``answer_mask`` [B, La]. ``answer="given"`` embeds
@@ -290,7 +290,13 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
     ``fanout`` = (rows [I], scales [S]) adds ``fanout_trajectory`` [I, S, B, N, 2]: the plan under every
     (embedding row, guidance scale) pair from the same prefix (memory, vision, question and, in ``vqa_first``,
     the decoded answer: computed once) and the same noise, so the plans differ only by their condition.
-    One Euler body is traced for all pairs (``lax.map``), whatever I x S."""
+    One Euler body is traced for all pairs (``lax.map``), whatever I x S.
+
+    ``denoise(v_fn, noise) -> (x0, extra)`` replaces the Euler integration: ``v_fn(x, t)`` is the policy's
+    velocity (guided where CFG is on), ``noise`` [B, N, 6] the start at t = 1; ``extra`` is returned as
+    ``out["denoise"]``. RL post-training (:mod:`mindvla_jax.rl`) integrates the Flow-GRPO SDE through it and
+    scores stored paths through it, so its rollouts and log-probabilities run exactly this prefix, cache,
+    mask and guidance."""
     if fanout is not None and ordering not in FANOUT_ORDERINGS:
         raise ValueError(f"fanout: ordering must be one of {FANOUT_ORDERINGS} (action_first plans "
                          f"unconditionally, vqa_only has no action), got {ordering!r}")
@@ -362,7 +368,10 @@ def sample(params, cfg: ModelConfig, batch, memory_tokens, rng, ordering: str = 
 
     v_fn = lambda x, t: _guided(v_branches, x, t, cls, act.uncond_row(cfg), cfg_scale, use_cfg, batched_cfg)
     noise = jax.random.normal(k_noise, (b, n, cfg.action.dim), jnp.float32)
-    x0 = _euler(v_fn, noise, steps)
+    if denoise is None:
+        x0 = _euler(v_fn, noise, steps)
+    else:
+        x0, out["denoise"] = denoise(v_fn, noise)
     raw = act.denormalize(stats, x0)
     out.update(action=raw, trajectory=act.trajectory(raw), intent=cls, action_norm=x0)
     if fanout is not None:

@@ -324,3 +324,112 @@ def from_dict(d: dict) -> TrainConfig:
     if "orderings" in d:
         d["orderings"] = tuple(d["orderings"])
     return TrainConfig(**d)
+
+
+# ------------------------------------------------------------------------------------------ RL post-training
+RL_TRAINABLE = ("sft", "action_expert", "action_head")
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """GRPO post-training on the RFS reward with Flow-GRPO SDE rollouts (paper "RL Post-Training" and its
+    appendix; DESIGN.md section 6; :mod:`mindvla_jax.rl`). The defaults are the paper's recipe; fields the paper
+    does not state say so."""
+
+    name: str = "rl"
+    # Rollouts: G per frame, B frames per step (the paper: 8 GPUs at batch size 1 each, 8 rollouts per sample).
+    group_size: int = 8
+    frames_per_step: int = 8
+    # Optimizer updates per rollout round, each on B / minibatches frames; the first is on-policy, the others
+    # off-policy (where the PPO clip acts). Not in the paper; Flow-GRPO makes two per sampling round.
+    minibatches: int = 2
+    noise_level: float = 0.7          # a of the SDE (not in the paper; Flow-GRPO's default)
+    euler_steps: int = 0              # SDE steps per rollout; 0 = the model's deployed Euler steps
+    cfg_scale: float | None = None    # Intent-CFG guidance of the rollouts; None = the model's
+    ordering: str = "vqa_first"       # the deployed path: answer decoded, action conditioned on it
+    intent_source: str = "predicted"
+    # Objective.
+    clip_eps: float = 0.2
+    kl_beta: float = 0.008            # k3 KL against the frozen SFT copy
+    adv_eps: float = 1e-4             # (r - mean) / (std + adv_eps) within a group
+    # Optimiser: AdamW, constant lr, gradient clip 0.3 (paper appendix).
+    lr: float = 5e-7
+    weight_decay: float = 0.1
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    clip_norm: float = 0.3
+    trainable: str = "sft"            # which parameters update (mindvla_jax.rl.grpo.trainable_mask)
+    steps: int = 100                  # RL steps (rollout rounds)
+    seed: int = 0
+    # Frames: the rated frames of `split`, each streamed with the SFT model for its memory (mindvla_jax.rl.frames).
+    split: str = "train"
+    max_sequences: int = 0            # 0 = every sequence of the split
+    on_nonfinite: str = "stop"
+    sharding: str = "fsdp"
+    mesh: str = ""
+    log_every: int = 1
+    checkpoint_every: int = 50
+    keep_checkpoints: int = 3
+    async_checkpointing: bool = True
+
+    def __post_init__(self):
+        for f in ("group_size", "frames_per_step", "minibatches", "steps", "log_every", "keep_checkpoints"):
+            _check(getattr(self, f) > 0, f, f"must be positive, got {getattr(self, f)}")
+        _check(self.group_size >= 2, "group_size", f"a group needs >= 2 rollouts to normalise, got {self.group_size}")
+        _check(self.frames_per_step % self.minibatches == 0, "minibatches",
+               f"frames_per_step={self.frames_per_step} is not divisible by minibatches={self.minibatches}")
+        _check(self.noise_level > 0, "noise_level", f"must be > 0 (the SDE needs noise), got {self.noise_level}")
+        _check(self.euler_steps >= 0 and self.checkpoint_every >= 0 and self.max_sequences >= 0, "euler_steps",
+               "euler_steps, checkpoint_every and max_sequences must be >= 0")
+        _check(self.cfg_scale is None or self.cfg_scale >= 0, "cfg_scale", f"must be >= 0, got {self.cfg_scale}")
+        _check(self.ordering in ORDERINGS and self.ordering != "vqa_only", "ordering",
+               f"an ordering with an action, one of {tuple(o for o in ORDERINGS if o != 'vqa_only')}, got "
+               f"{self.ordering!r}")
+        _check(self.intent_source in INTENT_SOURCES, "intent_source",
+               f"one of {INTENT_SOURCES}, got {self.intent_source!r}")
+        _check(self.intent_source != "predicted" or self.ordering == "vqa_first", "intent_source",
+               f"'predicted' needs the answer decoded before the action (vqa_first), not {self.ordering!r}")
+        _check(self.ordering != "action_first" or self.intent_source == "none", "intent_source",
+               "action_first plans unconditionally: use 'none'")
+        _check(0 < self.clip_eps < 1 and self.kl_beta >= 0 and self.adv_eps > 0, "clip_eps",
+               "clip_eps in (0, 1), kl_beta >= 0 and adv_eps > 0")
+        _check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
+        _check(self.trainable in RL_TRAINABLE, "trainable", f"one of {RL_TRAINABLE}, got {self.trainable!r}")
+        _check(self.on_nonfinite in ("stop", "skip"), "on_nonfinite", f"'stop' or 'skip', got {self.on_nonfinite!r}")
+        _check(self.sharding in SHARDING_MODES, "sharding", f"one of {SHARDING_MODES}, got {self.sharding!r}")
+
+    def replace(self, **kw) -> "RLConfig":
+        return replace(self, **kw)
+
+
+def _rl() -> RLConfig:
+    return RLConfig()
+
+
+def _tiny_rl() -> RLConfig:
+    # Tests: 4 frames x 8 rollouts, two updates per round; the lr of a learning test (the paper's 5e-7 moves a
+    # random tiny model by nothing measurable in a few steps).
+    return RLConfig(name="tiny-rl", frames_per_step=4, lr=1e-3, steps=3, checkpoint_every=2)
+
+
+def _synth_tiny_rl() -> RLConfig:
+    # After the synth-tiny main job, within 15 minutes on this machine (docs/rl.md "synth-tiny-rl"): 8 frames x 8
+    # rollouts per step of the 480 rated train frames. lr: the paper's 5e-7 is for a 2B model trained at 1e-4;
+    # synth-tiny trained at 1e-3, so the same ratio (1/200) is 5e-6 (docs/departures.md).
+    return RLConfig(name="synth-tiny-rl", lr=5e-6, steps=150, checkpoint_every=50, log_every=5)
+
+
+RL_PRESETS = {"rl": _rl, "tiny-rl": _tiny_rl, "synth-tiny-rl": _synth_tiny_rl}
+
+
+def get_rl_config(name: str, **overrides) -> RLConfig:
+    return get_preset(RL_PRESETS, name, "RL", **overrides)
+
+
+def rl_from_dict(d: dict) -> RLConfig:
+    names = {f.name for f in dataclasses.fields(RLConfig)}
+    unknown = set(d) - names
+    if unknown:
+        raise ConfigError(f"RLConfig: unknown fields {sorted(unknown)}")
+    return RLConfig(**d)
