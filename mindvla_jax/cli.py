@@ -11,6 +11,7 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("mindvla_jax.commands.train", "train a preset (synth-tiny trains on the embedded synthetic data)"),
+    "rl": ("mindvla_jax.commands.rl", "RL post-training: GRPO on the Rater Feedback Score from an SFT work directory"),
     "eval": ("mindvla_jax.commands.eval", "evaluate a trained work directory: RFS, ADE, language, intent"),
     "compare": ("mindvla_jax.commands.compare",
                 "paired differences of runs (work directories, baseline:NAME) on the same frames, with intervals"),

@@ -20,7 +20,8 @@ ALLOWED = {
     "train": {"streaming", "model", "memory", "data"},
     "evaluation": {"streaming", "model", "memory", "data", "metrics"},
     "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf"},
-    "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf"},
+    "rl": {"train", "model", "memory", "metrics"},
+    "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf", "rl"},
 }
 
 
