@@ -16,13 +16,17 @@ from mindvla_jax.train import config as TC
 
 def cli(argv: list[str]) -> int:
     names = f"model presets: {', '.join(sorted(C.MODEL_PRESETS))}\ntraining presets: " \
-            f"{', '.join(sorted(TC.TRAIN_PRESETS))}"
+            f"{', '.join(sorted(TC.TRAIN_PRESETS))}\nRL presets (mindvla rl): {', '.join(sorted(TC.RL_PRESETS))}"
     if not argv or argv[0] in ("-h", "--help"):
         print(f"usage: mindvla config NAME\n\n{names}")
         return 0
     name = argv[0]
     try:
-        if name in TC.TRAIN_PRESETS:
+        if name in TC.RL_PRESETS and name not in TC.TRAIN_PRESETS:
+            import dataclasses
+
+            out = {"rl": dataclasses.asdict(TC.get_rl_config(name))}
+        elif name in TC.TRAIN_PRESETS:
             tcfg = TC.get_train_config(name)
             out = {"train": TC.to_dict(tcfg), "model": C.to_dict(tcfg.model_config())}
         else:

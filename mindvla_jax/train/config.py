@@ -415,9 +415,10 @@ def _tiny_rl() -> RLConfig:
 
 def _synth_tiny_rl() -> RLConfig:
     # After the synth-tiny main job, within 15 minutes on this machine (docs/rl.md "synth-tiny-rl"): 8 frames x 8
-    # rollouts per step of the 480 rated train frames. lr: the paper's 5e-7 is for a 2B model trained at 1e-4;
-    # synth-tiny trained at 1e-3, so the same ratio (1/200) is 5e-6 (docs/departures.md).
-    return RLConfig(name="synth-tiny-rl", lr=5e-6, steps=150, checkpoint_every=50, log_every=5)
+    # rollouts per step over the 480 rated train frames (2.5 passes). lr: the paper's 5e-7 is for a 2B model
+    # trained at 1e-4; synth-tiny trains at 1e-3, and 1e-5 (1/100 of it) is what moved val RFS in 150 steps
+    # (1e-4 diverged: KL 3.8 by step 15 and falling rewards; docs/departures.md).
+    return RLConfig(name="synth-tiny-rl", lr=1e-5, steps=150, checkpoint_every=50, log_every=5)
 
 
 RL_PRESETS = {"rl": _rl, "tiny-rl": _tiny_rl, "synth-tiny-rl": _synth_tiny_rl}
