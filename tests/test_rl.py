@@ -149,11 +149,12 @@ def _sft_params():
 
 @functools.lru_cache(maxsize=None)
 def _step():
-    from mindvla_jax.rl.trainer import resolve_mesh, setup
+    """The ahead-of-time compiled RL step that train_rl runs (one compile for the file)."""
+    from mindvla_jax.rl.trainer import compile_step, resolve_mesh
 
     mesh = resolve_mesh("fsdp=1", jax.devices()[:1])
-    _, shardings, step = setup(CFG, RCFG, mesh, _sft_params())
-    return mesh, shardings, step
+    compiled, _, shardings = compile_step(CFG, RCFG, mesh, _sft_params(), _frames())
+    return mesh, shardings, compiled
 
 
 def _state():
@@ -164,9 +165,11 @@ def _state():
 
 def _run(state, frames, key):
     """One RL step on copies (the step donates its state)."""
-    _, _, step = _step()
-    return step(jax.tree.map(jnp.copy, state), {k: jnp.asarray(v) for k, v in frames.items()},
-                jax.random.PRNGKey(key))
+    from mindvla_jax.rl.trainer import batch_sharding
+
+    mesh, _, step = _step()
+    batch = {k: jax.device_put(v, batch_sharding(mesh)) for k, v in frames.items()}
+    return step(jax.tree.map(jnp.copy, state), batch, np.asarray(jax.random.PRNGKey(key)))
 
 
 def test_first_update_has_kl_zero_and_ratio_one_and_fixed_seed_rollouts_repeat():

@@ -113,8 +113,30 @@ class _Frozen:
 
 
 def setup(cfg: ModelConfig, rcfg: RLConfig, mesh, params_like):
+    """(abstract state, shardings, jitted step) for parameters shaped like ``params_like``."""
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params_like)
     return _setup(cfg, rcfg, mesh, _Frozen(abstract))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(cfg: ModelConfig, rcfg: RLConfig, mesh, params: _Frozen, batch: _Frozen):
+    abstract, shardings, step = _setup(cfg, rcfg, mesh, params)
+    bsh, rep = batch_sharding(mesh), NamedSharding(mesh, P())
+    t0 = time.perf_counter()
+    compiled = step.lower(S.with_shardings(abstract, shardings),
+                          jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=bsh), batch.tree),
+                          jax.ShapeDtypeStruct((2,), np.uint32, sharding=rep)).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def compile_step(cfg: ModelConfig, rcfg: RLConfig, mesh, params_like, batch_like):
+    """The RL step compiled ahead of time for the state of ``params_like`` and a batch shaped like
+    ``batch_like`` (host arrays), once per process and shapes: (executable, seconds, shardings). It takes
+    the state with those shardings (it donates it), the batch over the batch axes and a raw uint32[2] key."""
+    spec = lambda t: _Frozen(jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), t))  # noqa: E731
+    _, shardings, _ = setup(cfg, rcfg, mesh, params_like)
+    compiled, seconds = _compiled(cfg, rcfg, mesh, spec(params_like), spec(batch_like))
+    return compiled, seconds, shardings
 
 
 def train_rl(rcfg: RLConfig, cfg: ModelConfig, sft_params, pool: FramePool, workdir, *, assets: dict,
@@ -129,7 +151,7 @@ def train_rl(rcfg: RLConfig, cfg: ModelConfig, sft_params, pool: FramePool, work
 
     workdir = Path(workdir)
     mesh = resolve_mesh(rcfg.mesh if mesh_spec is None else mesh_spec, devices)
-    abstract, shardings, step_fn = setup(cfg, rcfg, mesh, sft_params)
+    abstract, shardings, _ = setup(cfg, rcfg, mesh, sft_params)
     ckpt = Checkpointer(workdir / "checkpoints", keep=rcfg.keep_checkpoints, async_save=rcfg.async_checkpointing)
     notes: list[str] = []
     restored = ckpt.restore_latest(S.with_shardings(abstract, shardings), pool, report=notes.append)
@@ -148,11 +170,8 @@ def train_rl(rcfg: RLConfig, cfg: ModelConfig, sft_params, pool: FramePool, work
     if start:
         logger.message(f"resumed from {ckpt.directory / str(start)} (step {start})")
     bsh = batch_sharding(mesh)
-    t0 = time.perf_counter()
-    compiled = step_fn.lower(state, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=bsh),
-                                                 pool.batch_at(start)),
-                             jax.ShapeDtypeStruct((2,), np.uint32, sharding=NamedSharding(mesh, P()))).compile()
-    logger.message(f"compiled the RL step in {time.perf_counter() - t0:.1f} s")
+    compiled, compile_s, _ = compile_step(cfg, rcfg, mesh, sft_params, pool.batch_at(start))
+    logger.message(f"compiled the RL step in {compile_s:.1f} s")
 
     def save(step):
         pool.step = step
