@@ -5,7 +5,7 @@ rollouts, and exact resume through ``train_rl``'s checkpoints (which ``mindvla e
 One RL step program is compiled for the whole file (the tiny model, the ``tiny-rl`` preset: 4 frames x 8
 rollouts, two updates per round, lr 1e-3 instead of the paper's 5e-7 so that a few steps move a random tiny
 model measurably) and shared by every step-level test and by ``train_rl`` (its setup is cached per
-configuration; the persistent compilation cache serves its ahead-of-time compile)."""
+configuration). That compile is most of the file's time, so the four step-level tests are marked slow."""
 
 from __future__ import annotations
 
@@ -134,7 +134,8 @@ def _frames(b: int = 4, seed: int = 0, nan: bool = False) -> dict:
             "answer_mask": np.ones((b, tk.answer_len), bool), "intent": np.ones(b, np.int32),
             "intent20": np.full(b, -1, np.int32), "future_xy": np.repeat(raters[:1], b, 0),
             "pose": np.zeros((b, 3), np.float32), "time": np.zeros(b, np.float32), "valid": np.ones(b, bool),
-            "rater_xy": np.repeat(raters[None], b, 0), "rater_scores": np.tile([10.0, 6.0, -1.0], (b, 1)).astype(np.float32),
+            "rater_xy": np.repeat(raters[None], b, 0),
+            "rater_scores": np.tile([10.0, 6.0, -1.0], (b, 1)).astype(np.float32),
             **channel}
 
 
@@ -172,6 +173,7 @@ def _run(state, frames, key):
     return step(jax.tree.map(jnp.copy, state), batch, np.asarray(jax.random.PRNGKey(key)))
 
 
+@pytest.mark.slow  # the first of these pays the one RL-step compile (~30-75 s on 2 shared CPUs)
 def test_first_update_has_kl_zero_and_ratio_one_and_fixed_seed_rollouts_repeat():
     frames = _frames()
     grpo.check_frames(frames, CFG)
@@ -189,6 +191,7 @@ def test_first_update_has_kl_zero_and_ratio_one_and_fixed_seed_rollouts_repeat()
     assert float(other["reward_mean"]) != float(m["reward_mean"])
 
 
+@pytest.mark.slow  # the first of these pays the one RL-step compile (~30-75 s on 2 shared CPUs)
 def test_a_few_rl_steps_raise_the_mean_reward_of_a_fixed_batch():
     frames = _frames()
     probe = (101, 102, 103, 104)   # the same rollout noise before and after: a paired measurement
@@ -217,6 +220,7 @@ def _assets():
             "action_stats.json": {k: [float(x) for x in v] for k, v in _sft_params()["action_stats"].items()}}
 
 
+@pytest.mark.slow  # the first of these pays the one RL-step compile (~30-75 s on 2 shared CPUs)
 def test_resume_repeats_the_next_losses_and_eval_reads_the_work_directory(tmp_path):
     from mindvla_jax.rl.trainer import train_rl
     from mindvla_jax.train.checkpoint import load_for_eval
@@ -243,6 +247,7 @@ def test_resume_repeats_the_next_losses_and_eval_reads_the_work_directory(tmp_pa
     assert json.loads((tmp_path / "a" / "rl_summary.json").read_text())["frames"] == 8
 
 
+@pytest.mark.slow  # the first of these pays the one RL-step compile (~30-75 s on 2 shared CPUs)
 def test_a_non_finite_loss_stops_the_run_with_a_message(tmp_path):
     from mindvla_jax.rl.trainer import train_rl
     from mindvla_jax.train.trainer import NonFiniteLossError

@@ -338,13 +338,6 @@ def make_rl_step(cfg: ModelConfig, rcfg: RLConfig, abstract_params, mesh=None):
     return rl_step
 
 
-def mean_reward(params, cfg: ModelConfig, rcfg: RLConfig, frames: dict, rng):
-    """The mean RFS [] of G SDE rollouts per frame of ``frames`` under ``params`` (what the RL step raises),
-    and the rewards [B G]: the learning check of tests and of ``mindvla rl``'s log."""
-    roll = rollout(params, cfg, rcfg, frames, rng)
-    return jnp.mean(roll["reward"]), roll["reward"]
-
-
 def check_frames(batch: dict, cfg: ModelConfig) -> None:
     """The RL step's contract on the host: every field of :data:`FRAME_KEYS`, one frame axis, named on error."""
     missing = [k for k in FRAME_KEYS if k not in batch and k not in OPTIONAL_KEYS]
