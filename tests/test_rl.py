@@ -279,3 +279,13 @@ def test_trainable_choices_and_bad_rl_fields():
         get_rl_config("rl", frames_per_step=7)
     with pytest.raises(ConfigError, match="intent_source"):
         get_rl_config("rl", ordering="action_only")
+
+
+def test_mindvla_config_prints_every_rl_preset(capsys):
+    from mindvla_jax.commands.config import cli
+    from mindvla_jax.train.config import RL_PRESETS, rl_from_dict
+
+    for name in sorted(RL_PRESETS):
+        assert cli([name]) == 0
+        assert rl_from_dict(json.loads(capsys.readouterr().out)["rl"]) == get_rl_config(name)
+    assert get_rl_config("rl").lr == 5e-7 and get_rl_config("rl").kl_beta == 0.008   # the paper's recipe

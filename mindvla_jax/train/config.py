@@ -330,6 +330,11 @@ def from_dict(d: dict) -> TrainConfig:
 RL_TRAINABLE = ("sft", "action_expert", "action_head")
 
 
+def _rl_check(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"RL config field `{name}`: {msg}")
+
+
 @dataclass(frozen=True)
 class RLConfig:
     """GRPO post-training on the RFS reward with Flow-GRPO SDE rollouts (paper "RL Post-Training" and its
@@ -375,29 +380,29 @@ class RLConfig:
 
     def __post_init__(self):
         for f in ("group_size", "frames_per_step", "minibatches", "steps", "log_every", "keep_checkpoints"):
-            _check(getattr(self, f) > 0, f, f"must be positive, got {getattr(self, f)}")
-        _check(self.group_size >= 2, "group_size", f"a group needs >= 2 rollouts to normalise, got {self.group_size}")
-        _check(self.frames_per_step % self.minibatches == 0, "minibatches",
+            _rl_check(getattr(self, f) > 0, f, f"must be positive, got {getattr(self, f)}")
+        _rl_check(self.group_size >= 2, "group_size", f"a group needs >= 2 rollouts to normalise, got {self.group_size}")
+        _rl_check(self.frames_per_step % self.minibatches == 0, "minibatches",
                f"frames_per_step={self.frames_per_step} is not divisible by minibatches={self.minibatches}")
-        _check(self.noise_level > 0, "noise_level", f"must be > 0 (the SDE needs noise), got {self.noise_level}")
-        _check(self.euler_steps >= 0 and self.checkpoint_every >= 0 and self.max_sequences >= 0, "euler_steps",
+        _rl_check(self.noise_level > 0, "noise_level", f"must be > 0 (the SDE needs noise), got {self.noise_level}")
+        _rl_check(self.euler_steps >= 0 and self.checkpoint_every >= 0 and self.max_sequences >= 0, "euler_steps",
                "euler_steps, checkpoint_every and max_sequences must be >= 0")
-        _check(self.cfg_scale is None or self.cfg_scale >= 0, "cfg_scale", f"must be >= 0, got {self.cfg_scale}")
-        _check(self.ordering in ORDERINGS and self.ordering != "vqa_only", "ordering",
+        _rl_check(self.cfg_scale is None or self.cfg_scale >= 0, "cfg_scale", f"must be >= 0, got {self.cfg_scale}")
+        _rl_check(self.ordering in ORDERINGS and self.ordering != "vqa_only", "ordering",
                f"an ordering with an action, one of {tuple(o for o in ORDERINGS if o != 'vqa_only')}, got "
                f"{self.ordering!r}")
-        _check(self.intent_source in INTENT_SOURCES, "intent_source",
+        _rl_check(self.intent_source in INTENT_SOURCES, "intent_source",
                f"one of {INTENT_SOURCES}, got {self.intent_source!r}")
-        _check(self.intent_source != "predicted" or self.ordering == "vqa_first", "intent_source",
+        _rl_check(self.intent_source != "predicted" or self.ordering == "vqa_first", "intent_source",
                f"'predicted' needs the answer decoded before the action (vqa_first), not {self.ordering!r}")
-        _check(self.ordering != "action_first" or self.intent_source == "none", "intent_source",
+        _rl_check(self.ordering != "action_first" or self.intent_source == "none", "intent_source",
                "action_first plans unconditionally: use 'none'")
-        _check(0 < self.clip_eps < 1 and self.kl_beta >= 0 and self.adv_eps > 0, "clip_eps",
+        _rl_check(0 < self.clip_eps < 1 and self.kl_beta >= 0 and self.adv_eps > 0, "clip_eps",
                "clip_eps in (0, 1), kl_beta >= 0 and adv_eps > 0")
-        _check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
-        _check(self.trainable in RL_TRAINABLE, "trainable", f"one of {RL_TRAINABLE}, got {self.trainable!r}")
-        _check(self.on_nonfinite in ("stop", "skip"), "on_nonfinite", f"'stop' or 'skip', got {self.on_nonfinite!r}")
-        _check(self.sharding in SHARDING_MODES, "sharding", f"one of {SHARDING_MODES}, got {self.sharding!r}")
+        _rl_check(self.lr > 0 and self.clip_norm > 0, "lr", "lr and clip_norm must be positive")
+        _rl_check(self.trainable in RL_TRAINABLE, "trainable", f"one of {RL_TRAINABLE}, got {self.trainable!r}")
+        _rl_check(self.on_nonfinite in ("stop", "skip"), "on_nonfinite", f"'stop' or 'skip', got {self.on_nonfinite!r}")
+        _rl_check(self.sharding in SHARDING_MODES, "sharding", f"one of {SHARDING_MODES}, got {self.sharding!r}")
 
     def replace(self, **kw) -> "RLConfig":
         return replace(self, **kw)
