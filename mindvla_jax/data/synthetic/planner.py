@@ -32,6 +32,7 @@ EGO_REAR = 1.0             # rear axle -> rear bumper
 WHEELBASE = 2.8
 A_MIN = -8.0               # emergency braking limit
 CORRIDOR = 2.3             # |lateral offset| below which a vehicle shares the lane
+MAX_KAPPA = 0.2           # the tightest turn the vehicle model steers, 1/m (5 m radius)
 OBSTACLES = ("free", "curve", "limit", "vehicle", "light", "pedestrian", "box", "closure")
 
 
@@ -415,14 +416,23 @@ def ego_step(st: MoverState, route: Route, t: float, snap: Snapshot, p: DriverPa
     tx, ty, _ = path.point1(s_t, st.d_ref(s_t))
     alpha = math.atan2(ty - st.y, tx - st.x) - st.yaw
     dist = max(math.hypot(tx - st.x, ty - st.y), 1.0)
-    kappa = max(-0.2, min(0.2, 2.0 * math.sin(alpha) / dist))
+    kappa = max(-MAX_KAPPA, min(MAX_KAPPA, 2.0 * math.sin(alpha) / dist))
+    bicycle_step(st, path, v_new, a, kappa, dt)
+    st.binding = kind
+    return st
+
+
+def bicycle_step(st: MoverState, path: Path, v_new: float, a: float, kappa: float, dt: float) -> None:
+    """The vehicle model, in place: a kinematic bicycle about the rear axle driven at the mean of the old and
+    new speed along an arc of curvature ``kappa`` for ``dt``, then the arc length on ``path`` re-projected.
+    Shared by the world's driver (:func:`ego_step`) and the closed loop's tracking controller, so a planned
+    trajectory is followed by the very vehicle the world simulates."""
     v_mid = 0.5 * (st.v + v_new)
     st.x += v_mid * math.cos(st.yaw + 0.5 * v_mid * kappa * dt) * dt
     st.y += v_mid * math.sin(st.yaw + 0.5 * v_mid * kappa * dt) * dt
     st.yaw += v_mid * kappa * dt
-    st.v, st.a, st.binding = v_new, a, kind
+    st.v, st.a = v_new, a
     st.s = path.project1(st.x, st.y, st.s - 1.0, st.s + v_mid * dt + 3.0)
-    return st
 
 
 def replay_seen(path: Path, log, k: int, steps: int, s0: float) -> list[Seen]:

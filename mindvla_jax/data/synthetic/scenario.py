@@ -220,8 +220,13 @@ def _oncoming(rng, world: World, duration: float, first_id: int) -> list[Agent]:
                 ag.st.x, ag.st.y, ag.st.yaw = ag.pose()
                 out.append(ag)
     # keep oncoming cars that share a lane apart: drop ones that would start too close to another
+    # (sorted by the lane's creation order, not by id(route): a memory address differs from process to
+    # process, and with it the agents' order and ids -- the same seed gave different logs in two runs)
+    lane_of: dict[int, int] = {}
+    for a in out:
+        lane_of.setdefault(id(a.route), len(lane_of))
     kept: list[Agent] = []
-    for ag in sorted(out, key=lambda a: (id(a.route), a.spawn_t, -a.st.s)):
+    for ag in sorted(out, key=lambda a: (lane_of[id(a.route)], a.spawn_t, -a.st.s)):
         clash = any(k.route is ag.route and abs(k.spawn_t - ag.spawn_t) < 3.0 and abs(k.st.s - ag.st.s) < 25.0
                     for k in kept)
         if not clash:

@@ -67,31 +67,56 @@ class SimLog:
         return snap
 
 
-def simulate(sc: Scenario) -> SimLog:
-    """Run the scenario for its duration; the scenario's movers are advanced in place."""
-    steps = int(round(sc.duration / DT)) + 1
-    n, m = len(sc.agents), len(sc.peds)
-    ego_log = np.zeros((steps, 7))
-    binding = np.zeros(steps, np.int8)
-    states: list[MoverState] = []
-    veh = np.zeros((steps, n, 6))
-    braking = np.zeros((steps, n), bool)
-    ped = np.zeros((steps, m, 4))
-    ego = sc.ego
-    for k in range(steps):
-        t = k * DT
+class Simulation:
+    """The joint 20 Hz simulation, one step at a time: :func:`simulate` runs it with the world's own driver
+    for the ego, and the closed loop (:mod:`mindvla_jax.closedloop`) runs the same steps with the ego moved
+    by a tracking controller instead. One step is :meth:`record` (log step ``k``, return what the movers see)
+    then :meth:`advance` (move everyone to ``k + 1``), so there is one simulation loop, not two.
+
+    The log arrays are allocated for ``steps`` steps up front; rows after :attr:`k` are zero until reached, so
+    :meth:`log` can be read (rendered, scored) while the simulation runs."""
+
+    def __init__(self, sc: Scenario, steps: int | None = None):
+        self.sc = sc
+        self.steps = int(round(sc.duration / DT)) + 1 if steps is None else int(steps)
+        n, m = len(sc.agents), len(sc.peds)
+        self._ego_log = np.zeros((self.steps, 7))
+        self._binding = np.zeros(self.steps, np.int8)
+        self._states: list[MoverState] = []
+        self._veh = np.zeros((self.steps, n, 6))
+        self._braking = np.zeros((self.steps, n), bool)
+        self._ped = np.zeros((self.steps, m, 4))
+        self.ego = sc.ego
+        self.k = 0
+        self._log: SimLog | None = None
+
+    def record(self) -> Snapshot:
+        """Log step :attr:`k` (the ego, every alive vehicle, every pedestrian) and return the snapshot of all
+        road users at that instant (the ego included, as id 0)."""
+        k, t, ego, sc = self.k, self.k * DT, self.ego, self.sc
+        if k >= self.steps:
+            raise IndexError(f"Simulation: step {k} is past the {self.steps} steps allocated")
         snap = make_snapshot(t, ego, sc.agents, sc.peds)
-        ego_log[k] = ego.x, ego.y, ego.yaw, ego.v, ego.a, ego.s, ego.d_ref()
-        binding[k] = OBSTACLES.index(ego.binding)
-        states.append(ego.copy())
+        self._ego_log[k] = ego.x, ego.y, ego.yaw, ego.v, ego.a, ego.s, ego.d_ref()
+        self._binding[k] = OBSTACLES.index(ego.binding)
+        self._states.append(ego.copy())
         for j, ag in enumerate(sc.agents):
             if ag.alive:
-                veh[k, j] = ag.st.x, ag.st.y, ag.st.yaw, ag.st.v, ag.st.a, 1.0
-                braking[k, j] = ag.st.a < -1.0 or ag._braking or (ag.st.v < 0.1 and ag.kind != "parked")
+                self._veh[k, j] = ag.st.x, ag.st.y, ag.st.yaw, ag.st.v, ag.st.a, 1.0
+                self._braking[k, j] = ag.st.a < -1.0 or ag._braking or (ag.st.v < 0.1 and ag.kind != "parked")
         for j, p in enumerate(sc.peds):
-            ped[k, j, :2], ped[k, j, 2:] = p.position(t), p.velocity(t)
+            self._ped[k, j, :2], self._ped[k, j, 2:] = p.position(t), p.velocity(t)
+        return snap
+
+    def expert(self, snap: Snapshot) -> MoverState:
+        """The ego's next state under the world's own driver (what the logged rollout does)."""
+        return ego_step(self.ego, self.sc.route, self.k * DT, snap.without(0), self.sc.ego_params, DT)
+
+    def advance(self, snap: Snapshot, new_ego: MoverState) -> None:
+        """Move the other road users from :attr:`k` to ``k + 1`` (reacting to the ego as it was at ``k``, as
+        every mover reads the same snapshot) and put the ego at ``new_ego``."""
+        sc, ego, t = self.sc, self.ego, self.k * DT
         front = ego.s + EGO_FRONT
-        new_ego = ego_step(ego, sc.route, t, snap.without(0), sc.ego_params, DT)
         groups = _frenet_groups(sc, ego)
         for ag in sc.agents:
             g = groups.get(id(ag.route.path))
@@ -99,16 +124,33 @@ def simulate(sc: Scenario) -> SimLog:
         for p in sc.peds:
             if p.t_start is None and front >= p.trigger_s:
                 p.t_start = t
-        ego = new_ego
-    return SimLog(
-        dt=DT, ego=ego_log, ego_binding=binding, ego_states=states, veh=veh, veh_braking=braking,
-        veh_id=np.array([a.id for a in sc.agents], np.int64),
-        veh_kind=np.array([KIND_CODES[a.kind] for a in sc.agents], np.int64),
-        veh_size=np.array([(a.length, a.width, a.height) for a in sc.agents], np.float64).reshape(-1, 3),
-        veh_colour=np.array([a.colour for a in sc.agents], np.float32).reshape(-1, 3),
-        veh_cross=np.array([a.is_cross for a in sc.agents], bool),
-        ped=ped, ped_size=np.array([p.size for p in sc.peds], np.float64).reshape(-1, 3),
-        ped_colour=np.array([p.colour for p in sc.peds], np.float32).reshape(-1, 3))
+        self.ego = new_ego
+        self.k += 1
+
+    def log(self) -> SimLog:
+        """The log (full-length arrays; rows up to :attr:`k` - 1 are filled). Built once and shared."""
+        if self._log is None:
+            sc = self.sc
+            self._log = SimLog(
+                dt=DT, ego=self._ego_log, ego_binding=self._binding, ego_states=self._states, veh=self._veh,
+                veh_braking=self._braking, veh_id=np.array([a.id for a in sc.agents], np.int64),
+                veh_kind=np.array([KIND_CODES[a.kind] for a in sc.agents], np.int64),
+                veh_size=np.array([(a.length, a.width, a.height) for a in sc.agents], np.float64).reshape(-1, 3),
+                veh_colour=np.array([a.colour for a in sc.agents], np.float32).reshape(-1, 3),
+                veh_cross=np.array([a.is_cross for a in sc.agents], bool),
+                ped=self._ped, ped_size=np.array([p.size for p in sc.peds], np.float64).reshape(-1, 3),
+                ped_colour=np.array([p.colour for p in sc.peds], np.float32).reshape(-1, 3))
+        return self._log
+
+
+def simulate(sc: Scenario) -> SimLog:
+    """Run the scenario for its duration with the world's own driver; the scenario's movers are advanced in
+    place."""
+    sim = Simulation(sc)
+    for _ in range(sim.steps):
+        snap = sim.record()
+        sim.advance(snap, sim.expert(snap))
+    return sim.log()
 
 
 _EMPTY = np.zeros((0, 5))
