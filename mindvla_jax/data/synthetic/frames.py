@@ -123,14 +123,27 @@ def ego_states(log: SimLog, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     The world knows the future velocities exactly, so the shards carry them (``future_states.vel_x/vel_y``) and
     the velocity targets need no finite differences."""
     pose = tuple(log.ego[k, :3])
-    past_k = k - STATE_STEPS * np.arange(NUM_PAST - 1, -1, -1)
     fut_k = k + STATE_STEPS * np.arange(1, NUM_FUTURE + 1)
     e = log.ego
     vel = np.stack([e[:, 3] * np.cos(e[:, 2]), e[:, 3] * np.sin(e[:, 2])], -1)
-    acc = np.gradient(vel, log.dt, axis=0)
-    past = np.concatenate([_to_frame(e[past_k, :2], pose), _rotate_in(vel[past_k], pose[2]),
-                           _rotate_in(acc[past_k], pose[2])], -1)
+    past = _past(e, vel, np.gradient(vel, log.dt, axis=0), k)
     return past, _to_frame(e[fut_k, :2], pose), _rotate_in(vel[fut_k], pose[2])
+
+
+def observed_past(ego: np.ndarray, k: int, dt: float) -> np.ndarray:
+    """The 16 past states [16, 6] of a frame at step ``k`` of an ego log ``[>= k + 1, 7]`` whose later steps
+    are not known yet (the closed loop plans before it moves): :func:`ego_states`' past, except that the
+    acceleration of the last state is a backward difference (the log's is central, it has step ``k + 1``)."""
+    e = ego[:k + 1]
+    vel = np.stack([e[:, 3] * np.cos(e[:, 2]), e[:, 3] * np.sin(e[:, 2])], -1)
+    return _past(e, vel, np.gradient(vel, dt, axis=0), k)
+
+
+def _past(e: np.ndarray, vel: np.ndarray, acc: np.ndarray, k: int) -> np.ndarray:
+    pose = tuple(e[k, :3])
+    past_k = k - STATE_STEPS * np.arange(NUM_PAST - 1, -1, -1)
+    return np.concatenate([_to_frame(e[past_k, :2], pose), _rotate_in(vel[past_k], pose[2]),
+                           _rotate_in(acc[past_k], pose[2])], -1)
 
 
 def pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
