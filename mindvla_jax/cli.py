@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                 "paired differences of runs (work directories, baseline:NAME) on the same frames, with intervals"),
     "fanout": ("mindvla_jax.commands.fanout",
                "Intent-CFG fan-out: plan frames under every intent of both vocabularies, adherence and spread"),
+    "drive": ("mindvla_jax.commands.drive",
+              "closed-loop driving in the procedural world: the model drives, the world reacts; safety, progress"),
     "submit": ("mindvla_jax.commands.submit", "predict every frame of a split, write and verify a WOD-E2E submission"),
     "data": ("mindvla_jax.commands.data",
              "synthetic data (`data synth`), frame inspection (`data inspect`), statistics (`data stats`)"),

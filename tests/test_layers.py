@@ -19,8 +19,11 @@ ALLOWED = {
     "streaming": {"model", "memory"},
     "train": {"streaming", "model", "memory", "data"},
     "evaluation": {"streaming", "model", "memory", "data", "metrics"},
-    "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf"},
-    "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf"},
+    "closedloop": {"data", "metrics"},    # the simulator side of `mindvla drive`: no model
+    "drive": {"closedloop", "evaluation", "streaming", "model", "memory", "data", "metrics"},
+    "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf", "closedloop", "drive"},
+    "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf", "closedloop",
+                 "drive"},
 }
 
 

@@ -10,7 +10,7 @@ simulation's 20 Hz until the next plan replaces it:
   plan's end the polyline goes on straight along its last segment;
 * longitudinal: a P-controller on speed and position along the plan's time profile,
   ``a = K_V (v_plan(tau + PREVIEW) - v) + K_S (s_plan(tau) - s)``, clipped to
-  ``[A_MIN, A_MAX]``; ``s`` is the ego's arc length projected onto the plan, ``tau`` the time since it was
+  ``[A_MIN, A_MAX]`` and rate-limited to ``JERK_LIMIT``; ``s`` is the ego's arc length projected onto the plan, ``tau`` the time since it was
   planned. A plan that covers under ``STILL_M`` in 5 s is a stop: brake to a standstill, do not steer.
 
 Both act through :func:`mindvla_jax.data.synthetic.planner.bicycle_step`, the kinematic bicycle the world's
@@ -32,6 +32,8 @@ K_V = 2.0               # 1/s: speed error -> acceleration
 K_S = 0.8               # 1/s^2: position error along the plan -> acceleration
 PREVIEW = 0.25          # s: the controller aims at where the plan is a little ahead, which absorbs its lag
 A_MAX = 4.0             # m/s^2: the strongest acceleration the controller commands (the world's driver: < 2)
+JERK_LIMIT = 10.0       # m/s^3: how fast the commanded acceleration may change (a new plan's speed step would
+                        # otherwise jump it at once: jerk spikes no vehicle makes); -8 m/s^2 is still 0.8 s away
 STILL_M = 0.5           # a plan shorter than this (m over 5 s) means: stop
 
 
@@ -117,7 +119,8 @@ class Tracker:
         else:
             s_ego = self._project(st.x, st.y)
             a = K_V * (self._v_plan(tau + PREVIEW) - st.v) + K_S * (self._s_plan(tau) - s_ego)
-            v_new = max(0.0, st.v + min(max(a, A_MIN), A_MAX) * dt)
+            a = min(max(a, st.a - JERK_LIMIT * dt, A_MIN), st.a + JERK_LIMIT * dt, A_MAX)
+            v_new = max(0.0, st.v + a * dt)
             ld = min(max(2.0 + 0.8 * st.v, 4.0), 16.0)
             tx, ty = self._point_at(s_ego + ld)
             alpha = math.atan2(ty - st.y, tx - st.x) - st.yaw

@@ -176,17 +176,19 @@ class _Renderer:
                             preference_trajectories=[], pose=pose_matrix(*pose))
 
 
-def run_scenario(spec: ScenarioSpec, policy: Policy, *, replan: int = 10, rig: CameraRig | None = None) -> Rollout:
+def run_scenario(spec: ScenarioSpec, policy: Policy, *, replan: int = 10, rig: CameraRig | None = None,
+                 scenario: Scenario | None = None) -> Rollout:
     """Drive scenario ``spec`` with ``policy`` (module docstring). ``rig``: the cameras, needed when the
-    policy reads images. Deterministic: the world is a function of ``spec``, the policy's own randomness is
-    its business (the model policy seeds it per scenario)."""
+    policy reads images. ``scenario``: a hand-built world to drive instead of ``spec``'s (it is advanced in
+    place, so pass a fresh one per run). Deterministic: the world is a function of ``spec``, the policy's own
+    randomness is its business (the model policy seeds it per scenario)."""
     if replan < 1:
         raise ValueError(f"closed loop: --replan must be >= 1 frame, got {replan}")
     if policy.images and rig is None:
         raise ValueError(f"closed loop: policy {policy.name!r} reads camera images; pass a CameraRig")
     t_start = time.perf_counter()
     secs = {"simulation": 0.0, "rendering": 0.0, "policy": 0.0, "control": 0.0}
-    sc = make_scenario(spec)
+    sc = make_scenario(spec) if scenario is None else scenario
     k0, k_end = frame_step(0), frame_step(spec.frames - 1)
     sim = Simulation(sc, steps=k_end + 1)
     log = sim.log()

@@ -1,0 +1,163 @@
+"""``mindvla drive``: closed-loop driving in the procedural world, the model next to the expert and baselines.
+
+    mindvla drive --workdir runs/synth-tiny --scenarios 20 --out runs/drive [--ordering action_only]
+                  [--intent-source none] [--replan 10] [--frames 100] [--seed S] [--step N]
+                  [--policies model,expert,constant_velocity] [--replicates 2000] [--bootstrap-seed 0]
+    mindvla drive --scenarios 20 --out runs/drive-baselines          # expert and constant velocity only
+
+The scenarios are held-out sequences of the val split (indices from ``closedloop.loop.FIRST_HELD_OUT`` on,
+dealt over val's clusters) of world seed ``--seed`` (default: the seed the work directory's data was
+generated with), each started from its own start state and driven for ``--frames`` 10 Hz frames. The
+policy replans every ``--replan`` frames (default: the model's trained frame spacing, 10 frames = 1 s for
+synth-tiny; baselines use the same), the tracking controller follows the plan on the world's vehicle
+model, the other road users react. An ego-only work directory (synth-tiny-ego) is driven the same way.
+
+Writes ``DIR/drive.json`` (settings, per-scenario metrics and events, rows with 95 % bootstrap intervals over
+scenarios, paired differences to the expert and constant velocity, seconds per scenario), ``DIR/table.txt``,
+a BEV strip + GIF of the first scenario per policy, and a failure snapshot of the first scenario where each
+policy collided or broke a rule. docs/closed_loop.md describes every metric and the score.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from mindvla_jax.commands.eval import add_bootstrap_args
+from mindvla_jax.config import INTENT_SOURCES, ORDERINGS
+
+POLICIES = ("model", "expert", "constant_velocity")
+
+
+def _data_stats(loaded) -> dict:
+    """The generation settings of the work directory's data (cameras, image size, supersample, seed), from
+    the split's ``stats.json``; empty if there is none (real data, random data)."""
+    if not loaded.data_dir:
+        return {}
+    first = Path(loaded.data_dir[0] if isinstance(loaded.data_dir, (list, tuple)) else loaded.data_dir)
+    for d in (first.parent, first):
+        p = d / "stats.json"
+        if p.is_file():
+            return json.loads(p.read_text())
+    return {}
+
+
+def build_model_policy(workdir, *, step=None, ordering=None, intent_source=None, cfg_scale=None, euler_steps=None,
+                       seed=0):
+    """(ModelPolicy, render settings, info) of a work directory's checkpoint. Raises ValueError /
+    FileNotFoundError with a message naming what is wrong."""
+    from mindvla_jax import evaluation
+    from mindvla_jax.drive import ModelPolicy
+    from mindvla_jax.train import checkpoint as ckpt
+
+    loaded = ckpt.load_for_eval(workdir, step=step)
+    trained = tuple(loaded.train_cfg.orderings)
+    settings = evaluation.resolve_settings(loaded.model_cfg, ordering, intent_source, cfg_scale, euler_steps, trained)
+    if not settings["predicts_action"]:
+        raise ValueError(f"ordering {settings['ordering']!r} plans no trajectory; closed-loop driving needs one of "
+                         f"{[o for o in ORDERINGS if o != 'vqa_only']}")
+    stats = _data_stats(loaded)
+    tk = loaded.model_cfg.tokens
+    cameras = loaded.data_cfg.cameras or None
+    policy = ModelPolicy(loaded.params, loaded.model_cfg, loaded.prompt_encoder, settings, cameras=cameras,
+                         seed=seed, trained_orderings=trained)
+    render = {"cameras": list(policy.cameras), "image_size": list(stats.get("image_size", tk.image_size)),
+              "supersample": int(stats.get("supersample", 2))}
+    info = {"workdir": os.path.abspath(workdir), "step": int(loaded.step), **settings,
+            "trained_orderings": list(trained), "frame_step_s": float(loaded.data_cfg.frame_step_s or 0.0),
+            "data_seed": stats.get("seed", loaded.train_cfg.seed)}
+    return policy, render, info
+
+
+def cli(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="mindvla drive", description="Closed-loop driving in the procedural world: "
+                                 "the model (or a baseline) drives held-out scenarios, the world reacts; safety, "
+                                 "progress and comfort per scenario with 95 %% bootstrap intervals.")
+    ap.add_argument("--workdir", default=None, help="trained work directory (the model policy); without it only "
+                    "the baselines drive")
+    ap.add_argument("--scenarios", type=int, default=20, help="held-out scenarios to drive (default 20)")
+    ap.add_argument("--out", required=True, help="results folder")
+    ap.add_argument("--frames", type=int, default=100, help="10 Hz frames per scenario (default 100 = 10 s)")
+    ap.add_argument("--replan", type=int, default=None,
+                    help="replan every K frames (default: the model's trained frame spacing, else 10)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="world seed of the scenarios and seed of the model's sampling (default: the work "
+                         "directory's data seed, else 0)")
+    ap.add_argument("--policies", default=None,
+                    help=f"comma-separated subset of {','.join(POLICIES)} (default: all that apply; the expert "
+                         "always drives, it is the progress reference)")
+    ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    ap.add_argument("--ordering", default=None, choices=ORDERINGS, help="default: the model's (see mindvla eval)")
+    ap.add_argument("--intent-source", default=None, choices=INTENT_SOURCES)
+    ap.add_argument("--cfg-scale", type=float, default=None)
+    ap.add_argument("--euler-steps", type=int, default=None)
+    ap.add_argument("--no-figures", action="store_true", help="skip the strips and failure snapshots")
+    add_bootstrap_args(ap)
+    a = ap.parse_args(argv)
+    try:
+        return run(a)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"mindvla drive: {e}", file=sys.stderr)
+        return 2
+
+
+def run(a) -> int:
+    from mindvla_jax.closedloop import figures, suite
+    from mindvla_jax.closedloop.loop import ConstantVelocityPolicy, ExpertPolicy, held_out_scenarios
+    from mindvla_jax.data.synthetic.render import CameraRig
+
+    wanted = POLICIES if a.policies is None else tuple(p.strip() for p in a.policies.split(",") if p.strip())
+    unknown = [p for p in wanted if p not in POLICIES]
+    if unknown:
+        raise ValueError(f"unknown policies {unknown}; choose from {list(POLICIES)}")
+    if a.replicates < 0:
+        raise ValueError("--replicates must be >= 0")
+    if "model" in wanted and a.workdir is None:
+        if a.policies is not None:
+            raise ValueError("the model policy needs --workdir")
+        wanted = tuple(p for p in wanted if p != "model")
+    policies, rig, info = [ExpertPolicy()], None, {}
+    if "model" in wanted:
+        model, render, info = build_model_policy(a.workdir, step=a.step, ordering=a.ordering,
+                                                 intent_source=a.intent_source, cfg_scale=a.cfg_scale,
+                                                 euler_steps=a.euler_steps, seed=0 if a.seed is None else a.seed)
+        if a.seed is None:
+            model.seed = int(info["data_seed"] or 0)
+        if model.images:
+            rig = CameraRig(render["cameras"], tuple(render["image_size"]), render["supersample"])
+        info["render"] = render
+        policies.append(model)
+    if "constant_velocity" in wanted:
+        policies.append(ConstantVelocityPolicy())
+    seed = a.seed if a.seed is not None else int(info.get("data_seed") or 0)
+    replan = a.replan or (max(1, int(round(info["frame_step_s"] * 10))) if info.get("frame_step_s") else 10)
+    specs = held_out_scenarios(a.scenarios, seed=seed, frames=a.frames)
+    t0 = time.perf_counter()
+    rollouts, metrics = suite.run_suite(specs, policies, replan=replan, rig=rig, progress=print)
+    seconds = time.perf_counter() - t0
+    model_name = policies[1].name if "model" in wanted else None
+    doc = suite.aggregate(metrics, replicates=a.replicates, seed=a.bootstrap_seed, model=model_name)
+    table = suite.format_table(doc)
+    settings = {"scenarios": [s.name for s in specs], "clusters": [s.cluster for s in specs], "seed": seed,
+                "frames": a.frames, "replan_frames": replan, "replan_s": replan * 0.1,
+                "policies": [p.name for p in policies], "model": info or None, "seconds": round(seconds, 2),
+                "command": "mindvla drive " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["drive"] else sys.argv[1:])}
+    figs = {}
+    if not a.no_figures:
+        expert = rollouts[suite.EXPERT]
+        for name, rs in rollouts.items():
+            figs.setdefault(name, {}).update(figures.save_strip(rs[0], a.out, expert=None if name == suite.EXPERT
+                                                                  else expert[0]))
+            for i, (r, m) in enumerate(zip(rs, metrics[name])):
+                if any(e["kind"] != "speeding" for e in m["events"]):
+                    figs[name]["failure"] = figures.save_failure(r, m, a.out, expert=expert[i])
+                    break
+    settings["figures"] = figs
+    path = suite.write_results(a.out, settings, metrics, doc, table)
+    print(f"{len(specs)} scenarios x {len(policies)} policies in {seconds:.1f} s; results in {path}")
+    print(table)
+    return 0
