@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "submit": ("mindvla_jax.commands.submit", "predict every frame of a split, write and verify a WOD-E2E submission"),
     "data": ("mindvla_jax.commands.data",
              "synthetic data (`data synth`), frame inspection (`data inspect`), statistics (`data stats`)"),
-    "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`, `bench data`, `bench gpu`"),
+    "bench": ("mindvla_jax.bench", "benchmarks: `bench sample`, `bench stream`, `bench train`, `bench data`, `bench drive`, `bench gpu`"),
     "config": ("mindvla_jax.commands.config", "print a model or training preset"),
     "export": ("mindvla_jax.commands.export", "write a work directory's backbone as a Hugging Face Qwen3-VL directory"),
 }

@@ -17,13 +17,18 @@ frame spacing the model was trained with, ``frame_step_s``) keeps it in its trai
 
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from mindvla_jax import evaluation
 from mindvla_jax.closedloop.loop import Observation, Policy, ScenarioSpec
-from mindvla_jax.config import ModelConfig
+from mindvla_jax.config import ORDERINGS, ModelConfig
 from mindvla_jax.data.pipeline import default_cameras
 from mindvla_jax.data.prompt import DRIVING_QUESTION, driving_answer
 from mindvla_jax.data.schema import NUM_FUTURE
@@ -62,6 +67,12 @@ class ModelPolicy(Policy):
 
     def start(self, spec: ScenarioSpec) -> None:
         self.channel = empty_channel(self.cfg, 1)
+        # The step returns the channel on the parameters' mesh (a checkpoint is restored onto one); a fresh
+        # channel on the default device is another input sharding to jit, and so a second 20 s compile at
+        # the second plan. Placed like the parameters, one executable serves every plan.
+        sh = getattr(jax.tree.leaves(self.params)[0], "sharding", None)
+        if isinstance(sh, NamedSharding):
+            self.channel = jax.device_put(self.channel, NamedSharding(sh.mesh, PartitionSpec()))
         self.rng = jax.random.fold_in(jax.random.PRNGKey(self.seed), spec.index)
         self.answers = []
 
@@ -102,3 +113,41 @@ class ModelPolicy(Policy):
             raise ValueError(f"drive: the model planned a non-finite trajectory at frame {obs.frame_index} of "
                              f"{obs.scenario.name}")
         return traj
+
+
+def _data_stats(loaded) -> dict:
+    """The generation settings of the work directory's data (cameras, image size, supersample, seed), from
+    the split's ``stats.json``; empty if there is none (real data, random data)."""
+    if not loaded.data_dir:
+        return {}
+    first = Path(loaded.data_dir[0] if isinstance(loaded.data_dir, (list, tuple)) else loaded.data_dir)
+    for d in (first.parent, first):
+        p = d / "stats.json"
+        if p.is_file():
+            return json.loads(p.read_text())
+    return {}
+
+
+def load_model_policy(workdir, *, step=None, ordering=None, intent_source=None, cfg_scale=None, euler_steps=None,
+                       seed=0):
+    """(ModelPolicy, render settings, info) of a work directory's checkpoint. Raises ValueError /
+    FileNotFoundError with a message naming what is wrong."""
+    from mindvla_jax.train import checkpoint as ckpt
+
+    loaded = ckpt.load_for_eval(workdir, step=step)
+    trained = tuple(loaded.train_cfg.orderings)
+    settings = evaluation.resolve_settings(loaded.model_cfg, ordering, intent_source, cfg_scale, euler_steps, trained)
+    if not settings["predicts_action"]:
+        raise ValueError(f"ordering {settings['ordering']!r} plans no trajectory; closed-loop driving needs one of "
+                         f"{[o for o in ORDERINGS if o != 'vqa_only']}")
+    stats = _data_stats(loaded)
+    tk = loaded.model_cfg.tokens
+    cameras = loaded.data_cfg.cameras or None
+    policy = ModelPolicy(loaded.params, loaded.model_cfg, loaded.prompt_encoder, settings, cameras=cameras,
+                         seed=seed, trained_orderings=trained)
+    render = {"cameras": list(policy.cameras), "image_size": list(stats.get("image_size", tk.image_size)),
+              "supersample": int(stats.get("supersample", 2))}
+    info = {"workdir": os.path.abspath(workdir), "step": int(loaded.step), **settings,
+            "trained_orderings": list(trained), "frame_step_s": float(loaded.data_cfg.frame_step_s or 0.0),
+            "data_seed": stats.get("seed", loaded.train_cfg.seed)}
+    return policy, render, info

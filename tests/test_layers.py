@@ -20,7 +20,7 @@ ALLOWED = {
     "train": {"streaming", "model", "memory", "data"},
     "evaluation": {"streaming", "model", "memory", "data", "metrics"},
     "closedloop": {"data", "metrics"},    # the simulator side of `mindvla drive`: no model
-    "drive": {"closedloop", "evaluation", "streaming", "model", "memory", "data", "metrics"},
+    "drive": {"closedloop", "evaluation", "streaming", "model", "memory", "data", "metrics", "train"},
     "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf", "closedloop", "drive"},
     "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf", "closedloop",
                  "drive"},

@@ -10,6 +10,7 @@ BENCHMARKS = {
     "stream": ("mindvla_jax.bench.stream", "per-frame time and peak memory of streaming over 4/16/64 frames"),
     "train": ("mindvla_jax.bench.train", "train-step MFU vs the matmul peak; backbone fwd+bwd vs HF transformers"),
     "data": ("mindvla_jax.bench.data", "decoded frames/s with 0 and N decode workers vs the train step's consumption"),
+    "drive": ("mindvla_jax.bench.drive", "closed loop: simulation, rendering, model and control time per step"),
     "gpu": ("mindvla_jax.bench.gpu", "the lent-GPU check: 2B latency, ms/token decoding, MFU, fused attention"),
 }
 

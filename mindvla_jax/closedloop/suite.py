@@ -97,6 +97,11 @@ def aggregate(metrics: dict[str, list[dict]], *, replicates: int = B.DEFAULT_REP
             if name == ref or (ref != EXPERT and name != model):
                 continue
             diffs.setdefault(name, {})[f"vs {ref}"] = {k: B.paired(rs, stats[name][k], stats[ref][k]) for k in PAIRED}
+    if rs.num_sequences < 2:    # every replicate would hold the one scenario: a zero width nothing measured
+        for part in [*rows.values(), *[d for by in diffs.values() for d in by.values()]]:
+            for iv in part.values():
+                if isinstance(iv, dict):
+                    iv.update(lo=float("nan"), hi=float("nan"), half_width=float("nan"), se=float("nan"))
     boot = {"replicates": int(replicates), "seed": int(seed), "unit": "scenario", "num_scenarios": rs.num_sequences,
             "stratified_by_cluster": bool(len(set(rs.strata.tolist())) > 1)}
     return {"rows": rows, "differences": diffs, "bootstrap": boot}

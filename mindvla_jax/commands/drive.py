@@ -21,56 +21,14 @@ policy collided or broke a rule. docs/closed_loop.md describes every metric and 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import time
-from pathlib import Path
 
 from mindvla_jax.commands.eval import add_bootstrap_args
 from mindvla_jax.config import INTENT_SOURCES, ORDERINGS
+from mindvla_jax.drive import load_model_policy
 
 POLICIES = ("model", "expert", "constant_velocity")
-
-
-def _data_stats(loaded) -> dict:
-    """The generation settings of the work directory's data (cameras, image size, supersample, seed), from
-    the split's ``stats.json``; empty if there is none (real data, random data)."""
-    if not loaded.data_dir:
-        return {}
-    first = Path(loaded.data_dir[0] if isinstance(loaded.data_dir, (list, tuple)) else loaded.data_dir)
-    for d in (first.parent, first):
-        p = d / "stats.json"
-        if p.is_file():
-            return json.loads(p.read_text())
-    return {}
-
-
-def build_model_policy(workdir, *, step=None, ordering=None, intent_source=None, cfg_scale=None, euler_steps=None,
-                       seed=0):
-    """(ModelPolicy, render settings, info) of a work directory's checkpoint. Raises ValueError /
-    FileNotFoundError with a message naming what is wrong."""
-    from mindvla_jax import evaluation
-    from mindvla_jax.drive import ModelPolicy
-    from mindvla_jax.train import checkpoint as ckpt
-
-    loaded = ckpt.load_for_eval(workdir, step=step)
-    trained = tuple(loaded.train_cfg.orderings)
-    settings = evaluation.resolve_settings(loaded.model_cfg, ordering, intent_source, cfg_scale, euler_steps, trained)
-    if not settings["predicts_action"]:
-        raise ValueError(f"ordering {settings['ordering']!r} plans no trajectory; closed-loop driving needs one of "
-                         f"{[o for o in ORDERINGS if o != 'vqa_only']}")
-    stats = _data_stats(loaded)
-    tk = loaded.model_cfg.tokens
-    cameras = loaded.data_cfg.cameras or None
-    policy = ModelPolicy(loaded.params, loaded.model_cfg, loaded.prompt_encoder, settings, cameras=cameras,
-                         seed=seed, trained_orderings=trained)
-    render = {"cameras": list(policy.cameras), "image_size": list(stats.get("image_size", tk.image_size)),
-              "supersample": int(stats.get("supersample", 2))}
-    info = {"workdir": os.path.abspath(workdir), "step": int(loaded.step), **settings,
-            "trained_orderings": list(trained), "frame_step_s": float(loaded.data_cfg.frame_step_s or 0.0),
-            "data_seed": stats.get("seed", loaded.train_cfg.seed)}
-    return policy, render, info
 
 
 def cli(argv: list[str]) -> int:
@@ -122,7 +80,7 @@ def run(a) -> int:
         wanted = tuple(p for p in wanted if p != "model")
     policies, rig, info = [ExpertPolicy()], None, {}
     if "model" in wanted:
-        model, render, info = build_model_policy(a.workdir, step=a.step, ordering=a.ordering,
+        model, render, info = load_model_policy(a.workdir, step=a.step, ordering=a.ordering,
                                                  intent_source=a.intent_source, cfg_scale=a.cfg_scale,
                                                  euler_steps=a.euler_steps, seed=0 if a.seed is None else a.seed)
         if a.seed is None:
