@@ -39,6 +39,35 @@ def test_the_expert_in_the_loop_reproduces_its_logged_rollout():
     assert m["events"] == [] and m["route_completion"] == 1.0 and m["score"] > 0.95
 
 
+def test_the_loop_renders_the_frame_the_data_set_holds():
+    """Frame 0 of a scenario (the ego still on its logged state) as the loop renders it for a policy is the
+    generated sequence's frame 0: the same JPEG bytes in every camera, intent, calibration, pose, past."""
+    from mindvla_jax.data.synthetic.frames import generate_sequence
+    from mindvla_jax.data.synthetic.render import CameraRig
+
+    rig = CameraRig(["FRONT", "REAR"], (16, 24), 1)
+    spec = ScenarioSpec(seed=0, index=291, frames=2)
+    want = generate_sequence(spec.seed, spec.split, spec.index, rig, spec.frames).frames[0]
+    seen = []
+
+    class Recorder(FixedPlanPolicy):
+        images = True
+
+        def plan(self, obs):
+            seen.append(obs)
+            return super().plan(obs)
+
+    run_scenario(spec, Recorder(np.zeros((20, 2))), rig=rig)
+    got = seen[0].frame
+    assert got.name == want.name and got.images == want.images and got.intent == want.intent
+    assert [c.name for c in got.calibrations] == [c.name for c in want.calibrations]
+    np.testing.assert_array_equal(got.pose, want.pose)
+    np.testing.assert_array_equal(got.past_states[:-1], want.past_states[:-1])
+    np.testing.assert_allclose(got.past_states[-1], want.past_states[-1], atol=0.1)   # the backward acceleration
+    np.testing.assert_allclose(seen[0].pose, np.zeros(3), atol=1e-9)
+    assert seen[0].time == 0.0
+
+
 class _LoggedFuture(Policy):
     """An oracle: the logged future of the world's own driver, expressed in the ego's actual frame."""
 
@@ -54,13 +83,13 @@ class _LoggedFuture(Policy):
 
 def test_tracking_the_logged_future_stays_on_the_logged_path():
     """The tracking controller on the world's vehicle model follows the expert's plans (replanned once a
-    second, as the model is) to within 0.45 m of the logged path, 0.25 m on average, and 0.2 m/s of its speed."""
+    second, as the model is) to within 0.4 m of the logged path, 0.22 m on average, and 0.2 m/s of its speed."""
     spec = ScenarioSpec(seed=0, index=288, frames=40)       # construction: a merge around the closure
     ref = simulate(make_scenario(spec))
     r = run_scenario(spec, _LoggedFuture(ref), replan=10)
     sl = slice(r.k0, r.k_end + 1)
     err = np.linalg.norm(r.log.ego[sl, :2] - ref.ego[sl, :2], axis=1)
-    assert err.max() < 0.45 and err.mean() < 0.25, (err.max(), err.mean())
+    assert err.max() < 0.4 and err.mean() < 0.22, (err.max(), err.mean())
     assert np.abs(r.log.ego[sl, 3] - ref.ego[sl, 3]).max() < 0.2
     assert len(r.plans) == 4                                 # frames 0, 10, 20, 30
 

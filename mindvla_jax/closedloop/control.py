@@ -8,7 +8,8 @@ simulation's 20 Hz until the next plan replaces it:
 * lateral: pure pursuit on the plan's polyline (the current position prepended), with the world driver's
   own look-ahead ``L_d = clip(2 + 0.8 v, 4, 16)`` m and steering limit (:data:`planner.MAX_KAPPA`); past the
   plan's end the polyline goes on straight along its last segment;
-* longitudinal: a P-controller on speed and position along the plan's time profile,
+* longitudinal: a P-controller on speed (the plan's, averaged over 0.75 s) and position along the plan's time
+  profile,
   ``a = K_V (v_plan(tau + PREVIEW) - v) + K_S (s_plan(tau) - s)``, clipped to
   ``[A_MIN, A_MAX]`` and rate-limited to ``JERK_LIMIT``; ``s`` is the ego's arc length projected onto the plan, ``tau`` the time since it was
   planned. A plan that covers under ``STILL_M`` in 5 s is a stop: brake to a standstill, do not steer.
@@ -34,6 +35,7 @@ PREVIEW = 0.25          # s: the controller aims at where the plan is a little a
 A_MAX = 4.0             # m/s^2: the strongest acceleration the controller commands (the world's driver: < 2)
 JERK_LIMIT = 10.0       # m/s^3: how fast the commanded acceleration may change (a new plan's speed step would
                         # otherwise jump it at once: jerk spikes no vehicle makes); -8 m/s^2 is still 0.8 s away
+SPEED_SMOOTH = 3        # segments (0.75 s) the aimed-at speed is averaged over
 STILL_M = 0.5           # a plan shorter than this (m over 5 s) means: stop
 
 
@@ -62,6 +64,12 @@ class Tracker:
         # the plan's speed on each segment, at the segment's mid time (and the first speed at t = 0)
         self.v_mid_t = (self.times[:-1] + self.times[1:]) / 2
         self.v_seg = seg / PLAN_DT
+        # the speed the controller aims at: the segment speeds averaged over SPEED_SMOOTH segments, since a
+        # sampled plan's waypoints jitter by decimetres, i.e. its per-segment speeds by ~1 m/s from one
+        # 0.25 s segment to the next -- chased at once, that is a jerk the plan did not mean
+        pad = SPEED_SMOOTH // 2
+        padded = np.concatenate([np.full(pad, self.v_seg[0]), self.v_seg, np.full(pad, self.v_seg[-1])])
+        self.v_aim = np.convolve(padded, np.ones(SPEED_SMOOTH) / SPEED_SMOOTH, mode="valid")
         self._s = 0.0           # last projection onto the plan (searched forward from here)
 
     def _s_plan(self, tau: float) -> float:
@@ -70,7 +78,7 @@ class Tracker:
         return float(np.interp(tau, self.times, self.cum))
 
     def _v_plan(self, tau: float) -> float:
-        return float(np.interp(tau, self.v_mid_t, self.v_seg))
+        return float(np.interp(tau, self.v_mid_t, self.v_aim))
 
     def _point_at(self, s: float) -> tuple[float, float]:
         """The plan polyline at arc length ``s``, extended straight past its end."""

@@ -22,8 +22,8 @@ YLD    yield: 0.5 if the front bumper crossed a crosswalk while a walking pedest
        corridor there (the world's own driver yields by the same corridor), else 1
 EP     ego progress: the route distance covered over the expert's on the same scenario, clipped to [0, 1]
        (1 where the expert itself covers under 5 m: nothing to make)
-TTC    time to collision: 0 if, at 10 Hz while moving, the ego and a road user ahead, both extrapolated at
-       constant velocity, overlap within 0.9 s (checked at 0.3, 0.6, 0.9 s), else 1
+TTC    time to collision: 0 if, at 10 Hz while moving, the ego (at its speed and yaw rate) and a road user ahead
+       (at its velocity) overlap within 0.9 s (checked at 0.3, 0.6, 0.9 s), else 1
 C      comfort: the share of 20 Hz steps within NAVSIM's bounds (longitudinal acceleration in [-4.05, 2.4],
        |lateral| <= 4.89 m/s^2, |jerk| <= 4.13 m/s^3; accelerations smoothed over 0.25 s)
 SL     speed limit: the share of steps not more than 0.5 m/s over the limit in force at the front bumper
@@ -278,11 +278,19 @@ def _ttc_violations(r) -> int:
             continue
         if any(obb_overlap(c, yaw, half, o[0], o[1], o[3]) for o in others):
             continue
-        ce = np.asarray(c) + 0.0
+        ce = np.asarray(c, np.float64)
+        w = float(np.angle(np.exp(1j * (e[i, 2] - e[max(i - 1, 0), 2])))) / log.dt if i else 0.0
         hit = False
         for tau in TTC_S:
-            ct = ce + e[i, 3] * tau * u
-            if any(obb_overlap(ct, yaw, half, o[0] + tau * o[2], o[1], o[3]) for o in others):
+            # the ego keeps its speed and yaw rate (on a curve a straight extrapolation leaves the road and
+            # "hits" the parked cars on the shoulder); the others keep their velocity
+            if abs(w) > 1e-4:
+                r_turn = e[i, 3] / w
+                ct = ce + r_turn * np.array([math.sin(yaw + w * tau) - math.sin(yaw),
+                                             math.cos(yaw) - math.cos(yaw + w * tau)])
+            else:
+                ct = ce + e[i, 3] * tau * u
+            if any(obb_overlap(ct, yaw + w * tau, half, o[0] + tau * o[2], o[1], o[3]) for o in others):
                 hit = True
                 break
         n += hit
