@@ -179,7 +179,7 @@ def test_a_trained_tiny_model_drives_end_to_end(tmp_path, capsys):
         runs.append(json.loads((out / "drive.json").read_text()))
     printed = capsys.readouterr().out
     doc = runs[0]
-    model = doc["drive"]["model"]
+    model = doc["drive"]["models"][0]
     assert model["ordering"] == "vqa_first" and doc["drive"]["replan_frames"] == 5
     assert set(doc["rows"]) == {"expert", "MindVLA-U1 (ours)", "constant velocity"} and "MindVLA-U1 (ours)" in printed
     ours = doc["per_scenario"]["MindVLA-U1 (ours)"][0]

@@ -72,9 +72,10 @@ def resampler(metrics: Sequence[dict], replicates: int, seed: int) -> B.Resample
 
 
 def aggregate(metrics: dict[str, list[dict]], *, replicates: int = B.DEFAULT_REPLICATES, seed: int = 0,
-              model: str | None = None) -> dict:
+              models: Sequence[str] = ()) -> dict:
     """{"rows": {policy: {metric: interval}}, "differences": {policy: {"vs <ref>": {metric: paired}}},
-    "bootstrap": {...}}. ``model``: the row whose difference to constant velocity is reported too."""
+    "bootstrap": {...}}. Every row is paired with the expert; each of ``models`` (learned planners) also
+    with constant velocity, and every model after the first with the first."""
     ref_names = [m["scenario"] for m in metrics[EXPERT]]
     for name, ms in metrics.items():
         B.same_frames([m["scenario"] for m in ms], ref_names, f"closed-loop rows {name!r} and {EXPERT!r}")
@@ -91,10 +92,13 @@ def aggregate(metrics: dict[str, list[dict]], *, replicates: int = B.DEFAULT_REP
         row["seconds_per_scenario"] = float(np.mean([m["seconds"]["total"] for m in ms]))
         rows[name] = row
     diffs: dict[str, dict] = {}
-    refs = [EXPERT] + (["constant velocity"] if model and "constant velocity" in stats else [])
+    models = [m for m in models if m in stats]
     for name in stats:
+        refs = [EXPERT]
+        if name in models:
+            refs += [r for r in ("constant velocity", models[0]) if r in stats and r != name]
         for ref in refs:
-            if name == ref or (ref != EXPERT and name != model):
+            if name == ref:
                 continue
             diffs.setdefault(name, {})[f"vs {ref}"] = {k: B.paired(rs, stats[name][k], stats[ref][k]) for k in PAIRED}
     if rs.num_sequences < 2:    # every replicate would hold the one scenario: a zero width nothing measured

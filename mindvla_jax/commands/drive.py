@@ -21,6 +21,7 @@ policy collided or broke a rule. docs/closed_loop.md describes every metric and 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -35,8 +36,9 @@ def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="mindvla drive", description="Closed-loop driving in the procedural world: "
                                  "the model (or a baseline) drives held-out scenarios, the world reacts; safety, "
                                  "progress and comfort per scenario with 95 %% bootstrap intervals.")
-    ap.add_argument("--workdir", default=None, help="trained work directory (the model policy); without it only "
-                    "the baselines drive")
+    ap.add_argument("--workdir", action="append", default=None,
+                    help="trained work directory (a model policy; repeat it to drive several, e.g. the model and "
+                         "the ego-only planner, in one paired table); without it only the baselines drive")
     ap.add_argument("--scenarios", type=int, default=20, help="held-out scenarios to drive (default 20)")
     ap.add_argument("--out", required=True, help="results folder")
     ap.add_argument("--frames", type=int, default=100, help="10 Hz frames per scenario (default 100 = 10 s)")
@@ -78,17 +80,25 @@ def run(a) -> int:
         if a.policies is not None:
             raise ValueError("the model policy needs --workdir")
         wanted = tuple(p for p in wanted if p != "model")
-    policies, rig, info = [ExpertPolicy()], None, {}
-    if "model" in wanted:
-        model, render, info = load_model_policy(a.workdir, step=a.step, ordering=a.ordering,
-                                                 intent_source=a.intent_source, cfg_scale=a.cfg_scale,
-                                                 euler_steps=a.euler_steps, seed=0 if a.seed is None else a.seed)
+    policies, rig, infos, models = [ExpertPolicy()], None, [], []
+    for workdir in (a.workdir or []) if "model" in wanted else []:
+        model, render, info = load_model_policy(workdir, step=a.step, ordering=a.ordering,
+                                                intent_source=a.intent_source, cfg_scale=a.cfg_scale,
+                                                euler_steps=a.euler_steps, seed=0 if a.seed is None else a.seed)
         if a.seed is None:
-            model.seed = int(info["data_seed"] or 0)
+            model.seed = int(infos[0]["data_seed"] if infos else info["data_seed"] or 0)
         if model.images:
-            rig = CameraRig(render["cameras"], tuple(render["image_size"]), render["supersample"])
+            if rig is not None and (rig.cameras, [rig.h, rig.w]) != (render["cameras"], render["image_size"]):
+                raise ValueError(f"{workdir} reads cameras {render['cameras']} at {render['image_size']}, another "
+                                 f"work directory {rig.cameras} at {[rig.h, rig.w]}: drive them separately")
+            rig = rig or CameraRig(render["cameras"], tuple(render["image_size"]), render["supersample"])
+        if model.name in [p.name for p in policies]:
+            model.name = f"{model.name} [{os.path.basename(os.path.normpath(workdir))}]"
         info["render"] = render
+        infos.append(info)
+        models.append(model.name)
         policies.append(model)
+    info = infos[0] if infos else {}
     if "constant_velocity" in wanted:
         policies.append(ConstantVelocityPolicy())
     seed = a.seed if a.seed is not None else int(info.get("data_seed") or 0)
@@ -97,12 +107,11 @@ def run(a) -> int:
     t0 = time.perf_counter()
     rollouts, metrics = suite.run_suite(specs, policies, replan=replan, rig=rig, progress=print)
     seconds = time.perf_counter() - t0
-    model_name = policies[1].name if "model" in wanted else None
-    doc = suite.aggregate(metrics, replicates=a.replicates, seed=a.bootstrap_seed, model=model_name)
+    doc = suite.aggregate(metrics, replicates=a.replicates, seed=a.bootstrap_seed, models=models)
     table = suite.format_table(doc)
     settings = {"scenarios": [s.name for s in specs], "clusters": [s.cluster for s in specs], "seed": seed,
                 "frames": a.frames, "replan_frames": replan, "replan_s": replan * 0.1,
-                "policies": [p.name for p in policies], "model": info or None, "seconds": round(seconds, 2),
+                "policies": [p.name for p in policies], "models": infos, "seconds": round(seconds, 2),
                 "command": "mindvla drive " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["drive"] else sys.argv[1:])}
     figs = {}
     if not a.no_figures:
