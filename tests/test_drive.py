@@ -189,3 +189,20 @@ def test_a_trained_tiny_model_drives_end_to_end(tmp_path, capsys):
     assert (tmp_path / "drive0" / figs["strip"].split("/")[-1]).is_file() and figs["gif"].endswith(".gif")
     strip = lambda d: [{k: v for k, v in m.items() if k != "seconds"} for m in d["per_scenario"]["MindVLA-U1 (ours)"]]
     assert strip(runs[0]) == strip(runs[1])
+
+
+def test_drive_command_without_a_model_writes_the_table_json_and_figures(tmp_path, capsys):
+    from mindvla_jax.commands import drive as drive_cmd
+
+    out = tmp_path / "drive"
+    assert drive_cmd.cli(["--scenarios", "2", "--frames", "12", "--out", str(out), "--replicates", "50"]) == 0
+    doc = json.loads((out / "drive.json").read_text())
+    assert list(doc["rows"]) == ["expert", "constant velocity"] and doc["drive"]["replan_frames"] == 10
+    assert [m["scenario"] for m in doc["per_scenario"]["expert"]] == doc["drive"]["scenarios"]
+    assert doc["bootstrap"]["num_scenarios"] == 2 and "score" in doc["differences"]["constant velocity"]["vs expert"]
+    for name in ("expert", "constant velocity"):
+        figs = doc["drive"]["figures"][name]
+        assert (out / figs["strip"].split("/")[-1]).is_file() and (out / figs["gif"].split("/")[-1]).is_file()
+    assert "constant velocity" in capsys.readouterr().out and (out / "table.txt").is_file()
+    assert drive_cmd.cli(["--scenarios", "1", "--replan", "0", "--out", str(out)]) == 2
+    assert "--replan must be >= 1" in capsys.readouterr().err

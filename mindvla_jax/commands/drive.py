@@ -76,6 +76,9 @@ def run(a) -> int:
         raise ValueError(f"unknown policies {unknown}; choose from {list(POLICIES)}")
     if a.replicates < 0:
         raise ValueError("--replicates must be >= 0")
+    if a.replan is not None and a.replan < 1:
+        raise ValueError(f"--replan must be >= 1 frame, got {a.replan}")
+    held_out_scenarios(a.scenarios, frames=a.frames)        # --scenarios / --frames checked before any loading
     if "model" in wanted and a.workdir is None:
         if a.policies is not None:
             raise ValueError("the model policy needs --workdir")
@@ -102,7 +105,8 @@ def run(a) -> int:
     if "constant_velocity" in wanted:
         policies.append(ConstantVelocityPolicy())
     seed = a.seed if a.seed is not None else int(info.get("data_seed") or 0)
-    replan = a.replan or (max(1, int(round(info["frame_step_s"] * 10))) if info.get("frame_step_s") else 10)
+    trained_step = int(round(info["frame_step_s"] * 10)) if info.get("frame_step_s") else 10
+    replan = a.replan if a.replan is not None else max(1, trained_step)
     specs = held_out_scenarios(a.scenarios, seed=seed, frames=a.frames)
     t0 = time.perf_counter()
     rollouts, metrics = suite.run_suite(specs, policies, replan=replan, rig=rig, progress=print)
