@@ -109,11 +109,13 @@ def _signal_scenario(light_red: bool) -> Scenario:
     _box_turn(t, half, GO_STRAIGHT)
     it.s_exit = t.length
     t.straight(200.0)
-    world = World(lanes=1, route=t.path(), ops=t.ops, intersections=[it], stretches=[(0.0, 150.0), (it.s_exit, t.length)],
+    world = World(lanes=1, route=t.path(), ops=t.ops, intersections=[it],
+                  stretches=[(0.0, 150.0), (it.s_exit, t.length)],
                   zones=[SpeedZone(0.0, kmh_to_ms(50), 50, None)])
     it.set_timing(world.limit_at(149.0))
     v0 = kmh_to_ms(50) * 0.95
-    ego = MoverState(float(world.route.xy[0, 0]) + EGO_START_S, 0.0, 0.0, v0, 0.0, EGO_START_S, LaneShift(0.0, 0.0, 0.0, 1.0))
+    ego = MoverState(float(world.route.xy[0, 0]) + EGO_START_S, 0.0, 0.0, v0, 0.0, EGO_START_S,
+                     LaneShift(0.0, 0.0, 0.0, 1.0))
     return Scenario("intersection", world, route_for(world), ego, DriverParams(speed_factor=0.95), [], [],
                     sequence_duration(60))
 

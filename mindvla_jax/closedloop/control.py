@@ -10,9 +10,9 @@ simulation's 20 Hz until the next plan replaces it:
   plan's end the polyline goes on straight along its last segment;
 * longitudinal: a P-controller on speed (the plan's, averaged over 0.75 s) and position along the plan's time
   profile,
-  ``a = K_V (v_plan(tau + PREVIEW) - v) + K_S (s_plan(tau) - s)``, clipped to
-  ``[A_MIN, A_MAX]`` and rate-limited to ``JERK_LIMIT``; ``s`` is the ego's arc length projected onto the plan, ``tau`` the time since it was
-  planned. A plan that covers under ``STILL_M`` in 5 s is a stop: brake to a standstill, do not steer.
+  ``a = K_V (v_plan(tau + PREVIEW) - v) + K_S (s_plan(tau) - s)``, clipped to ``[A_MIN, A_MAX]`` and
+  rate-limited to ``JERK_LIMIT``; ``s`` is the ego's arc length projected onto the plan, ``tau`` the time
+  since it was planned. A plan that covers under ``STILL_M`` in 5 s is a stop: brake to a standstill, do not steer.
 
 Both act through :func:`mindvla_jax.data.synthetic.planner.bicycle_step`, the kinematic bicycle the world's
 driver moves with, so the closed loop adds no second vehicle model. The gains were set so that following the

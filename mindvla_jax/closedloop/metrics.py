@@ -152,7 +152,8 @@ def scenario_metrics(r, expert_progress: float | None = None) -> dict:
     yaw_rate = np.gradient(np.unwrap(e[:, 2]), dt)
     a_lat = _smooth(e[:, 3] * yaw_rate)
     jerk = np.gradient(a_lon, dt)
-    comfortable = (a_lon >= A_LON_MIN) & (a_lon <= A_LON_MAX) & (np.abs(a_lat) <= A_LAT_MAX) & (np.abs(jerk) <= JERK_MAX)
+    comfortable = ((a_lon >= A_LON_MIN) & (a_lon <= A_LON_MAX) & (np.abs(a_lat) <= A_LAT_MAX)
+                   & (np.abs(jerk) <= JERK_MAX))
     ttc_steps = _ttc_violations(r)
     veh_hits = sum(c["kind"] == "vehicle" and c["at_fault"] for c in collisions)
     ped_hits = sum(c["kind"] == "pedestrian" for c in collisions)
@@ -180,7 +181,8 @@ def scenario_metrics(r, expert_progress: float | None = None) -> dict:
         "wrong_lane_s": float(wrong.sum() * dt), "wrong_lane_m": wrong_m,
         "left_route": float(not on[-1]),
         "speeding_frac": float(speeding.mean()), "max_over_limit": float(max(excess.max(), 0.0)),
-        "progress_m": progress, "expert_progress_m": float("nan") if expert_progress is None else float(expert_progress),
+        "progress_m": progress,
+        "expert_progress_m": float("nan") if expert_progress is None else float(expert_progress),
         "progress_ratio": float(ratio), "route_completion": ep,
         "route_completed": float(ep >= 0.9 and bool(on[-1])),
         "max_abs_jerk": float(np.abs(jerk).max()), "max_abs_lat_acc": float(np.abs(a_lat).max()),
