@@ -1,9 +1,9 @@
 """``mindvla drive``: closed-loop driving in the procedural world, the model next to the expert and baselines.
 
-    mindvla drive --workdir runs/synth-tiny --scenarios 20 --out runs/drive [--ordering action_only]
+    mindvla drive --workdir runs/synth-tiny [--workdir runs/synth-tiny-ego] --scenarios 24 --out runs/drive
                   [--intent-source none] [--replan 10] [--frames 100] [--seed S] [--step N]
                   [--policies model,expert,constant_velocity] [--replicates 2000] [--bootstrap-seed 0]
-    mindvla drive --scenarios 20 --out runs/drive-baselines          # expert and constant velocity only
+    mindvla drive --scenarios 24 --out runs/drive-baselines          # expert and constant velocity only
 
 The scenarios are held-out sequences of the val split (indices from ``closedloop.loop.FIRST_HELD_OUT`` on,
 dealt over val's clusters) of world seed ``--seed`` (default: the seed the work directory's data was
@@ -39,7 +39,8 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--workdir", action="append", default=None,
                     help="trained work directory (a model policy; repeat it to drive several, e.g. the model and "
                          "the ego-only planner, in one paired table); without it only the baselines drive")
-    ap.add_argument("--scenarios", type=int, default=20, help="held-out scenarios to drive (default 20)")
+    ap.add_argument("--scenarios", type=int, default=24,
+                    help="held-out scenarios to drive (default 24: 4 per cluster, so the bootstrap is stratified)")
     ap.add_argument("--out", required=True, help="results folder")
     ap.add_argument("--frames", type=int, default=100, help="10 Hz frames per scenario (default 100 = 10 s)")
     ap.add_argument("--replan", type=int, default=None,
