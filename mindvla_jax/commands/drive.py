@@ -1,7 +1,8 @@
 """``mindvla drive``: closed-loop driving in the procedural world, the model next to the expert and baselines.
 
     mindvla drive --workdir runs/synth-tiny [--workdir runs/synth-tiny-ego] --scenarios 24 --out runs/drive
-                  [--intent-source none] [--replan 10] [--frames 100] [--seed S] [--step N]
+                  [--ordering action_only] [--intent-source none] [--replan 10] [--frames 100] [--seed S]
+                  [--step N]
                   [--policies model,expert,constant_velocity] [--replicates 2000] [--bootstrap-seed 0]
     mindvla drive --scenarios 24 --out runs/drive-baselines          # expert and constant velocity only
 
