@@ -19,9 +19,12 @@ ALLOWED = {
     "streaming": {"model", "memory"},
     "train": {"streaming", "model", "memory", "data"},
     "evaluation": {"streaming", "model", "memory", "data", "metrics"},
-    "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf"},
+    "closedloop": {"data", "metrics"},    # the simulator side of `mindvla drive`: no model
+    "drive": {"closedloop", "evaluation", "streaming", "model", "memory", "data", "metrics", "train"},
+    "bench": {"streaming", "model", "memory", "data", "metrics", "evaluation", "train", "hf", "closedloop", "drive"},
     "rl": {"train", "model", "memory", "metrics"},
-    "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf", "rl"},
+    "commands": {"train", "evaluation", "streaming", "model", "memory", "data", "metrics", "hf", "closedloop",
+                 "drive", "rl"},
     "notebook": set(),   # what the notebooks share (finding the work directory); they import the rest themselves
 }
 
