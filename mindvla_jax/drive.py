@@ -24,7 +24,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from mindvla_jax import evaluation
 from mindvla_jax.closedloop.loop import Observation, Policy, ScenarioSpec
@@ -33,7 +32,6 @@ from mindvla_jax.data.pipeline import default_cameras
 from mindvla_jax.data.prompt import DRIVING_QUESTION, driving_answer
 from mindvla_jax.data.schema import NUM_FUTURE
 from mindvla_jax.data.wod import camera_ids, frame_to_sample
-from mindvla_jax.memory import empty_channel
 from mindvla_jax.model import model as M
 
 
@@ -66,13 +64,8 @@ class ModelPolicy(Policy):
         self.answers: list[str] = []
 
     def start(self, spec: ScenarioSpec) -> None:
-        self.channel = empty_channel(self.cfg, 1)
-        # The step returns the channel on the parameters' mesh (a checkpoint is restored onto one); a fresh
-        # channel on the default device is another input sharding to jit, and so a second 20 s compile at
-        # the second plan. Placed like the parameters, one executable serves every plan.
-        sh = getattr(jax.tree.leaves(self.params)[0], "sharding", None)
-        if isinstance(sh, NamedSharding):
-            self.channel = jax.device_put(self.channel, NamedSharding(sh.mesh, PartitionSpec()))
+        # placed like the parameters, so one executable serves every plan (evaluation.channel_like)
+        self.channel = evaluation.channel_like(self.params, self.cfg, 1)
         self.rng = jax.random.fold_in(jax.random.PRNGKey(self.seed), spec.index)
         self.answers = []
 
