@@ -24,6 +24,7 @@ from mindvla_jax.closedloop.loop import ExpertPolicy, Policy, Rollout, ScenarioS
 from mindvla_jax.closedloop.metrics import SUMMARY, scenario_metrics
 from mindvla_jax.data.synthetic.render import CameraRig
 from mindvla_jax.metrics import bootstrap as B
+from mindvla_jax.metrics.report import jsonable
 
 EXPERT = ExpertPolicy.name
 # Differences worth a paired interval: the score, progress and the safety rates.
@@ -154,20 +155,8 @@ def write_results(out_dir, settings: dict, metrics: dict[str, list[dict]], doc: 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     full = {"drive": settings, **doc, "per_scenario": metrics}
-    (out / "drive.json").write_text(json.dumps(_jsonable(full), indent=1))
+    (out / "drive.json").write_text(json.dumps(jsonable(full), indent=1))
     (out / "table.txt").write_text(table + "\n")
     return out / "drive.json"
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x

@@ -81,11 +81,13 @@ def _mean(values, mask) -> float:
     return float(values[mask].mean()) if np.any(mask) else float("nan")
 
 
-def _jsonable(x):
+def jsonable(x):
+    """A JSON-ready copy of nested dicts / lists of numpy scalars: NaN and infinity become null (JSON has
+    neither), numpy integers and bools plain ones."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, (np.floating, float)):
         return None if math.isnan(float(x)) or math.isinf(float(x)) else float(x)
     if isinstance(x, (np.integer, int)) and not isinstance(x, bool):
@@ -275,7 +277,7 @@ def compute_metrics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,)
             row["intervals"] = {m: interval_of(pr, n_seq[key]) for m, pr in reps[key].items()}
             row["interval_sequences"] = n_seq[key]
         out["bootstrap"] = bootstrap_info(rs, replicates, seed, frames["sequence_id"], clusters)
-    return _jsonable(out)
+    return jsonable(out)
 
 
 def frame_statistics(frames: Mapping[str, Any], *, intent_ignore: Sequence = (0,)) -> dict:
@@ -589,7 +591,7 @@ def compare_runs(inputs: Mapping[str, Mapping[str, Any]], *, replicates: int = B
                 if n != names[0]:
                     entry["differences"][n] = interval_of(pr, n_seq[key], ref_pr, rs)
             out[metric] = entry
-    return _jsonable({"reference": names[0], "runs": names,
+    return jsonable({"reference": names[0], "runs": names,
                       "bootstrap": bootstrap_info(rs, replicates, seed, seq, ref.get("cluster")),
                       "num_frames": int(len(seq)), "rows": rows})
 
