@@ -4,6 +4,7 @@ probes' meaning, camera/calibration consistency, the 20-class intent rules and t
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -390,3 +391,17 @@ def test_a_damaged_road_record_names_its_file_and_line(tmp_path):
     with pytest.raises(ValueError, match=r"roads.jsonl:2: bad road record .*lines\[0\].*'kerb'"):
         read_roads(tmp_path)
     assert read_roads(tmp_path / "nowhere") == {}
+
+
+def test_roads_can_be_added_to_a_split_written_without_them(data, tmp_path):
+    """``mindvla data roads`` simulates (does not render) the split's sequences again and writes the same
+    roads.jsonl that generation wrote."""
+    from mindvla_jax.commands import data as data_cmd
+
+    root, _ = data
+    split = tmp_path / "copy" / "train"
+    split.mkdir(parents=True)
+    shutil.copy(root / "train" / "stats.json", split / "stats.json")
+    assert data_cmd.cli(["roads", str(tmp_path / "copy"), "--split", "train"]) == 0
+    assert (split / "roads.jsonl").read_bytes() == (root / "train" / "roads.jsonl").read_bytes()
+    assert data_cmd.cli(["roads", str(tmp_path / "nothing"), "--split", "val"]) == 2

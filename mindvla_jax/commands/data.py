@@ -54,6 +54,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="processes (default: min(2, cores, sequences))")
     s.add_argument("--report", action="store_true", help="print the reference numbers (always saved to "
                                                           "OUT/<split>/report.json)")
+    r = sub.add_parser("roads", help="add the road file (roads.jsonl, for bird's-eye views) to a synthetic split "
+                                     "generated before it existed; the shards stay as they are")
+    r.add_argument("root", help="the synthetic data set root (ROOT/<split>/)")
+    r.add_argument("--split", default="val", choices=("train", "val", "test"))
     i = sub.add_parser("inspect", help="draw one frame (camera views, bird's-eye view, labels) as a PNG")
     i.add_argument("data", help="a shard directory (e.g. OUT/train) or a data set root")
     i.add_argument("--frame", default=None, help="frame name (default: the first rated frame)")
@@ -177,6 +181,16 @@ def format_stats(st: dict) -> str:
 
 def cli(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.cmd == "roads":
+        from mindvla_jax.data.synthetic.generate import write_roads_only
+
+        try:
+            path = write_roads_only(args.root, args.split)
+        except (FileNotFoundError, KeyError, ValueError) as e:
+            print(f"mindvla data roads: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {path}")
+        return 0
     if args.cmd == "synth":
         from mindvla_jax.data.synthetic.generate import format_intents, generate
         from mindvla_jax.data.synthetic.report import format_report

@@ -434,15 +434,30 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     metrics["has_future"] = np.full(frames, with_future)
     stats = _sequence_stats(sc, log, frames, metrics)
     res = SequenceResult(out_frames, out_labels, metrics, stats)
-    first = tuple(float(v) for v in log.ego[k0, :3])
-    s_last = float(log.ego[frame_step(frames - 1), 5])
-    res.road = SequenceRoad([(kind, _to_frame(xy, first)) for kind, xy in
-                             road_lines(world, float(log.ego[k0, 5]) - ROAD_BEHIND_M, s_last + ROAD_AHEAD_M)], first)
+    res.road = _sequence_road(world, log, frames)
     if keep_world:
         res.scenario, res.log, res.visibility, res.steps = sc, log, visibility, steps
         res.counterfactual, res.alternatives, res.occluded = cf_all, alt_all, occ_all
         res.intent_futures = fut_all
     return res
+
+
+def _sequence_road(world, log: SimLog, frames: int) -> SequenceRoad:
+    """The road along the stretch the sequence drove (``ROAD_BEHIND_M`` behind its first frame to
+    ``ROAD_AHEAD_M`` past its last), in its first ego frame (mindvla_jax.data.roads)."""
+    k0, k1 = frame_step(0), frame_step(frames - 1)
+    first = tuple(float(v) for v in log.ego[k0, :3])
+    lines = road_lines(world, float(log.ego[k0, 5]) - ROAD_BEHIND_M, float(log.ego[k1, 5]) + ROAD_AHEAD_M)
+    return SequenceRoad([(kind, _to_frame(xy, first)) for kind, xy in lines], first)
+
+
+def sequence_road(seed: int, split: str, index: int, frames: int) -> SequenceRoad:
+    """The road of sequence ``index`` of ``split`` without rendering it: the same scenario and simulation as
+    :func:`generate_sequence` (both deterministic in (seed, split, index)), for a cache written before
+    ``roads.jsonl`` existed (``mindvla data roads``)."""
+    key = [seed, SPLITS[split], index]
+    sc = build_scenario(np.random.default_rng(key + [0]), cluster_of(seed, split, index), sequence_duration(frames))
+    return _sequence_road(sc.world, simulate(sc), frames)
 
 
 PROBES = ("intent", "memory", "language", "occlusion")

@@ -164,6 +164,24 @@ def generate(out_dir: str | os.PathLike, sequences: int | None = None, seed: int
     return stats
 
 
+def write_roads_only(out_dir: str | os.PathLike, split: str) -> Path:
+    """Add ``roads.jsonl`` to a generated split that lacks it (written before the file existed): the roads
+    of the split's sequences from its ``stats.json`` (seed, count, length), simulated but not rendered, so
+    the shards are left as they are. Returns the file written."""
+    from mindvla_jax.data.roads import ROADS_FILE, write_roads
+    from mindvla_jax.data.synthetic.frames import sequence_id, sequence_road
+
+    out = Path(out_dir) / split
+    stats_path = out / "stats.json"
+    if not stats_path.is_file():
+        raise FileNotFoundError(f"{stats_path}: no generated {split} split here (its stats.json is written last)")
+    st = json.loads(stats_path.read_text())
+    seed, n, frames = int(st["seed"]), int(st["sequences"]), int(st["frames_per_sequence"])
+    roads = {sequence_id(seed, split, i): sequence_road(seed, split, i, frames) for i in range(n)}
+    write_roads(out / ROADS_FILE, roads)
+    return out / ROADS_FILE
+
+
 def _by_class(per_seq: list[dict], key: str) -> dict[str, int]:
     counts = np.sum([s[key] for s in per_seq], axis=0)
     return {c: int(n) for c, n in zip(MINDLABEL_INTENTS, counts)}
