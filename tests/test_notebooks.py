@@ -21,7 +21,7 @@ from nbclient.exceptions import CellExecutionError
 from _train_helpers import ROOT, compile_cache, session_dir
 
 NOTEBOOKS = ("intent_cfg_fanout", "denoising_steps", "streaming_demo")
-STEPS = 200
+STEPS = 400
 
 
 def _config(root: Path, steps: int):

@@ -85,12 +85,16 @@ def test_draw_bev_writes_a_png_with_every_layer(tmp_path):
     frames = _frames()
     one = {k: frames[k][3] for k in ("past_states", "future_xy", "has_future", "rater_xy", "rater_scores")}
     path = tmp_path / "bev.png"
-    img = bev.draw_bev(path, one, frames["pred_xy"][3] + [0.0, 1.0], size=256, title="frame 3")
+    road = [("edge", np.array([[-20.0, 3.0], [60.0, 3.0]])), ("centre", np.array([[-20.0, 8.0], [60.0, 8.0]])),
+            ("lane", np.array([[-20.0, -0.5], [60.0, -0.5]]))]
+    img = bev.draw_bev(path, {**one, "road": road}, frames["pred_xy"][3] + [0.0, 1.0], size=256, title="frame 3")
     loaded = np.asarray(Image.open(path).convert("RGB"))
-    assert loaded.shape == (256 + 24, 256, 3) and img.size == (256, 256 + 24)
+    assert loaded.shape == (256 + 24 + 32, 256, 3) and img.size == (256, 256 + 24 + 32)   # title, view, legend
     colours = {tuple(c) for c in loaded.reshape(-1, 3)}
-    for c in (bev.PRED, bev.FUTURE, bev.PAST, bev.score_colour(10.0), bev.score_colour(5.0)):
-        assert tuple(c) in colours, c
+    view = {tuple(c) for c in loaded[24:256 + 24].reshape(-1, 3)}
+    legend = {tuple(c) for c in loaded[256 + 24:].reshape(-1, 3)}
+    for c in (bev.PRED, bev.FUTURE, bev.PAST, bev.score_colour(10.0), bev.score_colour(5.0), *bev.ROAD.values()):
+        assert tuple(c) in view and tuple(c) in legend, c   # drawn, and named in the legend
     assert bev.score_colour(0.0)[0] > bev.score_colour(0.0)[1] and bev.score_colour(10.0)[1] > 150
 
 
