@@ -52,6 +52,18 @@ class NonFiniteLossError(RuntimeError):
 
 
 # --------------------------------------------------------------------------------------------- processes
+def raise_nonfinite(ckpt, state, describe, tail: str = ""):
+    """Stop a run whose step was refused as non-finite (``on_nonfinite="stop"``): wait for pending saves and
+    raise :class:`NonFiniteLossError` with ``describe(first bad step)``, the last good checkpoint, then
+    ``tail``. One message shape for SFT and RL."""
+    ckpt.wait()
+    good = ckpt.latest_step()
+    first = int(_host(state["nonfinite"]["first"]))
+    raise NonFiniteLossError(describe(first) + ". The last good checkpoint is "
+                             + (f"step {good} in {ckpt.directory}" if good is not None else "none (no checkpoint yet)")
+                             + tail)
+
+
 def maybe_initialize_distributed() -> bool:
     """Start ``jax.distributed`` if the environment describes a multi-process job. Returns True if it did."""
     import jax
@@ -118,11 +130,15 @@ def compute_action_stats(tcfg: TrainConfig, cfg) -> dict:
 
     src = make_source(tcfg, cfg, "train", seed_offset=104729)
     per_proc = max(1, math.ceil(tcfg.stats_windows / tcfg.batch_size))
-    windows = [next(src) for _ in range(per_proc)]
+    moments, protos = np.zeros(13), None
+    for _ in range(per_proc):     # one batch in memory at a time: a large preset's batches of images are big
+        wb = next(src)
+        moments += S.action_moments([wb])
+        if cfg.action.intent_prototypes:
+            sums, counts = S.prototype_moments([wb], cfg)
+            protos = (sums, counts) if protos is None else (protos[0] + sums, protos[1] + counts)
     if hasattr(src, "close"):
         src.close()  # its decode workers
-    moments = S.action_moments(windows)
-    protos = S.prototype_moments(windows, cfg) if cfg.action.intent_prototypes else None
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -292,17 +308,12 @@ def train(tcfg: TrainConfig, workdir: str | Path, *, mesh_spec: str | None = Non
 
     def check_finite(metrics):
         """At a sync point: with on_nonfinite="stop", raise if any step so far was refused."""
-        count = int(_host(metrics["nonfinite_steps"]))
-        if count and tcfg.on_nonfinite == "stop":
-            ckpt.wait()
-            good = ckpt.latest_step()
-            first = int(_host(state["nonfinite"]["first"]))
-            raise NonFiniteLossError(
+        if int(_host(metrics["nonfinite_steps"])) and tcfg.on_nonfinite == "stop":
+            raise_nonfinite(ckpt, state, lambda first: (
                 f"step {first}: the loss, gradient norm or update is not finite, so the update was not applied"
-                f" and the state was frozen (stopped at step {step}; last step's loss={float(_host(metrics['loss']))},"
-                f" grad_norm={float(_host(metrics['grad_norm']))}). The last good checkpoint is "
-                + (f"step {good} in {ckpt.directory}" if good is not None else "none (no checkpoint yet)")
-                + " (no update after the bad step was applied or saved)")
+                f" and the state was frozen (stopped at step {step}; last step's loss="
+                f"{float(_host(metrics['loss']))}, grad_norm={float(_host(metrics['grad_norm']))})"),
+                " (no update after the bad step was applied or saved)")
 
     try:
         while step < tcfg.steps:
