@@ -170,6 +170,15 @@ def eval_streams(index, frame_step: int, frames: str = "all") -> list[tuple[int,
     return out
 
 
+def _stream_transforms(cfg: ModelConfig, source: pipeline.WindowSource, data_cfg: DataConfig, prompt_encoder,
+                       qa_mode: str | None = None):
+    """The decode and prompt transforms a model stream reads frames through: the model's cameras and image
+    size, the source's probes, ``qa_mode`` (default the data config's)."""
+    cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
+    return (pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names),
+            pipeline.EncodePrompt(prompt_encoder, qa_mode or data_cfg.qa_mode))
+
+
 def _load_streams(source: pipeline.WindowSource, streams, length: int, decode, prompt, seed: int) -> dict:
     """Decode a batch of streams, padded to ``length`` frames (padding frames are invalid)."""
     rows = []
@@ -204,9 +213,7 @@ def predict(params, cfg: ModelConfig, data_dir, data_cfg: DataConfig, prompt_enc
     if not streams:
         raise ValueError(f"no sequences to evaluate in {data_dir}")
     length = max(len(pos) for _, pos in streams)
-    cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
-    decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
-    prompt = pipeline.EncodePrompt(prompt_encoder, qa_mode or data_cfg.qa_mode)
+    decode, prompt = _stream_transforms(cfg, source, data_cfg, prompt_encoder, qa_mode)
     if cfg.planner == "ego_mlp":        # no intent, guidance or Euler steps: the step ignores them
         step = make_stream_step(cfg, ordering, "none", cfg.action.cfg_scale, cfg.action.euler_steps)
     elif settings["predicts_action"]:
@@ -276,9 +283,7 @@ def trace_sequence(params, cfg: ModelConfig, source, sequence: int, *, data_cfg:
     streams = [st for st in eval_streams(index, index.frame_step) if st[0] == sequence]
     q, pos = streams[0]
     pos = pos[:max_frames] if max_frames else pos
-    cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
-    decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
-    prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+    decode, prompt = _stream_transforms(cfg, source, data_cfg, prompt_encoder)
     batch = _load_streams(source, [(q, pos)], len(pos), decode, prompt, seed)
     step = make_stream_step(cfg, settings["ordering"], settings["intent_source"], settings["cfg_scale"],
                             settings["euler_steps"])
@@ -356,22 +361,16 @@ def fanout(params, cfg: ModelConfig, source, frame_names, rows, scales=FANOUT_SC
     data_cfg = data_cfg or DataConfig()
     settings = resolve_settings(cfg, ordering)
     index = source.index
-    where = {}
-    for q, seq in enumerate(index.sequences):
-        for i, n in enumerate(seq.names):
-            where[n] = (q, i)
     targets = []
     for n in frame_names:
-        if n not in where:
+        if n not in index.frame_position:
             raise ValueError(f"fanout: frame {n!r} is not in the data")
-        q, p = where[n]
+        q, p = index.frame_position[n]
         a = next(int(r0) for r0, r1 in np.asarray(index.sequences[q].runs) if r0 <= p < r1)
         fs = index.frame_step
         targets.append((q, np.arange(a + (p - a) % fs, p + 1, fs)))
     length = max(len(pos) for _, pos in targets)
-    cameras = data_cfg.cameras or pipeline.default_cameras(cfg.tokens.num_views)
-    decode = pipeline.DecodeWindow(cameras, cfg.tokens.image_size, source.probe_names)
-    prompt = pipeline.EncodePrompt(prompt_encoder, data_cfg.qa_mode)
+    decode, prompt = _stream_transforms(cfg, source, data_cfg, prompt_encoder)
     step = make_stream_step(cfg, ordering, settings["intent_source"], settings["cfg_scale"], settings["euler_steps"])
     plan = streaming.make_fanout_step(cfg, ordering, rows, scales, steps or settings["euler_steps"])
     rng = jax.random.PRNGKey(seed)

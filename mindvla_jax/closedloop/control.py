@@ -26,6 +26,7 @@ import math
 
 import numpy as np
 
+from mindvla_jax import geometry
 from mindvla_jax.data.synthetic.planner import A_MIN, MAX_KAPPA, LaneShift, MoverState, Route, bicycle_step
 
 PLAN_DT = 0.25          # s between waypoints
@@ -41,10 +42,7 @@ STILL_M = 0.5           # a plan shorter than this (m over 5 s) means: stop
 
 def plan_to_world(plan_xy: np.ndarray, pose) -> np.ndarray:
     """Ego-frame waypoints ``[N, 2]`` at ``pose`` (x, y, yaw of the rear axle) -> world frame ``[N, 2]``."""
-    x, y, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    p = np.asarray(plan_xy, np.float64)
-    return np.stack([x + c * p[:, 0] - s * p[:, 1], y + s * p[:, 0] + c * p[:, 1]], -1)
+    return geometry.apply(np.asarray(pose, np.float64), np.asarray(plan_xy, np.float64))
 
 
 class Tracker:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mindvla_jax import geometry
 from mindvla_jax.data.synthetic.objects import Furniture
 from mindvla_jax.data.synthetic.planner import EGO_FRONT, EGO_LENGTH, EGO_WIDTH
 from mindvla_jax.data.synthetic.rating import barrier_boxes
@@ -29,11 +30,8 @@ LIGHT = {0: "#22cc44", 1: "#ffc400", 2: "#ff2020"}
 
 
 def _to_ego(pts, pose):
-    x, y, yaw = pose
-    p = np.asarray(pts, np.float64).reshape(-1, 2) - (x, y)
-    c, s = math.cos(yaw), math.sin(yaw)
-    fwd, left = c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]
-    return np.stack([-left, fwd], -1)              # plot x = right, plot y = forward
+    ego = geometry.apply_inverse(np.asarray(pose, np.float64), np.asarray(pts, np.float64).reshape(-1, 2))
+    return np.stack([-ego[:, 1], ego[:, 0]], -1)   # plot x = right, plot y = forward
 
 
 def _box(cx, cy, yaw, half_l, half_w):

@@ -36,6 +36,7 @@ from mindvla_jax import evaluation
 from mindvla_jax.commands.eval import add_bootstrap_args
 from mindvla_jax.data.prompt import wod_intent_to_class
 from mindvla_jax.intents import VOCABULARIES, mindlabel_from_trajectory
+from mindvla_jax.metrics.bev import plot_road
 from mindvla_jax.model import action as act
 from mindvla_jax.model.sampling import FANOUT_ORDERINGS
 
@@ -122,18 +123,7 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
     img_ax.axis("off")
     bev = fig.add_subplot(grid[1:, :2])
 
-    road = frame.get("road") or []
-    road_style = {"edge": dict(color="0.35", lw=1.2), "centre": dict(color="#c8961e", lw=0.9),
-                  "lane": dict(color="0.7", lw=0.8, ls="--")}
-    road_label = {"edge": "road edge", "centre": "centre line", "lane": "lane divider"}
-
-    def draw_road(ax, labelled: bool):
-        """The road around the ego (where the data has one), clipped to the plans' extent."""
-        shown = set()
-        for kind, xy in road:
-            label = road_label[kind] if labelled and kind not in shown else None
-            shown.add(kind)
-            ax.plot(xy[:, 1], xy[:, 0], label=label, zorder=0, **road_style[kind])
+    road = frame.get("road")
 
     def bev_axes(ax, title):
         ax.set_aspect("equal")
@@ -143,7 +133,7 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
         ax.grid(True, color="0.9")
         ax.set_title(title, fontsize=8)
 
-    draw_road(bev, labelled=True)
+    plot_road(bev, road)
     for i, name in enumerate(intents):
         t = traj[i, s_idx]
         style = dict(color="0.4", ls="--") if name == "unconditional" else dict(color=colours(i))
@@ -160,7 +150,7 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
     styles = ["-", "--", ":", "-."]
     for i, name in enumerate(intents):
         ax = fig.add_subplot(grid[i // cols, 3 + i % cols])
-        draw_road(ax, labelled=False)
+        plot_road(ax, road, labelled=False)
         for s in range(traj.shape[1]):
             t = traj[i, s]
             ax.plot(np.r_[0.0, t[:, 1]], np.r_[0.0, t[:, 0]], ls=styles[s % 4], color="tab:blue", lw=1.2,
@@ -185,7 +175,8 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
     """The fan-out of ``workdir`` (what ``mindvla fanout`` runs; a notebook calls it directly). Writes the
     files described in the module docstring into ``out`` (default ``W/fanout/<split>/step_<N>/``) and returns
     ``{"doc": fanout.json's content, "out": the directory, "trajectory": {vocabulary: [I, S, F, 20, 2]},
-    "intents": {vocabulary: names}, "frames": the targets' per-frame fields (images, past, future, road)}``.
+    "intents": {vocabulary: names}, "frames": the targets' per-frame fields (images, past, future, road),
+    "action_stats": the checkpoint's action statistics}``.
     Raises ValueError / FileNotFoundError with a clear message for a work directory it cannot fan out."""
     from mindvla_jax.data import pipeline
     from mindvla_jax.train import checkpoint as ckpt
@@ -211,7 +202,8 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
     speed = np.linalg.norm(got["past_states"][:, -1, 2:4], axis=-1)
     doc = {"workdir": str(workdir), "step": int(b.step), "split": split, "ordering": ordering,
            "frames": names, "scales": scales, "vocabularies": {}}
-    result = {"doc": doc, "out": out, "trajectory": {}, "intents": {}, "frames": got}
+    result = {"doc": doc, "out": out, "trajectory": {}, "intents": {}, "frames": got,
+              "action_stats": b.params["action_stats"]}
     offset = 0
     for v in vocabularies:
         n = act.vocabulary_size(cfg, v)

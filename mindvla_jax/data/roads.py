@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mindvla_jax import geometry
+
 ROADS_FILE = "roads.jsonl"
 KINDS = ("edge", "centre", "lane")
 
@@ -38,19 +40,14 @@ class SequenceRoad:
     def around(self, pose) -> Lines:
         """The lines in the ego frame (x forward, y left) of a frame at ``pose`` (x, y, yaw in the first ego
         frame: WindowIndex's ``pose`` row)."""
-        x0, y0, yaw = (float(v) for v in pose)
-        c, s = math.cos(yaw), math.sin(yaw)
-        rot = np.array([[c, -s], [s, c]])                  # columns: the frame's axes in the first ego frame
-        return [(kind, (np.asarray(xy) - [x0, y0]) @ rot) for kind, xy in self.lines]
+        pose = np.asarray(pose, np.float64)
+        return [(kind, geometry.apply_inverse(pose, np.asarray(xy, np.float64))) for kind, xy in self.lines]
 
     def around_world(self, pose_matrix) -> Lines:
         """As :meth:`around`, for a frame whose world pose is the 4 x 4 ``pose_matrix`` (a record's ``pose``)."""
         m = np.asarray(pose_matrix, np.float64)
-        ox, oy, oyaw = self.origin
-        c, s = math.cos(oyaw), math.sin(oyaw)
-        dx, dy = m[0, 3] - ox, m[1, 3] - oy
-        yaw = math.atan2(m[1, 0], m[0, 0]) - oyaw
-        return self.around((c * dx + s * dy, -s * dx + c * dy, yaw))
+        world = np.array([m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0])])
+        return self.around(geometry.relative_transform(np.asarray(self.origin, np.float64), world))
 
 
 def write_roads(path, roads: dict[str, SequenceRoad]) -> None:
@@ -99,13 +96,10 @@ def frame_roads(split_dir, index, names) -> list[Lines | None]:
     roads = read_roads(split_dir)
     if not roads:
         return [None] * len(names)
-    where = {}
-    for seq in index.sequences:
-        for i, name in enumerate(seq.names):
-            where[name] = (seq, i)
     out = []
     for name in names:
-        seq, i = where.get(str(name), (None, None))
-        road = roads.get(seq.sequence_id) if seq is not None else None
+        q, i = index.frame_position.get(str(name), (None, None))
+        seq = None if q is None else index.sequences[q]
+        road = None if seq is None else roads.get(seq.sequence_id)
         out.append(None if road is None else road.around(seq.pose[i]))
     return out

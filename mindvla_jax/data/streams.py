@@ -44,6 +44,7 @@ none).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import os
 from pathlib import Path
@@ -533,7 +534,14 @@ class WindowIndex:
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_tables", None)
+        state.pop("frame_position", None)   # derived: rebuilt on first use
         return state
+
+    @functools.cached_property
+    def frame_position(self) -> dict[str, tuple[int, int]]:
+        """Frame name -> (sequence number, position in it): where a frame named by the user (a fan-out
+        target, a picture's road) sits in the index."""
+        return {name: (q, i) for q, info in enumerate(self.sequences) for i, name in enumerate(info.names)}
 
     @property
     def runs(self) -> list[tuple[int, int, int]]:

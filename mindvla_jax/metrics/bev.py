@@ -23,6 +23,20 @@ PRED = (220, 0, 200)
 EGO = (30, 30, 30)
 GRID = (232, 232, 232)
 ROAD = {"edge": (95, 95, 95), "centre": (200, 150, 30), "lane": (175, 175, 175)}
+ROAD_LABEL = {"edge": "road edge", "centre": "centre line", "lane": "lane divider"}
+
+
+def plot_road(ax, road, labelled: bool = True) -> None:
+    """Draw road lines ``(kind, xy [N, 2])`` (ego frame) on a matplotlib BEV axis whose horizontal axis is the
+    lateral y and vertical the forward x, in :data:`ROAD`'s colours (the PNG views' own), behind everything
+    else; ``labelled``: one legend entry per kind. Every matplotlib figure with a road (the fan-out figure,
+    the notebooks) draws it here."""
+    style = {"edge": dict(lw=1.2), "centre": dict(lw=0.9), "lane": dict(lw=0.8, ls="--")}
+    shown = set()
+    for kind, xy in road or []:
+        label = ROAD_LABEL[kind] if labelled and kind not in shown else None
+        shown.add(kind)
+        ax.plot(xy[:, 1], xy[:, 0], label=label, zorder=0, color=tuple(c / 255 for c in ROAD[kind]), **style[kind])
 
 
 def score_colour(score: float) -> tuple[int, int, int]:
@@ -130,7 +144,7 @@ def draw_bev(path_png, frame: Mapping, pred_xy=None, *, size: int = 512, title: 
     legend = [("past", PAST), ("logged future", FUTURE)]
     legend += [("prediction", PRED)] if preds is not None else []
     legend += [("rated 0/5/10", None)] if raters is not None and len(raters) else []
-    legend += [("road edge", ROAD["edge"]), ("centre", ROAD["centre"]), ("lane", ROAD["lane"])] if road else []
+    legend += [(ROAD_LABEL[k], ROAD[k]) for k in ("edge", "centre", "lane")] if road else []
     x, y = 6, size + header + 3
     for label, colour in legend:
         width = (20 if colour is None else 18) + int(d.textlength(label)) + 10

@@ -33,7 +33,7 @@ from mindvla_jax.sharding import tree_shardings
 from mindvla_jax.train import state as S
 from mindvla_jax.train.config import RLConfig
 from mindvla_jax.train.step import BATCH_AXES, step_rng
-from mindvla_jax.train.trainer import NonFiniteLossError, _host, param_bytes, resolve_mesh
+from mindvla_jax.train.trainer import _host, param_bytes, raise_nonfinite, resolve_mesh
 
 
 class FramePool:
@@ -179,15 +179,11 @@ def train_rl(rcfg: RLConfig, cfg: ModelConfig, sft_params, pool: FramePool, work
 
     def check_finite(metrics, step):
         if int(_host(metrics["nonfinite_steps"])) and rcfg.on_nonfinite == "stop":
-            ckpt.wait()
-            good = ckpt.latest_step()
-            first = int(_host(state["nonfinite"]["first"]))
-            raise NonFiniteLossError(
+            raise_nonfinite(ckpt, state, lambda first: (
                 f"RL step {first}: the GRPO loss, gradient norm or update is not finite, so the update was not "
                 f"applied and the policy was frozen (stopped at step {step}; last loss="
                 f"{float(_host(metrics['loss']))}, grad_norm={float(_host(metrics['grad_norm']))}, kl="
-                f"{float(_host(metrics['kl']))}). The last good checkpoint is "
-                + (f"step {good} in {ckpt.directory}" if good is not None else "none (no checkpoint yet)"))
+                f"{float(_host(metrics['kl']))})"))
 
     step, saved, reason, metrics = start, start if restored is not None else -1, "done", None
     last_t, last_step = time.perf_counter(), start

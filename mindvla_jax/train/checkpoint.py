@@ -659,13 +659,11 @@ def resolve_data_root(path: str | Path, workdir: str | Path) -> Path:
     today's working directory (a notebook starts in ``notebooks/``): it is tried against the working
     directory, then against the work directory's ancestors (``runs/synth-tiny`` -> the project root)."""
     path = Path(path)
-    if path.is_absolute() or path.exists():
+    if path.is_absolute() or path.exists():     # absolute, or relative to the working directory
         return path
-    wd = Path(workdir).resolve()
-    tried = [Path.cwd() / path] + [base / path for base in wd.parents[:4]]
-    for cand in tried[1:]:
-        if cand.exists():
-            return cand
+    for base in Path(workdir).resolve().parents[:4]:
+        if (base / path).exists():
+            return base / path
     return path   # nowhere: as named (the caller's own data flag, or its clear "no shards" error)
 
 

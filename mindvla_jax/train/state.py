@@ -163,27 +163,35 @@ def create_state(cfg: ModelConfig, tcfg: TrainConfig, mesh: Mesh, shardings=None
 
 
 # ------------------------------------------------------------------------------------ action statistics
+def window_actions(wb) -> tuple[np.ndarray, np.ndarray | None]:
+    """The frames of one window batch that have a future and their raw 20 x 6 action, exactly as the loss
+    builds its targets: ``keep`` [B, W] (``has_future`` and ``valid``) and the action [n, 20, 6] (float64) of
+    the kept frames in row-major order, None when no frame is kept. Inputs: ``future_xy`` [B, W, 20, 2],
+    ``past_states`` [B, W, 16, 6], and the logged ``future_vel`` [B, W, 20, 2] / ``has_future_vel`` [B, W]
+    where the batch has them."""
+    fut = np.asarray(wb["future_xy"], np.float32)
+    keep = np.asarray(wb.get("has_future", np.ones(fut.shape[:2], bool)), bool)
+    keep = keep & np.asarray(wb.get("valid", np.ones(fut.shape[:2], bool)), bool)
+    if not keep.any():
+        return keep, None
+    vel = has_vel = None
+    if wb.get("future_vel") is not None:
+        vel = jnp.asarray(np.asarray(wb["future_vel"], np.float32)[keep])
+        has_vel = np.asarray(wb.get("has_future_vel", np.ones(keep.shape, bool)), bool)[keep]
+    past = np.asarray(wb["past_states"], np.float32)[keep]
+    return keep, np.asarray(act.action_targets(jnp.asarray(fut[keep]), jnp.asarray(past), vel, has_vel), np.float64)
+
+
 def action_moments(windows) -> np.ndarray:
     """Sufficient statistics ``[count, sum(6), sum of squares(6)]`` (float64) of the raw 20 x 6 action over
-    the frames of ``windows`` that have a future (``future_xy`` [B, W, 20, 2], ``past_states``
-    [B, W, 16, 6], ``has_future`` / ``valid`` [B, W], and the logged ``future_vel`` [B, W, 20, 2] /
-    ``has_future_vel`` [B, W] where the batch has them, exactly as the loss builds its targets). Moments
-    from several processes simply add up."""
+    the frames of ``windows`` that have a future (:func:`window_actions`). Moments from several processes
+    simply add up."""
     out = np.zeros(13)
     for wb in windows:
-        fut = np.asarray(wb["future_xy"], np.float32)
-        past = np.asarray(wb["past_states"], np.float32)
-        keep = np.asarray(wb.get("has_future", np.ones(fut.shape[:2], bool)), bool)
-        keep = keep & np.asarray(wb.get("valid", np.ones(fut.shape[:2], bool)), bool)
-        fut, past = fut[keep], past[keep]
-        if not len(fut):
+        _, a = window_actions(wb)
+        if a is None:
             continue
-        vel = has_vel = None
-        if wb.get("future_vel") is not None:
-            vel = jnp.asarray(np.asarray(wb["future_vel"], np.float32)[keep])
-            has_vel = np.asarray(wb.get("has_future_vel", np.ones(keep.shape, bool)), bool)[keep]
-        a = np.asarray(act.action_targets(jnp.asarray(fut), jnp.asarray(past), vel, has_vel),
-                       np.float64).reshape(-1, 6)
+        a = a.reshape(-1, 6)
         out[0] += a.shape[0]
         out[1:7] += a.sum(0)
         out[7:13] += (a * a).sum(0)
@@ -192,23 +200,15 @@ def action_moments(windows) -> np.ndarray:
 
 def prototype_moments(windows, cfg) -> tuple[np.ndarray, np.ndarray]:
     """Per intent row: the sum of the raw 20 x 6 action [rows, 20, 6] and the frame count [rows] over the frames
-    of ``windows`` that have a future (as :func:`action_moments`). A frame adds to its WOD row (``intent``)
+    of ``windows`` that have a future (:func:`window_actions`). A frame adds to its WOD row (``intent``)
     and, where it has a MindLabel label (``intent20`` >= 0), to its MindLabel row; an unknown intent adds
     nowhere, so the unconditional row stays empty. Sums from several processes simply add up."""
     rows = act.num_rows(cfg)
     sums, counts = np.zeros((rows, cfg.action.horizon, 6)), np.zeros(rows)
     for wb in windows:
-        fut = np.asarray(wb["future_xy"], np.float32)
-        keep = np.asarray(wb.get("has_future", np.ones(fut.shape[:2], bool)), bool)
-        keep = keep & np.asarray(wb.get("valid", np.ones(fut.shape[:2], bool)), bool)
-        if not keep.any():
+        keep, a = window_actions(wb)
+        if a is None:
             continue
-        vel = has_vel = None
-        if wb.get("future_vel") is not None:
-            vel = jnp.asarray(np.asarray(wb["future_vel"], np.float32)[keep])
-            has_vel = np.asarray(wb.get("has_future_vel", np.ones(keep.shape, bool)), bool)[keep]
-        a = np.asarray(act.action_targets(jnp.asarray(fut[keep]), jnp.asarray(np.asarray(wb["past_states"],
-                                          np.float32)[keep]), vel, has_vel), np.float64)
         labels = [np.asarray(act.wod_rows(cfg, np.asarray(wb["intent"])[keep]))]
         if cfg.action.mindlabel_intents and "intent20" in wb:
             labels.append(np.asarray(act.mindlabel_rows(cfg, np.asarray(wb["intent20"])[keep])))
