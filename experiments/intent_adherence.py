@@ -30,10 +30,8 @@ from mindvla_jax.intents import VOCABULARIES  # noqa: E402
 
 def per_frame_hits(res: dict, vocabulary: str) -> np.ndarray:
     """[S, F]: per scale and frame, the share of the vocabulary's intents whose plan has the requested class."""
-    traj = res["trajectory"][vocabulary][:-1]                                   # [I, S, F, 20, 2]
     speed = np.linalg.norm(res["frames"]["past_states"][:, -1, 2:4], axis=-1)
-    labels = fanout.trajectory_labels(vocabulary, traj, speed)                  # [I, S, F]
-    return (labels == np.arange(traj.shape[0])[:, None, None]).mean(0)
+    return fanout.intent_hits(vocabulary, res["trajectory"][vocabulary], speed).mean(0).astype(np.float64)
 
 
 def main(argv=None) -> int:

@@ -87,3 +87,58 @@ def test_errors_name_the_problem():
         B.Resampler.make([0, 0], ["a", "b"])
     with pytest.raises(ValueError, match="frame 1"):
         B.same_frames(["x", "y"], ["x", "z"])
+
+
+# --------------------------------------------------------------------------- over seeds (experiments/study.py)
+def _seeded_runs(rng, k, sigma_seed, effect=0.0, n_seq=30, frames=10):
+    """K training seeds of one run on the same frames: a shared frame difficulty, a per-seed offset of sd
+    ``sigma_seed`` (training noise), frame noise; the truth (the mean over seeds and worlds) is 5 + effect."""
+    seq = np.repeat(np.arange(n_seq), frames)
+    difficulty = rng.normal(0, 0.6, n_seq)[seq] + rng.normal(0, 0.5, seq.size)
+    return seq, [5.0 + effect + difficulty + rng.normal(0, sigma_seed) + rng.normal(0, 0.3, seq.size)
+                 for _ in range(k)]
+
+
+@pytest.mark.parametrize("sigma_seed", [0.4, 0.05])
+def test_over_seeds_covers_the_truth_with_three_seeds(sigma_seed):
+    # 0.4: training noise larger than the frames' spread, where the sequence bootstrap alone covers far too
+    # rarely; 0.05: the frames dominate. The t interval at K - 1 degrees of freedom covers at least the
+    # nominal rate in both (Satterthwaite's degrees of freedom covered 0.89 in the first).
+    rng = np.random.default_rng(5)
+    hits, naive = [], []
+    for trial in range(200):
+        seq, runs = _seeded_runs(rng, 3, sigma_seed=sigma_seed)
+        r = B.Resampler.make(seq, None, replicates=300, seed=trial)
+        pr = [r.mean(v) for v in runs]
+        ci = B.over_seeds([p for p, _ in pr], np.stack([x for _, x in pr]))
+        hits.append(ci["lo"] <= 5.0 <= ci["hi"])
+        only_frames = B.interval(float(np.mean([p for p, _ in pr])), np.stack([x for _, x in pr]).mean(0))
+        naive.append(only_frames["lo"] <= 5.0 <= only_frames["hi"])
+    assert np.mean(hits) >= 0.93, np.mean(hits)
+    if sigma_seed > 0.1:
+        assert np.mean(naive) < 0.8, np.mean(naive)
+
+
+def test_over_seeds_of_a_run_against_itself_is_exactly_zero():
+    rng = np.random.default_rng(6)
+    seq, runs = _seeded_runs(rng, 3, sigma_seed=0.3)
+    r = B.Resampler.make(seq, None, replicates=200)
+    pr = [r.mean(v) for v in runs]
+    d = B.over_seeds([p - p for p, _ in pr], np.stack([x - x for _, x in pr]))
+    assert d["value"] == 0.0 and d["lo"] == 0.0 and d["hi"] == 0.0 and d["mde"] == 0.0 and d["seeds"] == 3
+
+
+def test_over_seeds_with_one_seed_is_the_sequence_interval_and_more_seeds_narrow_it():
+    rng = np.random.default_rng(7)
+    seq, runs = _seeded_runs(rng, 8, sigma_seed=0.5)
+    r = B.Resampler.make(seq, None, replicates=500)
+    pr = [r.mean(v) for v in runs]
+    one = B.over_seeds([pr[0][0]], pr[0][1][None])
+    ref = B.interval(*pr[0])
+    assert one["lo"] == ref["lo"] and one["hi"] == ref["hi"] and np.isnan(one["sd_seeds"])
+    three = B.over_seeds([p for p, _ in pr[:3]], np.stack([x for _, x in pr[:3]]))
+    eight = B.over_seeds([p for p, _ in pr], np.stack([x for _, x in pr]))
+    assert eight["half_width"] < three["half_width"] and three["df"] == 2 and eight["df"] == 7
+    assert three["per_seed"] == [float(p) for p, _ in pr[:3]]
+    with pytest.raises(ValueError, match="reps must be"):
+        B.over_seeds([1.0, 2.0], np.zeros((3, 10)))

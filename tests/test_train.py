@@ -580,11 +580,15 @@ def test_a_synthetic_cache_from_another_generator_or_rig_is_regenerated(tmp_path
     path = tmp_path / "val" / "stats.json"
     assert _stale(tcfg, path, "val") == "once"
     path.parent.mkdir()
-    good = {"generator_version": GENERATOR_VERSION, "seed": tcfg.seed, "cameras": list(default_cameras(tk.num_views)),
+    good = {"generator_version": GENERATOR_VERSION, "seed": tcfg.synth_seed, "cameras": list(default_cameras(tk.num_views)),
             "image_size": list(tk.image_size), "sequences": tcfg.synth_eval_sequences}
     path.write_text(json.dumps(good))
     assert _stale(tcfg, path, "val") is None
     for key, old in (("generator_version", GENERATOR_VERSION - 1), ("cameras", ["FRONT"]), ("image_size", [48, 64]),
-                     ("sequences", 6)):
+                     ("sequences", 6), ("seed", 3)):
         path.write_text(json.dumps({**good, key: old}))
         assert key in _stale(tcfg, path, "val")
+    # another training seed trains on the same world; only synth_seed asks for another one
+    path.write_text(json.dumps(good))
+    assert _stale(tcfg.replace(seed=2), path, "val") is None
+    assert "seed" in _stale(tcfg.replace(synth_seed=2), path, "val")

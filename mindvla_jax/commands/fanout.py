@@ -59,27 +59,40 @@ def trajectory_labels(vocabulary: str, traj: np.ndarray, init_speed: np.ndarray)
     return mindlabel_from_trajectory(traj.reshape(-1, *traj.shape[-2:]), speed).reshape(traj.shape[:-2])
 
 
+def intent_hits(vocabulary: str, traj: np.ndarray, init_speed) -> np.ndarray:
+    """``[I, S, F]`` bool: whether the plan of intent ``i`` at scale ``s`` on frame ``f`` of a fan-out ``traj``
+    [I + 1, S, F, 20, 2] (unconditional last) gets the requested class from the trajectory labeller. Its mean
+    over intents is a frame's adherence, so two runs (or seeds) on the same frames compare frame by frame."""
+    cond = traj[:-1]
+    labels = trajectory_labels(vocabulary, cond, init_speed)             # [I, S, F]
+    return labels == np.arange(cond.shape[0])[:, None, None]
+
+
+def plan_spread(traj: np.ndarray) -> np.ndarray:
+    """``[S, F]``: the mean end-point distance (m) between the plans of two different intents of a fan-out
+    ``traj`` [I + 1, S, F, 20, 2] (unconditional last)."""
+    ends = traj[:-1, :, :, -1]                                           # [I, S, F, 2]
+    n = ends.shape[0]
+    d = np.linalg.norm(ends[:, None] - ends[None, :], axis=-1)           # [I, I, S, F]
+    return d.sum((0, 1)) / max(n * (n - 1), 1)
+
+
 def adherence(vocabulary: str, traj: np.ndarray, scales, init_speed, sequence_ids, clusters, replicates: int,
               seed: int) -> dict:
     """Adherence and spread of a fan-out ``traj`` [I + 1, S, F, 20, 2] (unconditional last) per scale."""
     from mindvla_jax.metrics.bootstrap import Resampler, interval
 
     classes = VOCABULARIES[vocabulary][:traj.shape[0] - 1]
-    cond = traj[:-1]
-    labels = trajectory_labels(vocabulary, cond, init_speed)             # [I, S, F]
-    hit = labels == np.arange(len(classes))[:, None, None]
+    hit = intent_hits(vocabulary, traj, init_speed)                      # [I, S, F]
+    spread = plan_spread(traj)
     res = Resampler.make(np.asarray(sequence_ids), np.asarray(clusters, dtype=object), replicates, seed)
-    ends = cond[:, :, :, -1]                                             # [I, S, F, 2]
     out = {"chance": 1.0 / len(classes), "frames": int(traj.shape[2]), "scales": {}}
     for s in range(traj.shape[1]):
-        per_frame = hit[:, s].mean(0).astype(np.float64)                 # [F]
-        d = np.linalg.norm(ends[:, None, s] - ends[None, :, s], axis=-1)  # [I, I, F]
-        spread = d.sum((0, 1)) / max(len(classes) * (len(classes) - 1), 1)
-        point, reps = res.mean(per_frame)
+        point, reps = res.mean(hit[:, s].mean(0).astype(np.float64))
         out["scales"][f"{float(scales[s]):g}"] = {
             "adherence": interval(point, reps),
             "per_intent": {c: float(hit[i, s].mean()) for i, c in enumerate(classes)},
-            "spread_m": float(spread.mean())}
+            "spread_m": float(spread[s].mean())}
     return out
 
 

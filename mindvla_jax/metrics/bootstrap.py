@@ -184,3 +184,63 @@ def same_frames(names_a: Sequence, names_b: Sequence, what: str = "runs") -> Non
         raise ValueError(f"{what} were evaluated on different frames: {len(a)} vs {len(b)} frames")
     i = next(i for i, (x, y) in enumerate(zip(a, b)) if x != y)
     raise ValueError(f"{what} were evaluated on different frames: frame {i} is {a[i]!r} vs {b[i]!r}")
+
+
+def over_seeds(points, reps, level: float = 0.95) -> dict:
+    """Interval of a statistic averaged over ``K`` training seeds, each scored on the same frames.
+
+    ``points [K]``: the statistic of each seed's run; ``reps [K, R]``: its replicates, drawn with one shared
+    resampler (the same sequence draws for every seed), so ``reps.mean(0)`` are the replicates of the
+    seed-averaged statistic. Two sources of spread add up:
+
+    * the frames: which sequences the benchmark happens to hold, ``se_sequences`` = the replicate standard
+      deviation of the seed average;
+    * the training seed: how far another seed's run would land, ``sd_seeds`` = the standard deviation of the
+      ``K`` points (on fixed frames only training noise moves them), contributing ``sd_seeds**2 / K``.
+
+    The interval is ``value +- t * se`` with ``se**2 = se_sequences**2 + sd_seeds**2 / K`` and Student's t at
+    ``K - 1`` degrees of freedom, the floor of the Welch-Satterthwaite value. Why the floor: with three seeds
+    the seed variance is a chi-square with 2 degrees of freedom; when it comes out small by chance the
+    Satterthwaite degrees of freedom grow and the t quantile shrinks with it, and a simulation where training
+    noise dominates covers the truth 89 % of the time instead of 95 % (tests/test_bootstrap.py). At the floor
+    the interval covers at least the nominal rate whichever source dominates; the price is width where the
+    frames dominate. Why not a bootstrap over seeds as well: a resample of three seeds has ten distinct values
+    and underestimates their variance by a third. With one seed this is :func:`interval` of the sequence
+    replicates (no seed variance measured).
+
+    For a paired difference pass ``points_a - points_b`` and ``reps_a - reps_b`` (seed k of one run against
+    seed k of the other, same frames, same resampler): a run against itself gives exactly zero, zero width.
+    Returns :func:`interval`'s keys plus ``mde`` (95 % two-sided, 80 % power, at the same degrees of
+    freedom), ``se_sequences``, ``sd_seeds``, ``df``, ``seeds`` and ``per_seed``.
+    """
+    from scipy import stats
+
+    p = np.asarray(points, np.float64).reshape(-1)
+    r = np.asarray(reps, np.float64)
+    if r.ndim != 2 or r.shape[0] != p.shape[0]:
+        raise ValueError(f"over_seeds: reps must be [K={p.shape[0]}, R], got {r.shape}")
+    k = p.shape[0]
+    if k == 0:
+        raise ValueError("over_seeds: no seeds")
+    base = {"seeds": int(k), "per_seed": [float(x) for x in p]}
+    if not np.isfinite(p).all():
+        nan = float("nan")
+        return {"value": nan, "lo": nan, "hi": nan, "half_width": nan, "se": nan, "mde": nan, "se_sequences": nan,
+                "sd_seeds": nan, "df": nan, **base}
+    mean_reps = r.mean(0)
+    if k == 1:
+        out = interval(float(p[0]), mean_reps, level)
+        out.update(mde=mde(out["se"]) if math.isfinite(out["se"]) else float("nan"), se_sequences=out["se"],
+                   sd_seeds=float("nan"), df=float("inf"), **base)
+        return out
+    finite = mean_reps[np.isfinite(mean_reps)]
+    se_seq = float(finite.std(ddof=1)) if finite.size > 1 else 0.0
+    sd_seed = float(p.std(ddof=1))
+    seed_var = sd_seed ** 2 / k
+    se = math.sqrt(se_seq ** 2 + seed_var)
+    df = float(k - 1)
+    a = (1.0 - level) / 2.0
+    t_ci, t_pow = float(stats.t.ppf(1.0 - a, df)), float(stats.t.ppf(0.8, df))
+    value = float(p.mean())
+    return {"value": value, "lo": value - t_ci * se, "hi": value + t_ci * se, "half_width": t_ci * se, "se": se,
+            "mde": (t_ci + t_pow) * se, "se_sequences": se_seq, "sd_seeds": sd_seed, "df": df, **base}

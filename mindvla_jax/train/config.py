@@ -47,6 +47,7 @@ class TrainConfig:
     cache_dir: str = ""               # synthetic: generated here on first use
     synth_sequences: int = 0          # synthetic: train sequences to generate (0 = generator default)
     synth_eval_sequences: int = 0     # synthetic: eval-split sequences to generate (0 = generator default, 288)
+    synth_seed: int = 0               # synthetic: the world's seed (which sequences exist); `seed` is the training's
     eval_split: str = "val"
     frame_step_s: float = 0.5         # seconds between the frames a stream reads (training and evaluation)
     qa_mode: str = "driving"
@@ -74,7 +75,7 @@ class TrainConfig:
     b2: float = 0.999
     eps: float = 1e-8
     clip_norm: float = 1.0            # ours: the paper states no clipping for SFT (0.3 is its RL clip)
-    seed: int = 0
+    seed: int = 0                     # the training's randomness (init, data order, noise), not the data (synth_seed)
     # Non-finite loss / gradient / update: never applied. "stop": freeze the state at the first bad step and stop
     # at the next log or checkpoint step, naming the last good checkpoint; "skip": drop the step, count it, go on.
     on_nonfinite: str = "stop"

@@ -4,6 +4,7 @@ finds an evaluation's data from a work directory's saved config)."""
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 from mindvla_jax.train.config import TrainConfig
@@ -24,22 +25,44 @@ def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
     stale = {sp: _stale(tcfg, root / sp / "stats.json", sp) for sp in splits}
     if any(stale.values()):
         if jax.process_index() == 0:
-            from mindvla_jax.data.pipeline import default_cameras
-            from mindvla_jax.data.synthetic.generate import generate
-
-            tk = tcfg.model_config().tokens
-            for sp in splits:
-                if not stale[sp]:
-                    continue
-                print(f"generating synthetic {sp} data into {root / sp} ({stale[sp]}) ...", flush=True)
-                n = tcfg.synth_sequences if sp == "train" else tcfg.synth_eval_sequences
-                generate(root, sequences=n or None, seed=tcfg.seed, split=sp,
-                         cameras=default_cameras(tk.num_views), image_size=tuple(tk.image_size))
+            with _generation_lock(root):
+                _generate_stale(tcfg, root, splits)
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 
             multihost_utils.sync_global_devices("synthetic data")
     return root
+
+
+@contextlib.contextmanager
+def _generation_lock(root: Path):
+    """One writer per cache: two runs started together (a study's parallel jobs) would otherwise both
+    regenerate the same split into the same folder. The second waits, then finds the split current."""
+    import fcntl
+
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".generate.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _generate_stale(tcfg: TrainConfig, root: Path, splits) -> None:
+    """Generate each split of ``splits`` that is stale now (re-checked under the lock)."""
+    from mindvla_jax.data.pipeline import default_cameras
+    from mindvla_jax.data.synthetic.generate import generate
+
+    tk = tcfg.model_config().tokens
+    for sp in splits:
+        why = _stale(tcfg, root / sp / "stats.json", sp)
+        if why is None:
+            continue
+        print(f"generating synthetic {sp} data into {root / sp} ({why}) ...", flush=True)
+        n = tcfg.synth_sequences if sp == "train" else tcfg.synth_eval_sequences
+        generate(root, sequences=n or None, seed=tcfg.synth_seed, split=sp,
+                 cameras=default_cameras(tk.num_views), image_size=tuple(tk.image_size))
 
 
 def _stale(tcfg: TrainConfig, stats_path: Path, split: str) -> str | None:
@@ -57,7 +80,7 @@ def _stale(tcfg: TrainConfig, stats_path: Path, split: str) -> str | None:
     except (OSError, ValueError) as e:
         return f"unreadable {stats_path.name}: {e}"
     tk = tcfg.model_config().tokens
-    want = {"generator_version": GENERATOR_VERSION, "seed": tcfg.seed,
+    want = {"generator_version": GENERATOR_VERSION, "seed": tcfg.synth_seed,
             "cameras": list(default_cameras(tk.num_views)), "image_size": list(tk.image_size)}
     n = tcfg.synth_sequences if split == "train" else tcfg.synth_eval_sequences
     if n:
