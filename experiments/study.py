@@ -762,15 +762,26 @@ class Evaluations:
         return self.by_key.get(key, {})
 
 
-def seeds_value(got: dict[int, tuple]) -> dict | None:
+# The range of each metric's level (its mean, not a difference): the symmetric t interval of a mean over
+# 2-4 seeds can reach past it (an accuracy above 1), so a level's interval is truncated to it, as any interval
+# for a bounded parameter may be without losing coverage. Every level metric here is non-negative.
+UPPER_BOUND = {"rfs": 10.0, "rfs_frame_mean": 10.0, "bleu4": 1.0, "rouge_l": 1.0, "intent_acc": 1.0,
+               "score": 1.0, "collided": 1.0, "off_road_frac": 1.0, "route_completion": 1.0, "adherence": 1.0}
+
+
+def seeds_value(got: dict[int, tuple], metric: str | None = None) -> dict | None:
     """:func:`~mindvla_jax.metrics.bootstrap.over_seeds` of ``{seed: (point, replicates)}`` (a deterministic
-    baseline is seed -1, alone)."""
+    baseline is seed -1, alone). With ``metric`` (a level, not a difference) the interval is truncated to the
+    metric's range, ``[0, UPPER_BOUND.get(metric, inf)]``."""
     from mindvla_jax.metrics.bootstrap import over_seeds
 
     if not got:
         return None
     seeds = sorted(got)
-    return over_seeds([got[s][0] for s in seeds], np.stack([got[s][1] for s in seeds]))
+    iv = over_seeds([got[s][0] for s in seeds], np.stack([got[s][1] for s in seeds]))
+    if metric is not None and math.isfinite(iv.get("lo", float("nan"))):
+        iv["lo"], iv["hi"] = max(iv["lo"], 0.0), min(iv["hi"], UPPER_BOUND.get(metric, math.inf))
+    return iv
 
 
 def seeds_difference(a: dict[int, tuple], b: dict[int, tuple]) -> dict | None:
@@ -790,7 +801,7 @@ def _stat(runs: dict[int, dict], row: str, metric: str) -> dict[int, tuple]:
 
 
 def value_of(ev: Evaluations, key: tuple, metric: str, row: str = "all") -> dict | None:
-    return seeds_value(_stat(ev.get(key), row, metric))
+    return seeds_value(_stat(ev.get(key), row, metric), metric)
 
 
 def difference(ev: Evaluations, key: tuple, ref: tuple, metric: str, row: str = "all") -> dict | None:
@@ -806,10 +817,19 @@ def verdict(d: dict | None, effect: float) -> str:
     return _verdict(d, effect)
 
 
+# A "no effect" claim is only supported by an interval that excludes every effect the paper treats as real
+# (an equivalence test): the smallest gain the paper credits to a component is Intent-CFG's +0.09 RFS.
+EQUIVALENCE_MARGIN = 0.09
+
+
 def _verdict(d: dict, effect: float) -> str:
     if effect == 0.0:
-        return ("consistent (no effect either)" if d["lo"] <= 0.0 <= d["hi"] else
-                f"contradicted ({'better' if d['lo'] > 0 else 'worse'} here)")
+        if d["lo"] > 0.0 or d["hi"] < 0.0:
+            return f"contradicted ({'better' if d['lo'] > 0 else 'worse'} here)"
+        if -EQUIVALENCE_MARGIN <= d["lo"] and d["hi"] <= EQUIVALENCE_MARGIN:
+            return f"consistent (no effect: the interval lies within +-{EQUIVALENCE_MARGIN:.2f})"
+        return (f"not resolved (zero is inside the interval, but so are effects beyond "
+                f"+-{EQUIVALENCE_MARGIN:.2f})")
     if d["lo"] > 0.0 or d["hi"] < 0.0:
         return "confirmed" if (d["lo"] > 0.0) == (effect > 0.0) else "contradicted"
     inside = d["lo"] <= effect <= d["hi"]
@@ -894,7 +914,7 @@ def build_closed_loop(done: dict[str, dict], ev: Evaluations | None) -> dict | N
     for run, by_seed in series.items():
         row = {"seeds": "1 (deterministic)" if list(by_seed) == [-1] else str(len(by_seed)), "metrics": {}}
         for m, _, _ in DRIVE_METRICS:
-            row["metrics"][m] = {"value": seeds_value(stats[run][m])}
+            row["metrics"][m] = {"value": seeds_value(stats[run][m], m)}
             if run != "vla" and "vla" in runs:
                 d = seeds_difference(stats[run][m], stats["vla"][m])
                 if d is not None:
@@ -928,7 +948,8 @@ def build_fanout(done: dict[str, dict]) -> dict | None:
             rows = []
             for j, scale in enumerate(first["scales"]):
                 rows.append({"scale": scale, **{
-                    out_key: seeds_value({s: rs.mean(_decode(d["vocabularies"][voc][key][j])) for s, d in by_seed.items()})
+                    out_key: seeds_value({s: rs.mean(_decode(d["vocabularies"][voc][key][j])) for s, d in by_seed.items()},
+                                         out_key)
                     for out_key, key in (("adherence", "hits"), ("spread_m", "spread_m"))}})
             n = len(first["vocabularies"][voc]["intents"])
             per_voc[voc] = {"intents": n, "chance": 1.0 / n, "rows": rows, "seeds": len(by_seed)}
@@ -1085,9 +1106,13 @@ def render(tables, closed, fan, ev: Evaluations, settings: Settings, seeds: int,
            "over training seeds (the variance of the per-seed differences / K), with Student's t at K - 1 degrees "
            "of freedom, which keeps the nominal coverage with 3 seeds whichever source dominates "
            "(`mindvla_jax.metrics.bootstrap.over_seeds`, tests/test_bootstrap.py). A difference pairs seed k with seed k "
-           "on the same frames. MDE: the smallest effect this design detects with 80 % power.",
+           "on the same frames. A level's interval (not a difference's) is truncated to the metric's range (RFS 0-10, "
+           "shares and scores 0-1, distances >= 0). MDE: the smallest effect this design detects with 80 % power.",
            f"- **Verdicts:** *confirmed* = our interval excludes zero on the paper's side; *contradicted* = on the "
-           f"other side; *not resolved* = it contains zero. The paper's numbers are WOD-E2E val with a 2B backbone; "
+           f"other side; *not resolved* = it contains zero. A claim of *no* effect is *consistent* only when the whole "
+           f"interval lies within +-{EQUIVALENCE_MARGIN:.2f} RFS (the smallest gain the paper credits to a component, "
+           f"Intent-CFG's), an equivalence test; an interval that holds zero and larger effects does not resolve it. "
+           f"The paper's numbers are WOD-E2E val with a 2B backbone; "
            f"ours are a 7 M-parameter model on the procedural world, so only signs are comparable.",
            f"- **Cost so far:** {wall:.2f} h of machine time over {len(ledger['sittings'])} sittings ({cpu:.2f} CPU-hours "
            f"on 2 cores), {n_train} trained runs, {len(done)} results.",

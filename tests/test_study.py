@@ -168,6 +168,22 @@ def test_report_finds_the_planted_effect_and_not_the_absent_one(study, tmp_path)
     assert "RL on RFS raises RFS" in readme
 
 
+def test_a_null_claim_needs_an_equivalence_interval_and_levels_stay_in_their_range(study):
+    m = study.EQUIVALENCE_MARGIN
+    # zero inside a wide interval does not show "no effect"; an interval inside +-margin does; one that
+    # excludes zero contradicts it
+    assert study._verdict({"lo": -0.5, "hi": 0.8}, 0.0).startswith("not resolved")
+    assert study._verdict({"lo": -m / 2, "hi": m / 2}, 0.0).startswith("consistent")
+    assert study._verdict({"lo": 0.01, "hi": 0.3}, 0.0).startswith("contradicted (better")
+    # two seeds far apart: the t interval of an accuracy reaches past [0, 1]; the level is truncated to it,
+    # the same numbers as a difference are not
+    rng = np.random.default_rng(0)
+    got = {0: (0.9, rng.normal(0.9, 0.05, 500)), 1: (0.5, rng.normal(0.5, 0.05, 500))}
+    raw, level = study.seeds_value(got), study.seeds_value(got, "intent_acc")
+    assert raw["lo"] < 0.0 and raw["hi"] > 1.0
+    assert (level["lo"], level["hi"]) == (0.0, 1.0) and level["value"] == raw["value"]
+
+
 def test_scheduler_runs_a_task_in_a_subprocess_records_it_and_skips_it_again(study, tmp_path):
     env = {**os.environ, "MINDVLA_STUDY_OUT": str(tmp_path), "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, str(ROOT / "experiments" / "study.py"), "--workdir", str(tmp_path / "runs"),
