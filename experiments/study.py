@@ -1188,10 +1188,14 @@ def verdict_summary(tables: list[dict]) -> str:
             v = c["verdict"]
             kind = ("confirms" if v.startswith("confirmed") else "contradicts" if v.startswith("contradicted")
                     else "agrees there is no effect" if v.startswith("consistent") else
-                    "has not measured yet" if v.startswith("not measured") else "cannot resolve")
+                    "has not measured yet" if v.startswith("not measured") else
+                    "rules out the paper's effect size" if "outside the interval" in v else
+                    "cannot resolve")
             groups.setdefault(kind, []).append(c["text"] + (" (1 seed so far)" if "at 1 seed" in v else ""))
-    order = ("confirms", "contradicts", "agrees there is no effect", "cannot resolve", "has not measured yet")
-    return " ".join(f"The benchmark **{k}**: " + "; ".join(groups[k]) + "." for k in order if k in groups)
+    order = ("confirms", "contradicts", "agrees there is no effect", "rules out the paper's effect size",
+             "cannot resolve", "has not measured yet")
+    after = {"rules out the paper's effect size": " (its interval excludes the paper's number, but not zero)"}
+    return " ".join(f"The benchmark **{k}**{after.get(k, '')}: " + "; ".join(groups[k]) + "." for k in order if k in groups)
 
 
 def main_rows_line(tables: list[dict]) -> str:
