@@ -809,32 +809,41 @@ def difference(ev: Evaluations, key: tuple, ref: tuple, metric: str, row: str = 
     return seeds_difference(_stat(ev.get(key), row, metric), _stat(ev.get(ref), row, metric))
 
 
-def verdict(d: dict | None, effect: float) -> str:
+def verdict(d: dict | None, effect: float) -> tuple[str, str]:
+    """``(kind, text)`` of a claim whose paper effect is ``effect`` and whose measured difference is ``d``: the
+    kind groups the claims of the summary sentence (:data:`VERDICT_KINDS`), the text goes in the table."""
     if d is None or not math.isfinite(d.get("lo", float("nan"))):
-        return "not measured yet"
+        return "unmeasured", "not measured yet"
+    kind, text = _verdict(d, effect)
     if d.get("seeds", 0) < 2:
-        return _verdict(d, effect) + " at 1 seed (training noise not in the interval yet)"
-    return _verdict(d, effect)
+        text += " at 1 seed (training noise not in the interval yet)"
+    return kind, text
 
 
 # A "no effect" claim is only supported by an interval that excludes every effect the paper treats as real
 # (an equivalence test): the smallest gain the paper credits to a component is Intent-CFG's +0.09 RFS.
 EQUIVALENCE_MARGIN = 0.09
+# kind -> how the summary sentence says it (in bold, then a gloss), in the order the sentences come
+VERDICT_KINDS = {"confirmed": ("confirms", ""), "contradicted": ("contradicts", ""),
+                 "consistent": ("agrees there is no effect", ""),
+                 "size_ruled_out": ("rules out the paper's effect size",
+                                    " (its interval excludes the paper's number, but not zero)"),
+                 "unresolved": ("cannot resolve", ""), "unmeasured": ("has not measured yet", "")}
 
 
-def _verdict(d: dict, effect: float) -> str:
+def _verdict(d: dict, effect: float) -> tuple[str, str]:
     if effect == 0.0:
         if d["lo"] > 0.0 or d["hi"] < 0.0:
-            return f"contradicted ({'better' if d['lo'] > 0 else 'worse'} here)"
+            return "contradicted", f"contradicted ({'better' if d['lo'] > 0 else 'worse'} here)"
         if -EQUIVALENCE_MARGIN <= d["lo"] and d["hi"] <= EQUIVALENCE_MARGIN:
-            return f"consistent (no effect: the interval lies within +-{EQUIVALENCE_MARGIN:.2f})"
-        return (f"not resolved (zero is inside the interval, but so are effects beyond "
-                f"+-{EQUIVALENCE_MARGIN:.2f})")
+            return "consistent", f"consistent (no effect: the interval lies within +-{EQUIVALENCE_MARGIN:.2f})"
+        return "unresolved", (f"not resolved (zero is inside the interval, but so are effects beyond "
+                              f"+-{EQUIVALENCE_MARGIN:.2f})")
     if d["lo"] > 0.0 or d["hi"] < 0.0:
-        return "confirmed" if (d["lo"] > 0.0) == (effect > 0.0) else "contradicted"
-    inside = d["lo"] <= effect <= d["hi"]
-    return "not resolved" + (" (the paper's effect is inside the interval)" if inside else
-                             " (the paper's effect is outside the interval)")
+        return ("confirmed", "confirmed") if (d["lo"] > 0.0) == (effect > 0.0) else ("contradicted", "contradicted")
+    if d["lo"] <= effect <= d["hi"]:
+        return "unresolved", "not resolved (the paper's effect is inside the interval)"
+    return "size_ruled_out", "not resolved (the paper's effect is outside the interval)"
 
 
 def _fmt(iv: dict | None, digits: int = 2, signed: bool = False) -> str:
@@ -872,7 +881,8 @@ def build_tables(ev: Evaluations) -> list[dict]:
             row = next(x for x in (t.ref,) + t.rows if x.label == c.row)
             d = difference(ev, row.key, t.ref.key, "rfs")
             claims.append({"text": c.text, "table": t.key, "row": c.row, "reference": t.ref.label,
-                           "paper_effect": c.effect, "ours": d, "verdict": verdict(d, c.effect)})
+                           "paper_effect": c.effect, "ours": d,
+                           **dict(zip(("verdict_kind", "verdict"), verdict(d, c.effect)))})
         out.append({"key": t.key, "title": t.title, "paper": t.paper, "reference": t.ref.label, "note": t.note,
                     "rows": rows, "claims": claims})
     return out
@@ -1181,21 +1191,14 @@ def render(tables, closed, fan, ev: Evaluations, settings: Settings, seeds: int,
 
 
 def verdict_summary(tables: list[dict]) -> str:
-    """One sentence per verdict: which claims the benchmark confirms, contradicts, cannot resolve."""
+    """One sentence per verdict kind: which claims the benchmark confirms, contradicts, cannot resolve."""
     groups: dict[str, list[str]] = {}
     for t in tables:
         for c in t["claims"]:
-            v = c["verdict"]
-            kind = ("confirms" if v.startswith("confirmed") else "contradicts" if v.startswith("contradicted")
-                    else "agrees there is no effect" if v.startswith("consistent") else
-                    "has not measured yet" if v.startswith("not measured") else
-                    "rules out the paper's effect size" if "outside the interval" in v else
-                    "cannot resolve")
-            groups.setdefault(kind, []).append(c["text"] + (" (1 seed so far)" if "at 1 seed" in v else ""))
-    order = ("confirms", "contradicts", "agrees there is no effect", "rules out the paper's effect size",
-             "cannot resolve", "has not measured yet")
-    after = {"rules out the paper's effect size": " (its interval excludes the paper's number, but not zero)"}
-    return " ".join(f"The benchmark **{k}**{after.get(k, '')}: " + "; ".join(groups[k]) + "." for k in order if k in groups)
+            one_seed = c["verdict_kind"] != "unmeasured" and c["ours"].get("seeds", 0) < 2
+            groups.setdefault(c["verdict_kind"], []).append(c["text"] + (" (1 seed so far)" if one_seed else ""))
+    return " ".join(f"The benchmark **{said}**{gloss}: " + "; ".join(groups[k]) + "."
+                    for k, (said, gloss) in VERDICT_KINDS.items() if k in groups)
 
 
 def main_rows_line(tables: list[dict]) -> str:

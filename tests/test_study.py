@@ -172,9 +172,9 @@ def test_a_null_claim_needs_an_equivalence_interval_and_levels_stay_in_their_ran
     m = study.EQUIVALENCE_MARGIN
     # zero inside a wide interval does not show "no effect"; an interval inside +-margin does; one that
     # excludes zero contradicts it
-    assert study._verdict({"lo": -0.5, "hi": 0.8}, 0.0).startswith("not resolved")
-    assert study._verdict({"lo": -m / 2, "hi": m / 2}, 0.0).startswith("consistent")
-    assert study._verdict({"lo": 0.01, "hi": 0.3}, 0.0).startswith("contradicted (better")
+    assert study._verdict({"lo": -0.5, "hi": 0.8}, 0.0)[1].startswith("not resolved")
+    assert study._verdict({"lo": -m / 2, "hi": m / 2}, 0.0)[1].startswith("consistent")
+    assert study._verdict({"lo": 0.01, "hi": 0.3}, 0.0)[1].startswith("contradicted (better")
     # two seeds far apart: the t interval of an accuracy reaches past [0, 1]; the level is truncated to it,
     # the same numbers as a difference are not
     rng = np.random.default_rng(0)
