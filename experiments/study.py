@@ -106,24 +106,38 @@ BASELINES = ("constant_velocity", "logged_future")     # scored on the frames of
 FANOUT_SCALES = (0.0, 1.0, 1.5, 3.0)
 
 
+def _generator_version() -> int:
+    from mindvla_jax.data.synthetic.generate import GENERATOR_VERSION
+
+    return GENERATOR_VERSION
+
+
+# Results written before their key held the generator's version were all made on version 3 (every model
+# evaluation among them records it): a result without the field is read as made on it.
+UNRECORDED_GENERATOR_VERSION = 3
+
+
 @dataclasses.dataclass(frozen=True)
 class Settings:
     """What every result depends on; a result made with other settings is stale and is redone. Bump
-    ``version`` when a task's meaning changes, or the synthetic generator's (its GENERATOR_VERSION, which every
-    evaluation records): results on other data must not be paired with these."""
+    ``version`` when a task's meaning changes. The synthetic generator's version is part of every key, so a
+    new world (every run trains and is scored on it, the closed loop drives in it) redoes the whole study
+    instead of pairing results on other data with these."""
 
     steps: int = 1000
     rl_steps: int = 100
     scenarios: int = 12
     fanout_frames: int = 24
     version: int = 1
+    generator_version: int = dataclasses.field(default_factory=_generator_version)
 
     def key(self, task: "Task") -> dict:
         """The settings ``task``'s result depends on: RL's step count only for the RL run and what reads it,
         so that changing it redoes the RL tasks and nothing else."""
-        if task.kind == "baselines":      # expert and constant velocity: no model in them
-            return {"version": self.version, "scenarios": self.scenarios}
-        k = {"version": self.version, "steps": self.steps}
+        if task.kind == "baselines":      # expert and constant velocity: no model in them, but the world
+            return {"version": self.version, "generator_version": self.generator_version,
+                    "scenarios": self.scenarios}
+        k = {"version": self.version, "generator_version": self.generator_version, "steps": self.steps}
         if task.kind == "rl" or task.name.split("/")[1] == RL:
             k["rl_steps"] = self.rl_steps
         if task.kind == "drive":
@@ -184,7 +198,7 @@ def load_result(task: Task, settings: Settings) -> dict | None:
         doc = json.loads(task.result.read_text())
     except (OSError, ValueError):
         return None
-    made = doc.get("settings") or {}
+    made = {"generator_version": UNRECORDED_GENERATOR_VERSION, **(doc.get("settings") or {})}
     # current when every setting the task depends on matches (a result may record more than it needs)
     return doc if all(made.get(k) == v for k, v in settings.key(task).items()) else None
 
@@ -336,10 +350,7 @@ def do_eval(task: Task, workdir: Path, settings: Settings) -> dict:
     doc = report.compute_metrics(inputs)
     point = {k: doc.get(k) for k in ("rfs", "gt_ade_3s", "gt_ade_5s", "matched_ade_3s", "matched_ade_5s", "bleu4",
                                      "rouge_l", "intent_acc", "num_frames", "num_rated")}
-    from mindvla_jax.data.synthetic.generate import GENERATOR_VERSION
-
     return {"workdir": str(wd), "ordering": ordering, "intent_source": ns.intent_source, "step": meta.get("step"),
-            "generator_version": GENERATOR_VERSION,
             "index": frame_index(frames, probes), "point": point, **encode_statistics(stats)}
 
 

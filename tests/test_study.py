@@ -200,3 +200,20 @@ def test_scheduler_runs_a_task_in_a_subprocess_records_it_and_skips_it_again(stu
     # other settings make the result stale: it is redone, not mixed in
     plan = subprocess.run(cmd[:-4] + ["--scenarios", "3", "--plan"], env=env, capture_output=True, text=True)
     assert "todo  drive/baselines" in plan.stdout, plan.stdout
+
+
+def test_a_result_from_another_generator_version_is_stale(study):
+    """A new synthetic world redoes every result: the generator's version is part of each task's key, and a
+    result written before the key held it counts as made on version 3 (the version all of those were made on)."""
+    train, drive = study.Task("train/vla/s0", "train"), study.Task("drive/baselines", "baselines")
+    now = study.Settings()
+    for task in (train, drive):
+        key = now.key(task)
+        assert key["generator_version"] == now.generator_version
+        study._write_json(task.result, {"task": task.name, "kind": task.kind, "settings": key})
+        assert study.load_result(task, now) is not None
+        assert study.load_result(task, study.Settings(generator_version=now.generator_version + 1)) is None
+        old = {k: v for k, v in key.items() if k != "generator_version"}
+        study._write_json(task.result, {"task": task.name, "kind": task.kind, "settings": old})
+        assert study.load_result(task, study.Settings(generator_version=3)) is not None
+        assert study.load_result(task, study.Settings(generator_version=4)) is None
