@@ -129,22 +129,30 @@ class Path:
         i1 = int(min(self.n, math.ceil(s_hi / STEP) + 1))
         if i1 - i0 < 2:
             i0, i1 = max(0, min(i0, self.n - 2)), max(2, min(i1, self.n))
-        # coarse search every 4th sample, then refine around the coarse minimum
+        # coarse search every 4th sample, then refine around the coarse minimum. The squared distances are
+        # formed per coordinate in place (dx^2 + dy^2, the same sums as a dot product over the last axis):
+        # the projections of the replayed road users are the largest array work of a rollout, and this
+        # halves their temporaries
+        px, py = points[:, 0:1], points[:, 1:2]
         seg = self.xy[i0:i1:4]
-        diff = points[:, None, :] - seg[None, :, :]
-        jc = np.argmin(np.einsum("nkc,nkc->nk", diff, diff), axis=1) * 4 + i0
-        off = np.arange(-4, 5)
-        cand = np.clip(jc[:, None] + off[None, :], i0, i1 - 1)
-        diff = points[:, None, :] - self.xy[cand]
-        j = cand[np.arange(len(points)), np.argmin(np.einsum("nkc,nkc->nk", diff, diff), axis=1)] - i0
-        seg = self.xy[i0:i1]
-        base = seg[j]
-        h = self.heading[i0 + j]
-        t = np.stack([np.cos(h), np.sin(h)], -1)
-        rel = points - base
-        along = np.einsum("nc,nc->n", rel, t)
-        s = np.clip((i0 + j) * STEP + along, 0.0, self.length)
-        d = np.einsum("nc,nc->n", rel, right_normal(h))
+        dx, dy = px - seg[:, 0], py - seg[:, 1]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        cand = (np.argmin(dx, axis=1) * 4 + i0)[:, None] + np.arange(-4, 5)
+        np.clip(cand, i0, i1 - 1, out=cand)
+        near = self.xy[cand]
+        dx, dy = px - near[..., 0], py - near[..., 1]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        j = cand[np.arange(len(points)), np.argmin(dx, axis=1)]
+        base = self.xy[j]
+        h = self.heading[j]
+        rx, ry = points[:, 0] - base[:, 0], points[:, 1] - base[:, 1]
+        s = np.clip(j * STEP + (rx * np.cos(h) + ry * np.sin(h)), 0.0, self.length)
+        rn = right_normal(h)
+        d = rx * rn[:, 0] + ry * rn[:, 1]
         return s, d
 
 
