@@ -70,7 +70,9 @@ class LaneShift:
         return self.d_from + (self.d_to - self.d_from) * 0.5 * (1.0 - math.cos(math.pi * u))
 
     def d_array(self, s: np.ndarray) -> np.ndarray:
-        u = np.clip((s - self.s_start) / self.length, 0.0, 1.0)
+        # maximum/minimum rather than np.clip: the same values, without np.clip's dispatch (a planner step
+        # calls this for every vehicle it sees)
+        u = np.minimum(np.maximum((s - self.s_start) / self.length, 0.0), 1.0)
         return self.d_from + (self.d_to - self.d_from) * 0.5 * (1.0 - np.cos(np.pi * u))
 
     def slope(self, s: float) -> float:

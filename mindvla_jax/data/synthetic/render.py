@@ -98,6 +98,11 @@ class CameraRig:
         self._ground = np.isfinite(self.t_ground)                       # [C, hs, ws] rays that hit the ground
         self._ground_fog = [np.clip((self.t_ground[ci][self._ground[ci]] - 45.0) / 120.0, 0.0, 0.55)[:, None]
                             for ci in range(len(self.cameras))]
+        # per frame only the ground texture under the rays changes: the rays' ground points and their fog
+        # weights (kept, sky) are gathered once here
+        self._ground_pts = [self.ground_v[ci][self._ground[ci]] for ci in range(len(self.cameras))]
+        self._ground_keep = [1 - f for f in self._ground_fog]
+        self._ground_sky = [SKY_HORIZON * f for f in self._ground_fog]
 
     def calibrations(self) -> list[CameraCalibration]:
         out = []
@@ -120,10 +125,10 @@ class CameraRig:
         images, visible, faces = [], {}, {}
         for ci, cam in enumerate(self.cameras):
             colour = self.sky[ci].copy()
-            g = self.ground_v[ci][self._ground[ci]]
+            g = self._ground_pts[ci]
             gw = np.stack([x + c * g[:, 0] - s * g[:, 1], y + s * g[:, 0] + c * g[:, 1]], -1)
-            f = self._ground_fog[ci]
-            colour[self._ground[ci]] = texture.lookup(gw).astype(np.float32) * (1 - f) + SKY_HORIZON * f
+            colour[self._ground[ci]] = texture.lookup(gw).astype(np.float32) * self._ground_keep[ci] + \
+                self._ground_sky[ci]
             depth = self.t_ground[ci].copy()
             owner = np.full(depth.shape, -1, np.int64)
             front = np.zeros(depth.shape, bool)

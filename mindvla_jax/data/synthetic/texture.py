@@ -42,17 +42,24 @@ class GroundTexture:
         reps = (self.h // 64 + 1, self.w // 64 + 1, 1)
         tex += np.tile(noise, reps)[: self.h, : self.w]
         self.texels = np.clip(tex, 0, 255).astype(np.uint8)
+        # the texels with a one-texel grass border, flattened: a lookup clips its indices into the border
+        # instead of masking the points outside (the same colours, one gather per camera and frame)
+        pad = np.empty((self.h + 2, self.w + 2, 3), np.uint8)
+        pad[...] = GRASS
+        pad[1:-1, 1:-1] = self.texels
+        self._flat = pad.reshape(-1, 3)
         del self._draw
 
     def lookup(self, xy: np.ndarray) -> np.ndarray:
         """Colours [..., 3] (uint8) of world points ``xy [..., 2]``; grass outside the painted area."""
         c = np.floor((xy[..., 0] - self.x0) / RES).astype(np.int64)
         r = np.floor((xy[..., 1] - self.y0) / RES).astype(np.int64)
-        inside = (c >= 0) & (c < self.w) & (r >= 0) & (r < self.h)
-        out = np.empty(xy.shape[:-1] + (3,), np.uint8)
-        out[...] = GRASS
-        out[inside] = self.texels[r[inside], c[inside]]
-        return out
+        np.clip(c, -1, self.w, out=c)
+        np.clip(r, -1, self.h, out=r)
+        r += 1
+        r *= self.w + 2
+        r += c + 1
+        return self._flat[r]
 
     # ------------------------------------------------------------------------------------------------ painting
 
