@@ -133,7 +133,7 @@ class CameraRig:
             owner = np.full(depth.shape, -1, np.int64)
             front = np.zeros(depth.shape, bool)
             self._boxes(self.rot[ci], MOUNT, self.dirs[ci], vb, sun, colour, depth, owner, front)
-            img = colour.reshape(self.h, self.ss, self.w, self.ss, 3).mean((1, 3))
+            img = self._downsample(colour)
             if nav and (cam == "FRONT" or ("FRONT" not in self.cameras and ci == 0)):
                 m = self._nav[nav]
                 img[m[0]] = 20.0
@@ -153,6 +153,16 @@ class CameraRig:
         visible["faces"] = faces
         visible["nav"] = bool(nav)
         return np.stack(images), visible
+
+    def _downsample(self, colour: np.ndarray) -> np.ndarray:
+        """The mean of each ``ss x ss`` block of the supersampled ``colour [hs, ws, 3]`` (float32).
+
+        At 2x (the default) the four samples are added in the order ``np.mean`` adds them (row by row,
+        left to right, then one division), which gives the same float32 values at a fifth of the cost."""
+        blocks = colour.reshape(self.h, self.ss, self.w, self.ss, 3)
+        if self.ss != 2:
+            return blocks.mean((1, 3))
+        return (((blocks[:, 0, :, 0] + blocks[:, 0, :, 1]) + blocks[:, 1, :, 0]) + blocks[:, 1, :, 1]) / np.float32(4)
 
     def solo_pixels(self, boxes: Boxes, i: int, pose: tuple[float, float, float]) -> float:
         """Pixels box ``i`` of ``boxes`` would cover in the camera that sees most of it if it were the only
