@@ -581,13 +581,21 @@ def test_a_synthetic_cache_from_another_generator_or_rig_is_regenerated(tmp_path
     assert _stale(tcfg, path, "val") == "once"
     path.parent.mkdir()
     good = {"generator_version": GENERATOR_VERSION, "seed": tcfg.synth_seed, "cameras": list(default_cameras(tk.num_views)),
-            "image_size": list(tk.image_size), "sequences": tcfg.synth_eval_sequences}
+            "image_size": list(tk.image_size), "sequences": tcfg.synth_eval_sequences, "frames_per_sequence": 100,
+            "rated_every": 10}
     path.write_text(json.dumps(good))
     assert _stale(tcfg, path, "val") is None
     for key, old in (("generator_version", GENERATOR_VERSION - 1), ("cameras", ["FRONT"]), ("image_size", [48, 64]),
-                     ("sequences", 6), ("seed", 3)):
+                     ("sequences", 6), ("seed", 3), ("frames_per_sequence", 50), ("rated_every", 5)):
         path.write_text(json.dumps({**good, key: old}))
         assert key in _stale(tcfg, path, "val")
+    # a config that leaves the count to the generator wants the split's default count: a val cache written
+    # when the default was 288 sequences is regenerated at 480
+    from mindvla_jax.data.synthetic.generate import DEFAULT_SEQUENCES
+    path.write_text(json.dumps({**good, "sequences": 288}))
+    assert "sequences" in _stale(tcfg.replace(synth_eval_sequences=0), path, "val")
+    path.write_text(json.dumps({**good, "sequences": DEFAULT_SEQUENCES["val"]}))
+    assert _stale(tcfg.replace(synth_eval_sequences=0), path, "val") is None
     # another training seed trains on the same world; only synth_seed asks for another one
     path.write_text(json.dumps(good))
     assert _stale(tcfg.replace(seed=2), path, "val") is None

@@ -46,7 +46,7 @@ class TrainConfig:
     data_dir: str = ""                # TFRecord shards (wod) or the synthetic cache (synthetic, if cache_dir empty)
     cache_dir: str = ""               # synthetic: generated here on first use
     synth_sequences: int = 0          # synthetic: train sequences to generate (0 = generator default)
-    synth_eval_sequences: int = 0     # synthetic: eval-split sequences to generate (0 = generator default, 288)
+    synth_eval_sequences: int = 0     # synthetic: eval-split sequences to generate (0 = generator default, 480 for val)
     synth_seed: int = 0               # synthetic: the world's seed (which sequences exist); `seed` is the training's
     eval_split: str = "val"
     frame_step_s: float = 0.5         # seconds between the frames a stream reads (training and evaluation)
@@ -258,7 +258,7 @@ def _synth_tiny() -> TrainConfig:
     # The main job's budget (20 minutes from a fresh clone, docs/training.md "Main job budget"): 8 cameras
     # cost 1.26x a step and the two intent vocabularies 1.17x more (0.415 s/step), so 1000 steps (1500 ran
     # 20.3 min before issue 15, 1400 ran 22.1 min after it); the val split it generates and evaluates is 48
-    # sequences (of the benchmark's 288), streamed only where a frame is rated (480 RFS frames, one stream in
+    # sequences (of the benchmark's 480), streamed only where a frame is rated (480 RFS frames, one stream in
     # ten at 1 s).
     return TrainConfig(name="synth-tiny", model="synth-tiny", data="synthetic", cache_dir="data_cache/synth-tiny",
                        batch_size=8, window=2, frame_step_s=1.0, steps=1000, lr=1e-3, warmup_steps=100,

@@ -67,11 +67,17 @@ def _generate_stale(tcfg: TrainConfig, root: Path, splits) -> None:
 
 def _stale(tcfg: TrainConfig, stats_path: Path, split: str) -> str | None:
     """Why the cached split must be (re)generated, or None when it matches what this run asks for: the
-    generator version, the seed, the model's cameras and image size, and the sequence count when set."""
+    generator version, the seed, the model's cameras and image size, the sequence count (the config's, or the
+    generator's default for the split when it is 0), and the split's sequence length and rating stride.
+
+    Why the last three: they are generator defaults that can change without the world changing (the val
+    default grew from 288 to 480 sequences), and a cache written under the old default must not pass for
+    the new one."""
     import json
 
     from mindvla_jax.data.pipeline import default_cameras
-    from mindvla_jax.data.synthetic.generate import GENERATOR_VERSION
+    from mindvla_jax.data.synthetic.generate import (DEFAULT_FRAMES, DEFAULT_RATED_EVERY, DEFAULT_SEQUENCES,
+                                                      GENERATOR_VERSION)
 
     if not stats_path.is_file():
         return "once"
@@ -83,8 +89,9 @@ def _stale(tcfg: TrainConfig, stats_path: Path, split: str) -> str | None:
     want = {"generator_version": GENERATOR_VERSION, "seed": tcfg.synth_seed,
             "cameras": list(default_cameras(tk.num_views)), "image_size": list(tk.image_size)}
     n = tcfg.synth_sequences if split == "train" else tcfg.synth_eval_sequences
-    if n:
-        want["sequences"] = n
+    want["sequences"] = n or DEFAULT_SEQUENCES[split]
+    want["frames_per_sequence"] = DEFAULT_FRAMES[split]
+    want["rated_every"] = DEFAULT_RATED_EVERY[split]
     for k, v in want.items():
         if st.get(k) != v:
             return f"the cache has {k} {st.get(k)!r}, this run needs {v!r}: regenerating"

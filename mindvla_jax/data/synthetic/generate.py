@@ -34,10 +34,14 @@ ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
 # whole sequences). Val and test are many shorter sequences: the unit of the bootstrap is the sequence and
 # nearly all of the variance is between sequences (rating every 4th instead of every 8th frame left the
 # half-widths unchanged), so an interval shrinks with the number of sequences, not with rated frames.
+# 480 (80 per cluster) is the count at which both of two independently seeded val splits meet the power
+# targets, the paired half-width of constant velocity against itself 10 % faster included (0.047-0.048 <=
+# 0.05; 288 gave 0.061-0.065). Shorter sequences are no way around it: 50-frame ones, rated every 5th, had a
+# 1.4x wider paired interval per sequence and lost nine tenths of the memory-probe frames.
 # Bumped whenever the world, the raters or the probes change what a seed generates, so that a cache written
 # by an older generator is regenerated rather than silently trained on (mindvla_jax.train.data).
 GENERATOR_VERSION = 3
-DEFAULT_SEQUENCES = {"train": 24, "val": 288, "test": 288}
+DEFAULT_SEQUENCES = {"train": 24, "val": 480, "test": 480}
 DEFAULT_FRAMES = {"train": 200, "val": 100, "test": 100}
 DEFAULT_RATED_EVERY = {"train": 10, "val": 10, "test": 10}
 
