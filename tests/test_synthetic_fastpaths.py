@@ -85,3 +85,22 @@ def test_lane_offset_array_equals_the_clipped_blend(s_start, d_from, d_to, lengt
     s = np.linspace(s_start - 2 * length, s_start + 2 * length, 41)
     u = np.clip((s - s_start) / length, 0.0, 1.0)
     assert np.array_equal(sh.d_array(s), d_from + (d_to - d_from) * 0.5 * (1.0 - np.cos(np.pi * u)))
+
+
+def test_box_occupancy_memo_answers_as_the_direct_test_and_a_reduced_snapshot_asks_afresh():
+    from mindvla_jax.data.synthetic.planner import Snapshot, _box_occupied, _box_occupied_now
+
+    it = _SC.world.intersections[0]
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        n = int(rng.integers(0, 7))
+        xy = it.centre + rng.uniform(-2.5, 2.5, (n, 2)) * it.half_size
+        snap = Snapshot(0.0, np.arange(n), xy, rng.uniform(-3.2, 3.2, n), rng.uniform(0, 12, n), np.full(n, 4.5),
+                        np.full(n, 1.9), rng.random(n) < 0.5, np.zeros((0, 2)), np.zeros((0, 2)))
+        for by_cross in (True, False, True):          # the repeat is answered from the memo
+            assert _box_occupied(it, snap, by_cross) == _box_occupied_now(it, snap, by_cross)
+        for vid in range(n):                          # without a vehicle, the memo must not answer for it
+            less = snap.without(vid)
+            assert less.occupied == {} and snap.occupied
+            for by_cross in (True, False):
+                assert _box_occupied(it, less, by_cross) == _box_occupied_now(it, less, by_cross)

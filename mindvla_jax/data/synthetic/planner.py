@@ -99,12 +99,13 @@ class Snapshot:
     veh_cross: np.ndarray     # [N] bool: cross traffic (for box occupancy)
     ped_xy: np.ndarray        # [M, 2]
     ped_vel: np.ndarray       # [M, 2]
+    occupied: dict = field(default_factory=dict, repr=False, compare=False)   # _box_occupied's memo
 
     def without(self, vid: int) -> "Snapshot":
         keep = self.veh_id != vid
         return replace(self, veh_id=self.veh_id[keep], veh_xy=self.veh_xy[keep], veh_yaw=self.veh_yaw[keep],
                        veh_v=self.veh_v[keep], veh_len=self.veh_len[keep], veh_wid=self.veh_wid[keep],
-                       veh_cross=self.veh_cross[keep])
+                       veh_cross=self.veh_cross[keep], occupied={})
 
 
 @dataclass
@@ -223,16 +224,19 @@ def preview_brake(route: Route, s: float, front: float, v: float, p: DriverParam
     if i0 >= route.path.n or (i0 >= 0 and route.preview_floor(p, span)[i0] >= v - 1e-3):
         return 0.0, "free"
     caps = route.caps(p)
-    idx = np.arange(i0, min(route.path.n, i0 + span), 4)
+    i1 = min(route.path.n, i0 + span)
+    idx = np.arange(i0, i1, 4)
     if len(idx) == 0:
         return 0.0, "free"
-    c = caps[idx]
+    c = caps[i0:i1:4]                     # == caps[idx], as a view
     below = c < v - 1e-3
+    pos = None
     for g0, g1, d_act in route.gates:
         if s + front < g0 - d_act:
-            pos = idx * STEP
+            if pos is None:
+                pos = idx * STEP
             below &= ~((pos >= g0) & (pos <= g1))
-    if not np.any(below):
+    if not below.any():
         return 0.0, "free"
     dist = np.maximum(idx[below] * STEP - s - front, 0.3)
     need = (c[below] ** 2 - v * v) / (2.0 * dist)
@@ -244,7 +248,16 @@ def preview_brake(route: Route, s: float, front: float, v: float, p: DriverParam
 
 
 def _box_occupied(it: Intersection, snap: Snapshot, by_cross: bool) -> bool:
-    """Whether a vehicle of the other movement (cross traffic or not) is inside ``it``'s box."""
+    """Whether a vehicle of the other movement (cross traffic or not) is inside ``it``'s box (memoised on
+    the snapshot: the replayed rollouts of a frame all ask it of the same shared snapshots)."""
+    key = (it.index, by_cross)
+    hit = snap.occupied.get(key)
+    if hit is None:
+        hit = snap.occupied[key] = _box_occupied_now(it, snap, by_cross)
+    return hit
+
+
+def _box_occupied_now(it: Intersection, snap: Snapshot, by_cross: bool) -> bool:
     sel = snap.veh_cross == by_cross
     if not np.any(sel):
         return False
@@ -327,9 +340,15 @@ def longitudinal(st: MoverState, route: Route, front: float, t: float, snap: Sna
 
     if "vehicles" not in ignore and len(seen.veh):
         sj, dj = seen.veh[:, 0], seen.veh[:, 1]
-        lat = np.minimum(np.abs(dj - st.shift.d_array(sj)), np.abs(dj - d_to))
-        for j in np.nonzero((sj > st.s) & (sj < st.s + 90.0) & (lat < CORRIDOR) & (np.abs(dj - d_now) < 8.0))[0]:
-            consider(idm_interaction(v, sj[j] - seen.veh[j, 3] / 2 - s_front, seen.veh[j, 2], p.s0, p), "vehicle")
+        # ahead within 90 m and near the current offset first; the corridor test (the lane offset at each
+        # vehicle) only for those, in the same order
+        near = np.flatnonzero((sj > st.s) & (sj < st.s + 90.0) & (np.abs(dj - d_now) < 8.0))
+        if len(near):
+            sn, dn = sj[near], dj[near]
+            lat = np.minimum(np.abs(dn - st.shift.d_array(sn)), np.abs(dn - d_to))
+            for j in near[lat < CORRIDOR]:
+                consider(idm_interaction(v, sj[j] - seen.veh[j, 3] / 2 - s_front, seen.veh[j, 2], p.s0, p),
+                         "vehicle")
     for s_stop, it, cross in route.stops:
         if "lights" in ignore:
             break
