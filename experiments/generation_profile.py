@@ -2,7 +2,8 @@
 
     python experiments/generation_profile.py [--sequences 3] [--cameras FRONT ...] [--image-size 32x48]
 
-Issue 14 asks for the 288-sequence val split in at most 10 minutes of this machine; it takes ~13. This prints
+Issue 14 asks for the default val split (480 sequences, 8 cameras) in at most 10 minutes of this machine; it
+takes 10:00 after the exact speed-ups (docs/synthetic.md, "Split sizes and power"). This prints
 the share of one sequence's time spent in each stage of ``generate_sequence`` (cumulative time of the stage's
 entry function over the profiled total), so a speed-up can aim at the largest one. The stages do not nest in
 one another, except that the rollouts of several stages all run ``planner.ego_step``, which is printed as a
