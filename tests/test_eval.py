@@ -154,9 +154,13 @@ def _write_data(root):
     val[2] = dataclasses.replace(val[2], intent=0)
     wod.write_shard(root / "val" / "val.tfrecord-00000-of-00001", val)
     light = (("What color is the traffic light?", "<|intent_straight|> green light."),)   # a second question type
-    write_labels(root / "val" / "labels.jsonl", {"valA-000": FrameLabels(cluster="cruise", qa=light),
-                                                  "valA-001": FrameLabels(cluster="cruise"),
-                                                  "valB-001": FrameLabels(cluster="merge", qa=light)})
+    # every val frame carries a turn-left alternative future (the fan-out's ground truth under "left")
+    left = {"turning_left": np.stack([np.linspace(0.5, 10.0, 20), np.linspace(0.0, 4.0, 20) ** 1.5 / 2], -1)}
+    sidecar = {f.name: FrameLabels(alternatives=left) for f in val}
+    sidecar.update({"valA-000": FrameLabels(cluster="cruise", qa=light, alternatives=left),
+                    "valA-001": FrameLabels(cluster="cruise", alternatives=left),
+                    "valB-001": FrameLabels(cluster="merge", qa=light, alternatives=left)})
+    write_labels(root / "val" / "labels.jsonl", sidecar)
     test = make_sequence("teA", 5, 0.25, start=5.0, with_future=False) + \
         make_sequence("teB", 3, 0.25, start=70.0, with_future=False)
     wod.write_shard(root / "test" / "test.tfrecord-00000-of-00002", test[:4])
@@ -255,9 +259,22 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
             np.testing.assert_allclose(z["trajectory"][:, 0], np.broadcast_to(z["trajectory"][-1:, 0],
                                                                              z["trajectory"][:, 0].shape), atol=1e-4)
             assert np.abs(z["trajectory"][0, 1] - z["trajectory"][1, 1]).max() > 1e-5
+            gt = z["ground_truth"]
+            assert gt.shape == (len(classes), 2, 20, 2)
+            if vocab == "wod":       # the logged future under the frame's class, the alternative under "left"
+                for f, lab in enumerate(z["label"]):
+                    assert np.isfinite(gt[WOD_INTENTS.index("left"), f]).all()
+                    assert lab < 0 or np.allclose(gt[lab, f], z["future_xy"][f], atol=1e-5) or lab == 1
         assert (fan / f"fanout_{vocab}.png").stat().st_size > 20_000
     doc = json.loads((fan / "fanout.json").read_text())
     wod = doc["vocabularies"]["wod"]
+    truth = wod["ground_truth"]
+    assert truth["futures"] >= 2 and truth["per_class"]["left"] == 2
+    assert {"ade_m", "gain_m", "match"} <= set(truth["scales"]["1.5"])
+    # at s = 0 every plan is the unconditional one: no gain, and the match rate is the chance rate
+    assert truth["scales"]["0"]["gain_m"]["value"] == pytest.approx(0.0, abs=1e-3)
+    if truth["frames_with_alternatives"]:
+        assert truth["scales"]["0"]["match"]["value"] == pytest.approx(truth["chance_match"])
     assert wod["chance"] == pytest.approx(1 / 3) and set(wod["scales"]) == {"0", "1.5"}
     assert {"value", "lo", "hi"} <= set(wod["scales"]["1.5"]["adherence"]) and len(doc["frames"]) == 2
     assert fanout_cmd.cli(["--workdir", str(work), "--frames", "probe:nothing", "--out", str(fan)]) == 2

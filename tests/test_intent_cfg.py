@@ -251,3 +251,46 @@ def test_prototype_rows_condition_the_action_and_are_never_trained(setup):
     assert float(jnp.abs(after[1] - base[1]).max()) > 1e-4            # row 1 follows its prototype
     grads = jax.grad(lambda p: M.frame_loss(p, cfg, batch, mem, "vqa_first", jax.random.PRNGKey(3))[0])(params)
     assert float(jnp.abs(grads["action"]["prototype_in"]["kernel"]).sum()) > 0
+
+
+def _straight(speed, lateral=0.0):
+    t = np.arange(1, 21)[:, None] / 4.0
+    return np.concatenate([speed * t, lateral * t], -1)
+
+
+def test_fanout_ground_truth_takes_the_logged_future_for_the_own_class_and_alternatives_for_the_others():
+    from mindvla_jax.commands.fanout import ground_truth_futures
+
+    logged, left, lane = _straight(8.0), _straight(6.0, 2.0), _straight(8.0, 0.5)
+    alts = [{"turning_left": left, "lane_change_left": lane}, {}, {"turning_right": left}]
+    label20 = np.array([MINDLABEL_INTENTS.index("following"), -1, MINDLABEL_INTENTS.index("turning_right")])
+    gt = ground_truth_futures("mindlabel", 20, np.stack([logged] * 3), np.array([True, True, False]), label20, alts)
+    has = np.isfinite(gt).all((-2, -1))
+    assert has[:, 0].sum() == 3 and np.array_equal(gt[MINDLABEL_INTENTS.index("following"), 0], logged)
+    assert np.array_equal(gt[MINDLABEL_INTENTS.index("turning_left"), 0], left)
+    assert not has[:, 1].any()                       # no class and no alternative: nothing to measure against
+    # an alternative under the frame's own class is not its ground truth (the logged one is, when present)
+    assert not has[:, 2].any()
+    # WOD reads the turn alternatives only, and the logged future under the WOD class
+    wod = ground_truth_futures("wod", 3, np.stack([logged] * 3), np.array([True, True, True]), np.array([0, -1, 2]),
+                               alts)
+    assert np.isfinite(wod).all((-2, -1)).sum(0).tolist() == [2, 0, 1]
+    assert np.array_equal(wod[WOD_INTENTS.index("left"), 0], left) and np.array_equal(wod[2, 2], logged)
+
+
+def test_fanout_ground_truth_scores_a_perfect_a_swapped_and_an_intent_blind_fanout():
+    from mindvla_jax.commands.fanout import ground_truth_scores
+
+    futures = np.stack([_straight(8.0), _straight(6.0, 2.0), _straight(6.0, -2.0)])      # [I=3, 20, 2]
+    gt = np.repeat(futures[:, None], 2, 1)                                              # 2 frames
+    gt[2, 1] = np.nan                                                                   # frame 1: 2 futures
+    uncond = _straight(7.0)
+    perfect = np.concatenate([futures, uncond[None]])[:, None, None].repeat(2, 2)       # [I+1, S=1, F=2, 20, 2]
+    sc = ground_truth_scores(perfect, gt)
+    assert np.allclose(sc["ade"], 0.0) and np.allclose(sc["match"], 1.0) and (sc["gain"] > 0).all()
+    assert sc["chance"].tolist() == [1 / 3, 1 / 2] and sc["futures"].tolist() == [3, 2]
+    swapped = perfect[[1, 0, 2, 3]]
+    assert np.allclose(ground_truth_scores(swapped, gt)["match"], [1 / 3, 0.0])
+    blind = np.repeat(uncond[None, None, None], 4, 0).repeat(2, 2)                      # every intent plans alike
+    sb = ground_truth_scores(blind, gt)
+    assert np.allclose(sb["gain"], 0.0) and np.allclose(sb["match"], sb["chance"])

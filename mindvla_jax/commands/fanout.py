@@ -16,10 +16,16 @@ differ only by their condition. Writes into ``--out`` (default ``W/fanout/<split
 * ``fanout.json``: per vocabulary and scale, the adherence (the planned trajectory's class, by the same
   trajectory labeller as the ``trajectory`` source, equals the requested one) per intent and overall with
   a 95 % bootstrap interval over the frames' sequences, chance (1 / classes), and the spread (mean pairwise
-  distance of the intents' end points);
+  distance of the intents' end points); and ``ground_truth``: the plans against the futures the logged
+  driver drives under each intent where the data holds one (the logged future under the frame's own class,
+  the synthetic world's ``alternatives`` under the others; :func:`ground_truth_futures`): per scale the ADE
+  of each intent's plan to its own future, the gain over the unconditional plan, and the nearest-future
+  match rate against its chance, plus how often the trajectory labeller gives those futures their own class
+  (the ceiling of adherence). Also in the npz files: ``ground_truth`` [I, F, 20, 2], NaN where none;
 * ``fanout_wod.png`` / ``fanout_mindlabel.png``: the first frame's front camera, a BEV of every intent at
-  the paper's scale (1.5), and one panel per intent with its plan at every scale, over the road around the
-  ego where the data has one (the synthetic world's ``roads.jsonl``).
+  the paper's scale (1.5), and one panel per intent with its plan at every scale (and that intent's future
+  where the data holds one), over the road around the ego where the data has one (the synthetic world's
+  ``roads.jsonl``).
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import numpy as np
 from mindvla_jax import evaluation
 from mindvla_jax.commands.eval import add_bootstrap_args
 from mindvla_jax.data.prompt import wod_intent_to_class
-from mindvla_jax.intents import VOCABULARIES, mindlabel_from_trajectory
+from mindvla_jax.intents import MINDLABEL_INTENTS, VOCABULARIES, WOD_INTENTS, mindlabel_from_trajectory
 from mindvla_jax.metrics.bev import plot_road
 from mindvla_jax.model import action as act
 from mindvla_jax.model.sampling import FANOUT_ORDERINGS
@@ -96,6 +102,98 @@ def adherence(vocabulary: str, traj: np.ndarray, scales, init_speed, sequence_id
     return out
 
 
+# WOD's classes that a MindLabel alternative future is a ground truth for: the junction's other turn options
+# (lane changes, stops and u-turns are no WOD intent)
+WOD_FROM_ALTERNATIVE = {"turning_left": WOD_INTENTS.index("left"), "turning_right": WOD_INTENTS.index("right")}
+
+
+def ground_truth_futures(vocabulary: str, n_classes: int, future_xy, has_future, label, alternatives) -> np.ndarray:
+    """``[I, F, 20, 2]``: per class of ``vocabulary`` and frame, the future the logged driver drives under that
+    class where the data holds one, NaN elsewhere -- the ground truth a fan-out is measured against.
+
+    The frame's own class (``label``, -1 none) gets the logged future; the other classes get the synthetic
+    world's alternative futures (``labels.jsonl`` ``alternatives``: the logged driver's planner restarted from
+    the frame's state under another MindLabel intent, :mod:`mindvla_jax.data.synthetic.alternatives`), which
+    WOD's vocabulary reads through :data:`WOD_FROM_ALTERNATIVE`. Why: adherence asks only whether a plan *looks
+    like* its class to a trajectory labeller; the ground truth asks whether it is the future that intent leads
+    to on this road, and it needs no labeller."""
+    frames = len(label)
+    gt = np.full((n_classes, frames, 20, 2), np.nan)
+    for f in range(frames):
+        own = int(label[f])
+        for name, wp in (alternatives[f] or {}).items():
+            c = MINDLABEL_INTENTS.index(name) if vocabulary == "mindlabel" else WOD_FROM_ALTERNATIVE.get(name, -1)
+            if 0 <= c < n_classes and c != own:
+                gt[c, f] = np.asarray(wp, np.float64)
+        if 0 <= own < n_classes and bool(has_future[f]):
+            gt[own, f] = np.asarray(future_xy[f], np.float64)
+    return gt
+
+
+def ground_truth_scores(traj: np.ndarray, gt: np.ndarray) -> dict:
+    """Per-frame scores of a fan-out ``traj`` [I + 1, S, F, 20, 2] (unconditional last) against its ground
+    truth ``gt`` [I, F, 20, 2] (NaN where a class has none), averaged over the classes a frame has:
+
+    * ``ade`` [S, F]: the ADE (m) of the plan of class c to the future of class c;
+    * ``gain`` [S, F]: the unconditional plan's ADE to those futures minus it (m; > 0: conditioning on the
+      intent moved the plan toward the future of that intent);
+    * ``match`` [S, F]: whether the plan of class c is nearer (ADE) to the future of c than to every other
+      future of the frame (frames with >= 2 futures; at s = 0 every plan is the unconditional one, so exactly
+      one class matches: the chance rate);
+    * ``chance`` [F]: 1 / the number of the frame's futures, the match rate of plans that ignore the intent.
+
+    NaN where a frame has no future (``match``, ``chance``: fewer than 2)."""
+    has = np.isfinite(gt).all((-2, -1))                                          # [I, F]
+    plans = traj[:-1]                                                            # [I, S, F, 20, 2]
+    g = np.nan_to_num(gt)
+    ade = np.linalg.norm(plans - g[:, None], axis=-1).mean(-1)                   # [I, S, F]
+    un = np.linalg.norm(traj[-1][None] - g[:, None], axis=-1).mean(-1)          # [I, S, F]
+    # cross[i, j, s, f]: ADE of the plan of class i to the future of class j
+    cross = np.linalg.norm(plans[:, None] - g[None, :, None], axis=-1).mean(-1)  # [I, J, S, F]
+    cross = np.where(has[None, :, None, :], cross, np.inf)
+    nearest = cross.argmin(1) == np.arange(plans.shape[0])[:, None, None]        # [I, S, F]
+    k = has.sum(0)                                                               # [F]
+    w = has[:, None, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = lambda x: np.where(k > 0, (x * w).sum(0) / k, np.nan)
+        match = np.where(k >= 2, (nearest * w).sum(0) / k, np.nan)
+        chance = np.where(k >= 2, 1.0 / k, np.nan)
+    return {"ade": mean(ade), "gain": mean(un - ade), "match": match, "chance": chance, "futures": k}
+
+
+def ground_truth(vocabulary: str, traj: np.ndarray, gt: np.ndarray, scales, init_speed, sequence_ids, clusters,
+                 replicates: int, seed: int) -> dict:
+    """:func:`ground_truth_scores` per scale with 95 % bootstrap intervals over the frames' sequences, and the
+    trajectory labeller's agreement with the ground truth's own classes (``labeller_on_gt``: the ceiling of
+    :func:`adherence` that the labeller alone sets, whatever the model)."""
+    from mindvla_jax.metrics.bootstrap import Resampler, interval
+
+    sc = ground_truth_scores(traj, gt)
+    k = sc["futures"]
+    classes = VOCABULARIES[vocabulary][:gt.shape[0]]
+    out = {"frames": int((k > 0).sum()), "frames_with_alternatives": int((k >= 2).sum()), "futures": int(k.sum()),
+           "per_class": {c: int(np.isfinite(gt[i]).all((-2, -1)).sum()) for i, c in enumerate(classes)},
+           "scales": {}}
+    if not k.any():
+        return out
+    res = Resampler.make(np.asarray(sequence_ids), np.asarray(clusters, dtype=object), replicates, seed)
+    has = np.isfinite(gt).all((-2, -1))
+    lab = trajectory_labels(vocabulary, np.nan_to_num(gt), init_speed) == np.arange(gt.shape[0])[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        agree = np.where(k > 0, (lab & has).sum(0) / np.maximum(k, 1), 0.0)
+    out["labeller_on_gt"] = interval(*res.mean(agree, k > 0))
+    multi = k >= 2
+    if multi.any():
+        out["chance_match"] = float(np.nanmean(sc["chance"]))
+    for s in range(traj.shape[1]):
+        got = res.means({"ade": (np.nan_to_num(sc["ade"][s]), k > 0), "gain": (np.nan_to_num(sc["gain"][s]), k > 0),
+                         "match": (np.nan_to_num(sc["match"][s]), multi)})
+        out["scales"][f"{float(scales[s]):g}"] = {
+            "ade_m": interval(*got["ade"]), "gain_m": interval(*got["gain"]),
+            "match": interval(*got["match"]) if multi.any() else None}
+    return out
+
+
 def _fit(ax, arrays, margin: float = 6.0, min_span: float = 30.0) -> None:
     """Limit a BEV axis to the plans (plus margin, at least ``min_span`` m across, and 10 m behind the ego for
     the start of the past), so that the road lines, which run far beyond them, do not shrink the plans to a
@@ -108,7 +206,8 @@ def _fit(ax, arrays, margin: float = 6.0, min_span: float = 30.0) -> None:
     ax.set_xlim(hi[1], lo[1])        # inverted: left of the ego on the left
 
 
-def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, intents: list[str]) -> None:
+def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, intents: list[str],
+         truth: np.ndarray | None = None) -> None:
     """The paper-style figure of one frame: front camera, BEV of every intent at s = 1.5, one panel per
     intent with its plan at every scale. ``traj`` [I + 1, S, 20, 2] (unconditional last)."""
     import matplotlib
@@ -169,9 +268,18 @@ def draw(path: Path, vocabulary: str, traj: np.ndarray, scales, frame: dict, int
             ax.plot(np.r_[0.0, t[:, 1]], np.r_[0.0, t[:, 0]], ls=styles[s % 4], color="tab:blue", lw=1.2,
                     label=f"s = {float(scales[s]):g}")
         if future is not None:
-            ax.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="black", lw=1.5, label="GT")
-        bev_axes(ax, name)
-        _fit(ax, [traj[i], future])
+            ax.plot(np.r_[0.0, future[:, 1]], np.r_[0.0, future[:, 0]], color="black", lw=1.5, label="logged future")
+        own = truth[i] if truth is not None and i < len(truth) and np.isfinite(truth[i]).all() else None
+        tag = ""
+        if own is not None and future is not None and np.allclose(own, future):
+            tag = " (GT: the logged future)"
+        elif own is not None:
+            ax.plot(np.r_[0.0, own[:, 1]], np.r_[0.0, own[:, 0]], color="tab:red", lw=1.5, ls="--",
+                    label="this intent's future (GT)")
+            ax.legend(fontsize=5)
+            tag = " (GT: red)"
+        bev_axes(ax, name + tag)
+        _fit(ax, [traj[i], future, own])
         if i == 0:
             ax.legend(fontsize=6)
     fig.suptitle(f"Intent-CFG fan-out ({vocabulary}, {n - 1} intents + unconditional), frame {frame['name']}; "
@@ -188,7 +296,8 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
     """The fan-out of ``workdir`` (what ``mindvla fanout`` runs; a notebook calls it directly). Writes the
     files described in the module docstring into ``out`` (default ``W/fanout/<split>/step_<N>/``) and returns
     ``{"doc": fanout.json's content, "out": the directory, "trajectory": {vocabulary: [I, S, F, 20, 2]},
-    "intents": {vocabulary: names}, "frames": the targets' per-frame fields (images, past, future, road),
+    "intents": {vocabulary: names}, "ground_truth": {vocabulary: [I, F, 20, 2]}, "frames": the targets'
+    per-frame fields (images, past, future, road),
     "action_stats": the checkpoint's action statistics}``.
     Raises ValueError / FileNotFoundError with a clear message for a work directory it cannot fan out."""
     from mindvla_jax.data import pipeline
@@ -215,8 +324,9 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
     speed = np.linalg.norm(got["past_states"][:, -1, 2:4], axis=-1)
     doc = {"workdir": str(workdir), "step": int(b.step), "split": split, "ordering": ordering,
            "frames": names, "scales": scales, "vocabularies": {}}
-    result = {"doc": doc, "out": out, "trajectory": {}, "intents": {}, "frames": got,
+    result = {"doc": doc, "out": out, "trajectory": {}, "intents": {}, "ground_truth": {}, "frames": got,
               "action_stats": b.params["action_stats"]}
+    alternatives = [dict(getattr(source.labels.get(n), "alternatives", None) or {}) for n in names]
     offset = 0
     for v in vocabularies:
         n = act.vocabulary_size(cfg, v)
@@ -227,19 +337,37 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
         result["trajectory"][v], result["intents"][v] = traj, intents
         label = (np.asarray([wod_intent_to_class(i) for i in got["intent"]]) if v == "wod"
                  else np.asarray(got.get("intent20", np.full(len(names), -1))))
+        gt = ground_truth_futures(v, n, got["future_xy"], got["has_future"], label, alternatives)
         np.savez(out / f"fanout_{v}.npz", trajectory=traj.astype(np.float32), intents=np.asarray(intents),
                  scales=np.asarray(scales, np.float32), frame_name=np.asarray(names), future_xy=got["future_xy"],
-                 has_future=got["has_future"], label=label.astype(np.int32))
+                 has_future=got["has_future"], label=label.astype(np.int32), ground_truth=gt.astype(np.float32))
         doc["vocabularies"][v] = adherence(v, traj, scales, speed, got["sequence_id"], got["cluster"], replicates,
                                            bootstrap_seed)
+        truth = doc["vocabularies"][v]["ground_truth"] = ground_truth(
+            v, traj, gt, scales, speed, got["sequence_id"], got["cluster"], replicates, bootstrap_seed)
+        result["ground_truth"][v] = gt
         if plot:
-            draw(out / f"fanout_{v}.png", v, traj[:, :, 0], scales, frame_view(got, 0), intents)
+            draw(out / f"fanout_{v}.png", v, traj[:, :, 0], scales, frame_view(got, 0), intents, gt[:, 0])
         for sc, e in doc["vocabularies"][v]["scales"].items():
             ad = e["adherence"]
             log(f"  {v:9s} s={sc:>4}: adherence {ad['value']:.2f} [{ad['lo']:.2f}, {ad['hi']:.2f}] "
                 f"(chance {doc['vocabularies'][v]['chance']:.2f}), spread {e['spread_m']:.2f} m")
+            g = truth["scales"].get(sc)
+            if g:
+                line = (f"             vs ground truth ({truth['futures']} futures on {truth['frames']} frames): "
+                        f"ADE {_iv(g['ade_m'])} m, gain over unconditional {_iv(g['gain_m'], '+.2f')} m")
+                if g["match"]:
+                    line += f", nearest-future match {_iv(g['match'])} (chance {truth['chance_match']:.2f})"
+                log(line)
+        if "labeller_on_gt" in truth:
+            log(f"  {v:9s} the labeller gives the ground-truth futures their own class on "
+                f"{_iv(truth['labeller_on_gt'])} (the ceiling of adherence)")
     (out / "fanout.json").write_text(json.dumps(doc, indent=1, default=float))
     return result
+
+
+def _iv(e: dict, fmt: str = ".2f") -> str:
+    return f"{e['value']:{fmt}} [{e['lo']:{fmt}}, {e['hi']:{fmt}}]"
 
 
 def frame_view(got: dict, i: int) -> dict:
