@@ -313,15 +313,23 @@ def trace_sequence(params, cfg: ModelConfig, source, sequence: int, *, data_cfg:
 FANOUT_SCALES = (0.0, 1.0, 1.5, 3.0)
 
 
-def fanout_frames(frames: dict, probe_names, spec: str = "probe:intent", max_frames: int = 6) -> np.ndarray:
+def fanout_frames(frames: dict, probe_names, spec: str = "probe:intent", max_frames: int = 6,
+                  alternatives=None) -> np.ndarray:
     """Indices into :func:`read_frames`' arrays of the frames a fan-out plans.
 
     ``spec``: ``probe:NAME`` (frames carrying that probe: one per sequence, the middle of its probe frames, so
-    the picks span scenes rather than neighbouring frames of one), ``rated`` (rated frames, one per sequence)
-    or comma-separated frame names (all of them, in that order). At most ``max_frames`` for the first two."""
+    the picks span scenes rather than neighbouring frames of one), ``rated`` (rated frames, one per sequence),
+    ``alternatives`` (frames whose label sidecar holds an alternative future, one per sequence: the frames a
+    fan-out can be checked against most; ``alternatives`` [F] gives each frame's count of them) or
+    comma-separated frame names (all of them, in that order). At most ``max_frames`` for the first three."""
     names = np.asarray(frames["frame_name"]).astype(str)
-    if spec.startswith("probe:") or spec == "rated":
-        if spec == "rated":
+    if spec.startswith("probe:") or spec in ("rated", "alternatives"):
+        if spec == "alternatives":
+            if alternatives is None or not np.any(alternatives):
+                raise ValueError("fanout: no frame of this data has an alternative future (labels.jsonl "
+                                 "`alternatives`; the synthetic world writes them)")
+            mask = np.asarray(alternatives) > 0
+        elif spec == "rated":
             mask = np.asarray(frames["rater_scores"])[:, 0] >= 0
         else:
             probe = spec[len("probe:"):]

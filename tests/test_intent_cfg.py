@@ -294,3 +294,23 @@ def test_fanout_ground_truth_scores_a_perfect_a_swapped_and_an_intent_blind_fano
     blind = np.repeat(uncond[None, None, None], 4, 0).repeat(2, 2)                      # every intent plans alike
     sb = ground_truth_scores(blind, gt)
     assert np.allclose(sb["gain"], 0.0) and np.allclose(sb["match"], sb["chance"])
+
+
+def test_fanout_frames_pick_one_frame_per_sequence_by_probe_rating_or_alternatives():
+    from mindvla_jax.evaluation import fanout_frames
+
+    frames = {"frame_name": np.array([f"s{q}-{i}" for q in range(3) for i in range(4)]),
+              "sequence_id": np.repeat(["s0", "s1", "s2"], 4),
+              "probes": np.zeros((12, 1), bool), "rater_scores": np.full((12, 3), -1.0)}
+    frames["probes"][[1, 2, 3, 9], 0] = True
+    frames["rater_scores"][[0, 4, 8]] = 5.0
+    alts = np.zeros(12, int)
+    alts[[5, 6, 11]] = [1, 2, 1]
+    assert fanout_frames(frames, ("intent",), "probe:intent", 6).tolist() == [2, 9]     # the middle of a run
+    assert fanout_frames(frames, ("intent",), "rated", 2).tolist() == [0, 4]
+    assert fanout_frames(frames, ("intent",), "alternatives", 6, alternatives=alts).tolist() == [6, 11]
+    assert fanout_frames(frames, ("intent",), "s2-3,s0-0", 6).tolist() == [11, 0]
+    with pytest.raises(ValueError, match="no frame of this data has an alternative future"):
+        fanout_frames(frames, ("intent",), "alternatives", 6, alternatives=np.zeros(12))
+    with pytest.raises(ValueError, match="no probe 'memory'"):
+        fanout_frames(frames, ("intent",), "probe:memory", 6)

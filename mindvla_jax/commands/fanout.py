@@ -1,7 +1,7 @@
 """``mindvla fanout``: Intent-CFG fan-out of a trained work directory, measured (paper: "Language-to-Action
 Controllability via Intent-CFG", its figure of one frame planned under each intent).
 
-    mindvla fanout --workdir W [--split val] [--step N] [--frames probe:intent | rated | NAME,NAME]
+    mindvla fanout --workdir W [--split val] [--step N] [--frames probe:intent | rated | alternatives | NAME,NAME]
                    [--max-frames 6] [--scales 0,1,1.5,3] [--ordering action_only|vqa_first]
                    [--euler-steps K] [--out DIR] [--no-plot] [--replicates 2000]
 
@@ -312,7 +312,9 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
         raise ValueError(f"{workdir} trained on random data: there are no frames to plan")
     source = pipeline.make_source(b.data_dir, dataclasses.replace(b.data_cfg, window=1, stride=1))
     meta = evaluation.read_frames(b.data_dir, b.data_cfg, source=source)
-    picks = evaluation.fanout_frames(meta, source.probe_names, frames, max_frames)
+    n_alt = [len(getattr(source.labels.get(str(n)), "alternatives", None) or {})
+             for n in np.asarray(meta["frame_name"]).astype(str)] if frames == "alternatives" else None
+    picks = evaluation.fanout_frames(meta, source.probe_names, frames, max_frames, alternatives=n_alt)
     vocabularies = [v for v in VOCABULARIES if act.vocabulary_size(cfg, v) > 0]
     rows = [r for v in vocabularies for r in vocab_rows(cfg, v)] + [act.uncond_row(cfg)]
     names = np.asarray(meta["frame_name"]).astype(str)[picks].tolist()
@@ -383,7 +385,9 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--workdir", required=True)
     ap.add_argument("--split", default="val")
     ap.add_argument("--step", type=int, default=None)
-    ap.add_argument("--frames", default="probe:intent", help="probe:NAME, rated, or comma-separated frame names")
+    ap.add_argument("--frames", default="probe:intent",
+                    help="probe:NAME, rated, alternatives (frames with an alternative future: the most ground "
+                    "truth), or comma-separated frame names")
     ap.add_argument("--max-frames", type=int, default=6)
     ap.add_argument("--scales", default=",".join(f"{s:g}" for s in evaluation.FANOUT_SCALES))
     ap.add_argument("--ordering", default="action_only", choices=FANOUT_ORDERINGS)
