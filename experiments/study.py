@@ -397,8 +397,11 @@ def do_fanout(task: Task, workdir: Path, settings: Settings) -> dict:
     vocab = {}
     for v, traj in res["trajectory"].items():
         hits, spread = fanout.intent_hits(v, traj, speed).mean(0).astype(np.float64), fanout.plan_spread(traj)
+        # against the ground truth the data holds (fanout.ground_truth_scores): the gain over the unconditional
+        # plan in ADE to each intent's own future, per scale and frame (NaN where a frame has none)
+        gain = fanout.ground_truth_scores(traj, res["ground_truth"][v])["gain"]
         vocab[v] = {"intents": res["intents"][v][:-1], "hits": [_encode(h) for h in hits],
-                    "spread_m": [_encode(s) for s in spread]}
+                    "spread_m": [_encode(s) for s in spread], "gt_gain_m": [_encode(g) for g in gain]}
     return {"workdir": str(wd), "frames": res["doc"]["frames"], "scales": list(FANOUT_SCALES),
             "sequence_id": np.asarray(res["frames"]["sequence_id"]).astype(str).tolist(),
             "cluster": [str(c) for c in np.asarray(res["frames"]["cluster"], dtype=object).tolist()],
@@ -967,11 +970,16 @@ def build_fanout(done: dict[str, dict]) -> dict | None:
         per_voc = {}
         for voc in first["vocabularies"]:
             rows = []
+            with_gt = all("gt_gain_m" in d["vocabularies"][voc] for d in by_seed.values())
             for j, scale in enumerate(first["scales"]):
                 rows.append({"scale": scale, **{
                     out_key: seeds_value({s: rs.mean(_decode(d["vocabularies"][voc][key][j])) for s, d in by_seed.items()},
                                          out_key)
                     for out_key, key in (("adherence", "hits"), ("spread_m", "spread_m"))}})
+                if with_gt:      # results written before the ground truth was stored have none
+                    gains = {s: _decode(d["vocabularies"][voc]["gt_gain_m"][j]) for s, d in by_seed.items()}
+                    rows[-1]["gt_gain_m"] = seeds_value({s: rs.mean(np.nan_to_num(g), np.isfinite(g))
+                                                         for s, g in gains.items()})
             n = len(first["vocabularies"][voc]["intents"])
             per_voc[voc] = {"intents": n, "chance": 1.0 / n, "rows": rows, "seeds": len(by_seed)}
         out["runs"][run] = per_voc
@@ -1186,13 +1194,20 @@ def render(tables, closed, fan, ev: Evaluations, settings: Settings, seeds: int,
                 f"Every intent of a vocabulary is requested on the same {fan['frames']} intent-probe frames "
                 f"({fan['sequences']} sequences) at each guidance scale (`mindvla fanout`, action_only); adherence is "
                 "the share of intents whose plan the trajectory labeller gives the requested class; spread is the "
-                "mean end-point distance between the plans of two intents.", ""]
-        head = ["run", "vocabulary", "chance"] + [f"s = {s:g}" for s in fan["scales"]] + [f"spread at s = {fan['scales'][-1]:g} (m)"]
+                "mean end-point distance between the plans of two intents; gain vs GT is how much nearer (ADE, m) "
+                "each intent's plan is than the unconditional one to the future the data holds for that intent (the "
+                "logged future for the frame's own class, the synthetic world's alternative futures for others; "
+                "docs/metrics.md, \"Against the ground truth\"; -- for results stored before it was).", ""]
+        paper = min(range(len(fan["scales"])), key=lambda j: abs(fan["scales"][j] - 1.5))
+        head = ["run", "vocabulary", "chance"] + [f"s = {s:g}" for s in fan["scales"]] + \
+            [f"spread at s = {fan['scales'][-1]:g} (m)", f"gain vs GT at s = {fan['scales'][paper]:g} (m)"]
         body = []
         for run, per in fan["runs"].items():
             for voc, e in per.items():
+                gain = e["rows"][paper].get("gt_gain_m")
                 body.append([f"{run} ({_n_seeds(e['seeds'])})", f"{voc} ({e['intents']})", f"{e['chance']:.2f}"] +
-                            [_fmt(r["adherence"], 2) for r in e["rows"]] + [_fmt(e["rows"][-1]["spread_m"], 1)])
+                            [_fmt(r["adherence"], 2) for r in e["rows"]] + [_fmt(e["rows"][-1]["spread_m"], 1)] +
+                            [_fmt(gain, 2, True) if gain else "--"])
         out += [_md_table(head, body), "", "![fan-out adherence against the guidance scale](figures/study_fanout.png)", ""]
     out += ["## Reproduce", "", "```", f"python experiments/study.py --seeds {seeds} --steps {settings.steps} --jobs 2 "
             "--budget-hours 4 --commit   # trains, evaluates, drives; resumes", "python experiments/study.py --plan      "

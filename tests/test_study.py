@@ -136,7 +136,10 @@ def _write_fake_study(study, seeds=3):
                    "sequence_id": [f"seq{i}" for i in range(8)], "cluster": [f"c{i % 2}" for i in range(8)],
                    "vocabularies": {v: {"intents": ["a"] * n, "hits": [list(rng.uniform(0, 1, 8) * j / 3)
                                                                         for j in range(4)],
-                                        "spread_m": [list(rng.uniform(0, 5, 8)) for _ in range(4)]}
+                                        "spread_m": [list(rng.uniform(0, 5, 8)) for _ in range(4)],
+                                        # ground truth on 6 of the 8 frames; none stored by an older result
+                                        **({"gt_gain_m": [[None, None] + list(rng.normal(0.3 * j, 0.1, 6))
+                                                          for j in range(4)]} if v == "mindlabel" else {})}
                                     for v, n in (("wod", 3), ("mindlabel", 20))}}
         else:
             doc = {}
@@ -161,6 +164,9 @@ def test_report_finds_the_planted_effect_and_not_the_absent_one(study, tmp_path)
     for t in study.TABLES:
         assert t.title in page
     assert "## Closed loop" in page and "## Intent-CFG fan-out adherence" in page
+    fan_rows = [line for line in page.splitlines() if line.startswith("| vla (") or line.startswith("| proto (")]
+    assert fan_rows and all(line.rstrip(" |").endswith("--") for line in fan_rows if "| wod (3)" in line)
+    assert all(line.rstrip(" |").endswith("]") for line in fan_rows if "| mindlabel (20)" in line), fan_rows
     for fig in ("study_effects.png", "study_closed_loop.png", "study_fanout.png"):
         assert (tmp_path / "figures" / fig).stat().st_size > 10_000
     readme = (tmp_path / "README.md").read_text()
