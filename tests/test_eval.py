@@ -9,6 +9,7 @@ the session (conftest.py) serves it when they ran first.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import types
@@ -239,6 +240,16 @@ def test_train_eval_every_ordering_and_submit(tmp_path, capsys, monkeypatch):
     assert compare_cmd.cli([str(work), str(work), "--step", str(step), "--out", str(cmp), "--replicates", "100",
                             "--no-plot"]) == 0
     assert capsys.readouterr().out.count("reusing") == 2
+    # a file saved by an evaluation on other data (--data) does not answer a request for the run's own data
+    saved = sorted((work / "eval" / "val" / f"step_{step}").glob("frames_*.npz"))[0]
+    _, _, meta = evaluation.load_frames(saved)
+    req = meta["requested"]
+    ns = argparse.Namespace(split="val", ordering=meta["ordering"], intent_source=None, cfg_scale=req["cfg_scale"],
+                            euler_steps=req["euler_steps"], max_sequences=req["max_sequences"],
+                            frames=req.get("frames", "all"), data=None)
+    assert compare_cmd.saved_frames_match(meta, ns, step, str(work)) is None
+    assert compare_cmd.saved_frames_match({**meta, "data": ["/elsewhere/val-00000-of-00001.tfrecord"]}, ns, step,
+                                          str(work)) == "other data than the run's own"
     entries = [e for row in json.loads((cmp / "compare.json").read_text())["rows"].values() for e in row.values()]
     assert len(entries) > 40 and all(e["differences"]["run (2)"]["value"] == 0.0 for e in entries)
     # zero width wherever the row spans two sequences; a one-sequence row (each cluster here) has no interval

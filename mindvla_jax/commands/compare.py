@@ -70,8 +70,10 @@ def latest_step(workdir) -> int:
     return int(step)
 
 
-def saved_frames_match(meta: dict, a, step: int) -> str | None:
-    """Why a saved frames file does not answer the request (None: it does)."""
+def saved_frames_match(meta: dict, a, step: int, workdir: str | None = None) -> str | None:
+    """Why a saved frames file does not answer the request (None: it does). Without a data flag the request
+    is the run's own data (``workdir``'s training data), so a file saved by an evaluation on other data
+    (``--data``) is not reused for it."""
     want = {"split": a.split, "step": step, "ordering": a.ordering}
     for k, v in want.items():
         if meta.get(k) != v:
@@ -83,8 +85,19 @@ def saved_frames_match(meta: dict, a, step: int) -> str | None:
                  ("frames", a.frames)):
         if req.get(k, "all" if k == "frames" else None) != v:   # files from before --frames read "all"
             return f"{k} {req.get(k)!r} != {v!r}"
-    if a.data and meta.get("data") != describe_data(split_shards(a.data, a.split)):
-        return "other data"
+    if a.data:
+        if meta.get("data") != describe_data(split_shards(a.data, a.split)):
+            return "other data"
+    elif workdir is not None:
+        from mindvla_jax.train import checkpoint as ckpt
+
+        try:
+            _, train_cfg, _ = ckpt.load_run_configs(workdir, step)
+            own = ckpt.run_data(train_cfg, workdir, a.split)
+        except (FileNotFoundError, ValueError):   # the run's data is gone: the file is all there is
+            own = None
+        if own is not None and meta.get("data") != describe_data(own):
+            return "other data than the run's own"
     return None
 
 
@@ -105,7 +118,7 @@ def workdir_frames(workdir: str, a) -> tuple[dict, list, dict]:
     why = "none saved"
     if path.is_file():
         frames, probes, meta = evaluation.load_frames(path)
-        why = saved_frames_match(meta, a, step)
+        why = saved_frames_match(meta, a, step, workdir)
         if why is None:
             print(f"[{workdir}] reusing {path}", flush=True)
             return frames, probes, meta

@@ -667,6 +667,17 @@ def resolve_data_root(path: str | Path, workdir: str | Path) -> Path:
     return path   # nowhere: as named (the caller's own data flag, or its clear "no shards" error)
 
 
+def run_data(train_cfg, workdir: str | Path, split: str) -> list[Path] | None:
+    """The shards of ``split`` of the data a run trained on (None for random data): what its evaluation reads
+    unless a command names other data, and what a saved evaluation without a data flag must have read."""
+    from mindvla_jax.train import data as D
+
+    if train_cfg.data == "random":
+        return None
+    where = D.synthetic_dir(train_cfg) if train_cfg.data == "synthetic" else Path(train_cfg.data_dir)
+    return D.split_data(resolve_data_root(where, workdir), split)
+
+
 def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = None) -> EvalBundle:
     """Parameters (only), configs, data location and tokenizer of the latest (or ``step``) checkpoint of
     ``workdir``, on the local devices (replicated). A damaged step raises CheckpointCorruptError (no fallback:
@@ -694,10 +705,7 @@ def load_for_eval(workdir: str | Path, split: str = "val", step: int | None = No
         params = ckpt.restore_params(step, target)
     finally:
         ckpt.close()
-    root = None
-    if train_cfg.data != "random":
-        where = D.synthetic_dir(train_cfg) if train_cfg.data == "synthetic" else Path(train_cfg.data_dir)
-        root = D.split_data(resolve_data_root(where, workdir), split)
+    root = run_data(train_cfg, workdir, split)
     tok = assets.get("tokenizer_dir")
     return EvalBundle(params=params, model_cfg=model_cfg, train_cfg=train_cfg, step=step, data_dir=root,
                       data_cfg=train_cfg.data_config(split), prompt_encoder=D.prompt_encoder(tok, model_cfg),
