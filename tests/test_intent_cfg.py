@@ -314,3 +314,21 @@ def test_fanout_frames_pick_one_frame_per_sequence_by_probe_rating_or_alternativ
         fanout_frames(frames, ("intent",), "alternatives", 6, alternatives=np.zeros(12))
     with pytest.raises(ValueError, match="no probe 'memory'"):
         fanout_frames(frames, ("intent",), "probe:memory", 6)
+
+
+def test_fanout_ground_truth_ignores_a_plan_without_a_future_and_refuses_a_nan_one_with_a_future():
+    from mindvla_jax.commands.fanout import ground_truth, ground_truth_scores
+
+    futures = np.stack([_straight(8.0), _straight(6.0, 2.0), _straight(6.0, -2.0)])
+    gt = np.repeat(futures[:, None], 2, 1)
+    gt[2] = np.nan                                                  # class 2 has no future on either frame
+    plans = np.concatenate([futures, _straight(7.0)[None]])[:, None, None].repeat(2, 2)
+    clean = ground_truth_scores(plans, gt)
+    plans_nan = plans.copy()
+    plans_nan[2] = np.nan                                           # the plan of the class without a future
+    np.testing.assert_array_equal(ground_truth_scores(plans_nan, gt)["ade"], clean["ade"])
+    plans_nan[0, 0, 1] = np.nan                                     # a class with a future, frame 1
+    args = ([0.0], np.full(2, 8.0), ["s0", "s1"], ["c", "c"], 50, 0)
+    with pytest.raises(ValueError, match="NaN"):
+        ground_truth("wod", plans_nan, gt, *args)
+    assert ground_truth("wod", plans, gt, *args)["scales"]["0"]["ade_m"]["value"] == pytest.approx(0.0)

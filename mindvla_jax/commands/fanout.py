@@ -140,25 +140,37 @@ def ground_truth_scores(traj: np.ndarray, gt: np.ndarray) -> dict:
     * ``match`` [S, F]: whether the plan of class c is nearer (ADE) to the future of c than to every other
       future of the frame (frames with >= 2 futures; at s = 0 every plan is the unconditional one, so exactly
       one class matches: the chance rate);
-    * ``chance`` [F]: 1 / the number of the frame's futures, the match rate of plans that ignore the intent.
+    * ``chance`` [F]: 1 / the number of the frame's futures, the match rate of plans that ignore the intent;
+    * ``futures`` [F]: how many classes of the frame have a future.
 
-    NaN where a frame has no future (``match``, ``chance``: fewer than 2)."""
+    NaN where a frame has no future (``match``, ``chance``: fewer than 2). Only classes with a future enter a
+    frame's mean, so a non-finite plan there makes the frame's value NaN (which :func:`ground_truth` refuses
+    to average), and one of a class without a future does not count."""
     has = np.isfinite(gt).all((-2, -1))                                          # [I, F]
     plans = traj[:-1]                                                            # [I, S, F, 20, 2]
     g = np.nan_to_num(gt)
     ade = np.linalg.norm(plans - g[:, None], axis=-1).mean(-1)                   # [I, S, F]
     un = np.linalg.norm(traj[-1][None] - g[:, None], axis=-1).mean(-1)          # [I, S, F]
-    # cross[i, j, s, f]: ADE of the plan of class i to the future of class j
-    cross = np.linalg.norm(plans[:, None] - g[None, :, None], axis=-1).mean(-1)  # [I, J, S, F]
-    cross = np.where(has[None, :, None, :], cross, np.inf)
-    nearest = cross.argmin(1) == np.arange(plans.shape[0])[:, None, None]        # [I, S, F]
+    # nearest[i, s, f]: the plan of class i is nearer to the future of i than to any other future of the frame
+    # (one future class j at a time: [I, S, F] each, not an [I, J, S, F, 20, 2] block)
+    best, arg = np.full(ade.shape, np.inf), np.full(ade.shape, -1)
+    for j in range(gt.shape[0]):
+        if not has[j].any():
+            continue
+        d = np.linalg.norm(plans - g[j][None, None], axis=-1).mean(-1)           # [I, S, F]
+        d = np.where(has[j][None, None], d, np.inf)
+        closer = d < best
+        best, arg = np.where(closer, d, best), np.where(closer, j, arg)
+    nearest = arg == np.arange(plans.shape[0])[:, None, None]                    # [I, S, F]
     k = has.sum(0)                                                               # [F]
     w = has[:, None, :]
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = lambda x: np.where(k > 0, (x * w).sum(0) / k, np.nan)
-        match = np.where(k >= 2, (nearest * w).sum(0) / k, np.nan)
-        chance = np.where(k >= 2, 1.0 / k, np.nan)
-    return {"ade": mean(ade), "gain": mean(un - ade), "match": match, "chance": chance, "futures": k}
+        def mean(x):
+            return np.where(k > 0, np.where(w, x, 0.0).sum(0) / k, np.nan)
+        out = {"ade": mean(ade), "gain": mean(un - ade),
+               "match": np.where(k >= 2, np.where(w, nearest, False).sum(0) / k, np.nan),
+               "chance": np.where(k >= 2, 1.0 / k, np.nan), "futures": k}
+    return out
 
 
 def ground_truth(vocabulary: str, traj: np.ndarray, gt: np.ndarray, scales, init_speed, sequence_ids, clusters,
@@ -186,8 +198,10 @@ def ground_truth(vocabulary: str, traj: np.ndarray, gt: np.ndarray, scales, init
     if multi.any():
         out["chance_match"] = float(np.nanmean(sc["chance"]))
     for s in range(traj.shape[1]):
-        got = res.means({"ade": (np.nan_to_num(sc["ade"][s]), k > 0), "gain": (np.nan_to_num(sc["gain"][s]), k > 0),
-                         "match": (np.nan_to_num(sc["match"][s]), multi)})
+        # zeros only where the mask leaves a frame out: a NaN inside it (a non-finite plan) is an error there
+        got = res.means({"ade": (np.where(k > 0, sc["ade"][s], 0.0), k > 0),
+                         "gain": (np.where(k > 0, sc["gain"][s], 0.0), k > 0),
+                         "match": (np.where(multi, sc["match"][s], 0.0), multi)})
         out["scales"][f"{float(scales[s]):g}"] = {
             "ade_m": interval(*got["ade"]), "gain_m": interval(*got["gain"]),
             "match": interval(*got["match"]) if multi.any() else None}
@@ -386,8 +400,8 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--split", default="val")
     ap.add_argument("--step", type=int, default=None)
     ap.add_argument("--frames", default="probe:intent",
-                    help="probe:NAME, rated, alternatives (frames with an alternative future: the most ground "
-                    "truth), or comma-separated frame names")
+                    help="probe:NAME, rated, alternatives (frames with an alternative future: ground truth "
+                    "beyond the logged future), or comma-separated frame names")
     ap.add_argument("--max-frames", type=int, default=6)
     ap.add_argument("--scales", default=",".join(f"{s:g}" for s in evaluation.FANOUT_SCALES))
     ap.add_argument("--ordering", default="action_only", choices=FANOUT_ORDERINGS)

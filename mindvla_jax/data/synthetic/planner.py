@@ -228,7 +228,7 @@ def preview_brake(route: Route, s: float, front: float, v: float, p: DriverParam
     idx = np.arange(i0, i1, 4)
     if len(idx) == 0:
         return 0.0, "free"
-    c = caps[i0:i1:4]                     # == caps[idx], as a view
+    c = caps[i0:i1:4] if i0 >= 0 else caps[idx]    # == caps[idx]; a view where it can be
     below = c < v - 1e-3
     pos = None
     for g0, g1, d_act in route.gates:
