@@ -6,7 +6,8 @@
 
 What runs. Each variant of :data:`VARIANTS` trains the README main job's recipe (``synth-tiny``: the same data,
 schedule and step count; only the named part changes) once per training seed, in ``runs/study/<variant>-s<k>``.
-Every run is streamed over the main job's 48 validation sequences where a frame is rated (480 RFS frames)
+Every run is streamed over the main job's 48 validation sequences where a frame is rated (480 RFS frames;
+``--eval-sequences 480``: the benchmark's 480-sequence split, 4800 RFS frames, generated once)
 exactly as ``mindvla compare`` evaluates it, under the settings each table needs (:data:`EVALS`: the four
 orderings and the four intent sources on the full model's checkpoint). The full model of every seed is then
 post-trained with RL (``mindvla rl``), every planner drives the closed-loop scenarios (``mindvla drive``), and
@@ -117,6 +118,42 @@ def _generator_version() -> int:
 UNRECORDED_GENERATOR_VERSION = 3
 
 
+MAIN_JOB_EVAL_SEQUENCES = 48          # synth-tiny's synth_eval_sequences: the val split of the main job's cache
+
+
+def eval_data(settings: "Settings") -> Path | None:
+    """The data root every eval task reads (None: each run's own cache, the main job's 48 sequences): for more
+    sequences, the val split generated once, with the main job's rig and seed, into ``data_cache/study-val-<N>``
+    (the scheduler writes it before any task starts, so two tasks never generate it side by side)."""
+    if settings.eval_sequences == MAIN_JOB_EVAL_SEQUENCES:
+        return None
+    return ROOT / "data_cache" / f"study-val-{settings.eval_sequences}"
+
+
+def ensure_eval_data(settings: "Settings") -> Path | None:
+    """Generate :func:`eval_data` when it is missing or another generator, rig or size wrote it."""
+    root = eval_data(settings)
+    if root is None:
+        return None
+    from mindvla_jax.data.pipeline import default_cameras
+    from mindvla_jax.data.synthetic.generate import GENERATOR_VERSION, generate
+    from mindvla_jax.train.config import get_train_config
+
+    tcfg = get_train_config("synth-tiny")
+    tk = tcfg.model_config().tokens
+    cameras, size = list(default_cameras(tk.num_views)), tuple(tk.image_size)
+    stats = root / "val" / "stats.json"
+    if stats.is_file():
+        st = json.loads(stats.read_text())
+        if (st.get("generator_version"), st.get("sequences"), st.get("seed"), st.get("cameras"),
+                tuple(st.get("image_size", ()))) == (GENERATOR_VERSION, settings.eval_sequences, tcfg.synth_seed,
+                                                     cameras, size):
+            return root
+    print(f"[study] generating the {settings.eval_sequences}-sequence val split into {root} (once) ...", flush=True)
+    generate(root, settings.eval_sequences, tcfg.synth_seed, "val", cameras, size)
+    return root
+
+
 @dataclasses.dataclass(frozen=True)
 class Settings:
     """What every result depends on; a result made with other settings is stale and is redone. Bump
@@ -128,6 +165,9 @@ class Settings:
     rl_steps: int = 100
     scenarios: int = 12
     fanout_frames: int = 24
+    # val sequences every run is evaluated on: the main job's 48 (its own cache) or more, generated once into
+    # data_cache/study-val-<N> (480: the benchmark's default split, docs/synthetic.md "Split sizes and power")
+    eval_sequences: int = MAIN_JOB_EVAL_SEQUENCES
     version: int = 1
     generator_version: int = dataclasses.field(default_factory=_generator_version)
 
@@ -144,6 +184,8 @@ class Settings:
             k["scenarios"] = self.scenarios
         if task.kind == "fanout":
             k["fanout_frames"] = self.fanout_frames
+        if task.kind == "eval" and self.eval_sequences != MAIN_JOB_EVAL_SEQUENCES:
+            k["eval_sequences"] = self.eval_sequences      # absent at the default: results made before stand
         return k
 
 
@@ -331,9 +373,10 @@ def do_eval(task: Task, workdir: Path, settings: Settings) -> dict:
 
     def request(ordering: str, intent: str | None) -> argparse.Namespace:
         # what `mindvla compare W --frames rated` asks of a work directory (its saved frames are reused)
+        data = eval_data(settings)
         return argparse.Namespace(split="val", step=None, ordering=ordering, intent_source=intent, cfg_scale=None,
-                                  euler_steps=None, max_sequences=None, frames="rated", data=None, replicates=200,
-                                  bootstrap_seed=0)
+                                  euler_steps=None, max_sequences=None, frames="rated",
+                                  data=None if data is None else str(data), replicates=200, bootstrap_seed=0)
 
     parts = task.name.split("/")
     if parts[1] == "baseline":          # a reference planner on the frames the vla runs were scored on
@@ -532,6 +575,8 @@ def schedule(all_tasks: list[Task], workdir: Path, settings: Settings, *, jobs: 
                     del done[d]
                     want(by_name[d])
     queue = [t for t in all_tasks if t.name in need]
+    if any(t.kind == "eval" for t in queue):
+        ensure_eval_data(settings)        # here, once, before any task could start writing it too
     logs = workdir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, **_cache_env(workdir), "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -625,7 +670,7 @@ def _depends_on(t: Task, name: str, by_name: dict) -> bool:
 
 def settings_args(s: Settings) -> list[str]:
     return ["--steps", str(s.steps), "--rl-steps", str(s.rl_steps), "--scenarios", str(s.scenarios),
-            "--fanout-frames", str(s.fanout_frames)]
+            "--fanout-frames", str(s.fanout_frames), "--eval-sequences", str(s.eval_sequences)]
 
 
 def plan(all_tasks: list[Task], settings: Settings, jobs: int, budget_h: float) -> None:
@@ -1023,7 +1068,8 @@ def draw_effects(tables: list[dict], path: Path) -> Path:
     ax.set_yticklabels([x[0] for x in lines], fontsize=8)
     ax.set_ylim(len(lines) - 0.5, -0.5)
     ax.set_xlabel("RFS difference from the table's reference row (RFS points, scale 0-10)")
-    ax.set_title("Paired RFS differences of every ablation (seed k vs seed k, same 480 rated frames)", fontsize=10)
+    ax.set_title("Paired RFS differences of every ablation (seed k vs seed k, the same rated val frames)",
+                 fontsize=10)
     ax.grid(axis="x", alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
@@ -1082,7 +1128,7 @@ def draw_closed_loop(cl: dict, path: Path) -> Path:
         if name in cl["rows"]:
             ax.axhline(cl["rows"][name]["metrics"]["score"]["value"]["value"], color="gray", ls=style,
                        label=f"{name} (closed-loop score)")
-    ax.set_xlabel("open-loop RFS on the 480 rated val frames (0-10)")
+    ax.set_xlabel("open-loop RFS on the rated val frames (0-10)")
     ax.set_ylabel(f"closed-loop score over {cl['scenarios']} scenarios (0-1)")
     ax.set_title("Open loop vs closed loop: each variant, mean over seeds with 95 % CIs", fontsize=10)
     ax.grid(alpha=0.3)
@@ -1114,7 +1160,8 @@ def claims_table(tables: list[dict]) -> str:
 
 
 def render(tables, closed, fan, ev: Evaluations, settings: Settings, seeds: int, ledger: dict, done: dict) -> str:
-    cmd = "python experiments/study.py --report"
+    flag = _eval_flag(settings)
+    cmd = f"python experiments/study.py --report{flag}"
     wall = used_hours(ledger)
     cpu = sum(s["cpu_s"] for s in ledger["sittings"]) / 3600.0
     n_train = sum(1 for d in done.values() if d["kind"] in ("train", "rl"))
@@ -1122,13 +1169,13 @@ def render(tables, closed, fan, ev: Evaluations, settings: Settings, seeds: int,
            "",
            f"Written by `{cmd}` from `experiments/results/study/*.json` (every number below is computed from those "
            f"files; edit the script, not this page). The study itself: `python experiments/study.py --seeds {seeds} "
-           f"--steps {settings.steps} --jobs 2 --budget-hours 4 --commit` (resumable; `--plan` lists what is left).",
+           f"--steps {settings.steps}{flag} --jobs 2 --budget-hours 4 --commit` (resumable; `--plan` lists what is left).",
            "",
            f"- **Recipe:** every variant trains the README main job (`synth-tiny`, {settings.steps} steps, batch 8, "
            f"streaming windows of 2 frames 1 s apart) and changes only the named part; RL runs {settings.rl_steps} "
            f"GRPO steps (`synth-tiny-rl`) from each seed's full model. Seeds: training seeds 0-{seeds - 1} (init, data "
            f"order, noise); the data are the same for every run.",
-           f"- **Frames:** the main job's 48 val sequences streamed where a frame is rated: {ev.num_frames} frames, "
+           f"- **Frames:** {_eval_split(settings)} streamed where a frame is rated: {ev.num_frames} frames, "
            f"{ev.num_rated} with RFS, {ev.rs.num_sequences} sequences in {ev.num_clusters} clusters. Every row of a table is scored on "
            f"exactly these frames.",
            "- **Intervals:** 95 %, over sequences (cluster-stratified bootstrap, one draw shared by every run) *and* "
@@ -1209,8 +1256,8 @@ def render(tables, closed, fan, ev: Evaluations, settings: Settings, seeds: int,
                             [_fmt(r["adherence"], 2) for r in e["rows"]] + [_fmt(e["rows"][-1]["spread_m"], 1)] +
                             [_fmt(gain, 2, True) if gain else "--"])
         out += [_md_table(head, body), "", "![fan-out adherence against the guidance scale](figures/study_fanout.png)", ""]
-    out += ["## Reproduce", "", "```", f"python experiments/study.py --seeds {seeds} --steps {settings.steps} --jobs 2 "
-            "--budget-hours 4 --commit   # trains, evaluates, drives; resumes", "python experiments/study.py --plan      "
+    out += ["## Reproduce", "", "```", f"python experiments/study.py --seeds {seeds} --steps {settings.steps}{flag} --jobs 2 "
+            "--budget-hours 4 --commit   # trains, evaluates, drives; resumes", f"python experiments/study.py --plan{flag}      "
             "# what is done and what is left", f"{cmd}    # this page, docs/figures/study_*.png, "
             "experiments/results/study.json", "```", ""]
     return "\n".join(out)
@@ -1238,14 +1285,25 @@ def main_rows_line(tables: list[dict]) -> str:
     return (f"Against the full model ({t['reference']}), RFS differences: " + "; ".join(parts) + ".") if parts else ""
 
 
-def headline(tables: list[dict], settings: Settings, seeds: int) -> str:
+def _eval_split(settings: Settings) -> str:
+    n = settings.eval_sequences
+    return (f"the main job's {n} val sequences" if n == MAIN_JOB_EVAL_SEQUENCES else
+            f"{n} val sequences (data_cache/study-val-{n}, `--eval-sequences {n}`)")
+
+
+def _eval_flag(settings: Settings) -> str:
+    n = settings.eval_sequences
+    return "" if n == MAIN_JOB_EVAL_SEQUENCES else f" --eval-sequences {n}"
+
+
+def headline(tables: list[dict], settings: Settings, seeds: int, num_rated: int) -> str:
     lines = [README_BEGIN, "",
-             f"The paper's ablations as paired comparisons on the main job's 480 rated val frames, up to {seeds} "
+             f"The paper's ablations as paired comparisons on {num_rated} rated frames of {_eval_split(settings)}, up to {seeds} "
              f"training seeds per variant at {settings.steps} steps (docs/results.md has every table, the closed-loop "
              "and fan-out results, and how the intervals are made):", "", claims_table(tables), "",
              verdict_summary(tables), "", main_rows_line(tables), "",
-             f"Regenerate: `python experiments/study.py --seeds {seeds} --jobs 2 --budget-hours 4 --commit` (resumable), "
-             "then `python experiments/study.py --report`.", "", README_END]
+             f"Regenerate: `python experiments/study.py --seeds {seeds}{_eval_flag(settings)} --jobs 2 --budget-hours 4 "
+             f"--commit` (resumable), then `python experiments/study.py --report{_eval_flag(settings)}`.", "", README_END]
     return "\n".join(lines)
 
 
@@ -1271,7 +1329,7 @@ def write_report(settings: Settings, seeds: int) -> int:
     text = README.read_text()
     if README_BEGIN in text and README_END in text:
         a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
-        README.write_text(text[:a] + headline(tables, settings, seeds) + text[b:])
+        README.write_text(text[:a] + headline(tables, settings, seeds, ev.num_rated) + text[b:])
     print(claims_table(tables))
     print(f"wrote {DOC}, {SUMMARY_JSON}, {FIGURES}/study_*.png")
     return 0
@@ -1288,6 +1346,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rl-steps", type=int, default=Settings.rl_steps)
     ap.add_argument("--scenarios", type=int, default=Settings.scenarios, help="closed-loop scenarios")
     ap.add_argument("--fanout-frames", type=int, default=Settings.fanout_frames)
+    ap.add_argument("--eval-sequences", type=int, default=MAIN_JOB_EVAL_SEQUENCES,
+                    help="val sequences every run is scored on (default 48: the main job's; 480: the benchmark's "
+                    "default split, generated once into data_cache/study-val-480)")
     ap.add_argument("--jobs", type=int, default=2, help="tasks run side by side")
     ap.add_argument("--budget-hours", type=float, default=4.0, help="machine time of the whole study, all sittings")
     ap.add_argument("--only", default="", help="run only the tasks whose name starts with this (and what they need)")
@@ -1296,7 +1357,8 @@ def main(argv=None) -> int:
     ap.add_argument("--report", action="store_true", help="write docs/results.md etc. from the results, run nothing")
     ap.add_argument("--run-task", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    settings = Settings(steps=a.steps, rl_steps=a.rl_steps, scenarios=a.scenarios, fanout_frames=a.fanout_frames)
+    settings = Settings(steps=a.steps, rl_steps=a.rl_steps, scenarios=a.scenarios, fanout_frames=a.fanout_frames,
+                        eval_sequences=a.eval_sequences)
     workdir = Path(a.workdir)
     all_tasks = tasks(a.seeds)
     if a.run_task:

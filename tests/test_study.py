@@ -223,3 +223,20 @@ def test_a_result_from_another_generator_version_is_stale(study):
         study._write_json(task.result, {"task": task.name, "kind": task.kind, "settings": old})
         assert study.load_result(task, study.Settings(generator_version=3)) is not None
         assert study.load_result(task, study.Settings(generator_version=4)) is None
+
+
+def test_more_eval_sequences_change_only_the_eval_keys_and_reach_every_task_process(study):
+    from mindvla_jax.train.config import get_train_config
+
+    default, big = study.Settings(), study.Settings(eval_sequences=480)
+    all_tasks = study.tasks(2)
+    for t in all_tasks:      # results stored at the default keep their keys; only evaluations depend on the split
+        if t.kind == "eval":
+            assert "eval_sequences" not in default.key(t) and big.key(t)["eval_sequences"] == 480
+        else:
+            assert big.key(t) == default.key(t)
+    assert study.eval_data(default) is None and study.eval_data(big).name == "study-val-480"
+    args = study.settings_args(big)
+    assert args[args.index("--eval-sequences") + 1] == "480"
+    # the default is the main job's own val split
+    assert get_train_config("synth-tiny").synth_eval_sequences == study.MAIN_JOB_EVAL_SEQUENCES
