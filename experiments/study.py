@@ -131,27 +131,17 @@ def eval_data(settings: "Settings") -> Path | None:
 
 
 def ensure_eval_data(settings: "Settings") -> Path | None:
-    """Generate :func:`eval_data` when it is missing or another generator, rig or size wrote it."""
+    """Generate :func:`eval_data` when it is missing or stale: the trainer's own synthetic cache, with the main
+    job's rig and seed, its val split at ``settings.eval_sequences`` (``mindvla_jax.train.data``: the same
+    staleness rule and writer lock)."""
     root = eval_data(settings)
     if root is None:
         return None
-    from mindvla_jax.data.pipeline import default_cameras
-    from mindvla_jax.data.synthetic.generate import GENERATOR_VERSION, generate
     from mindvla_jax.train.config import get_train_config
+    from mindvla_jax.train.data import ensure_synthetic_data
 
-    tcfg = get_train_config("synth-tiny")
-    tk = tcfg.model_config().tokens
-    cameras, size = list(default_cameras(tk.num_views)), tuple(tk.image_size)
-    stats = root / "val" / "stats.json"
-    if stats.is_file():
-        st = json.loads(stats.read_text())
-        if (st.get("generator_version"), st.get("sequences"), st.get("seed"), st.get("cameras"),
-                tuple(st.get("image_size", ()))) == (GENERATOR_VERSION, settings.eval_sequences, tcfg.synth_seed,
-                                                     cameras, size):
-            return root
-    print(f"[study] generating the {settings.eval_sequences}-sequence val split into {root} (once) ...", flush=True)
-    generate(root, settings.eval_sequences, tcfg.synth_seed, "val", cameras, size)
-    return root
+    tcfg = get_train_config("synth-tiny").replace(cache_dir=str(root), synth_eval_sequences=settings.eval_sequences)
+    return ensure_synthetic_data(tcfg, splits=("val",))
 
 
 @dataclasses.dataclass(frozen=True)

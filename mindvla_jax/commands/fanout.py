@@ -326,8 +326,8 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
         raise ValueError(f"{workdir} trained on random data: there are no frames to plan")
     source = pipeline.make_source(b.data_dir, dataclasses.replace(b.data_cfg, window=1, stride=1))
     meta = evaluation.read_frames(b.data_dir, b.data_cfg, source=source)
-    n_alt = [len(getattr(source.labels.get(str(n)), "alternatives", None) or {})
-             for n in np.asarray(meta["frame_name"]).astype(str)] if frames == "alternatives" else None
+    n_alt = [len(_alternatives(source, n)) for n in np.asarray(meta["frame_name"]).astype(str)] \
+        if frames == "alternatives" else None
     picks = evaluation.fanout_frames(meta, source.probe_names, frames, max_frames, alternatives=n_alt)
     vocabularies = [v for v in VOCABULARIES if act.vocabulary_size(cfg, v) > 0]
     rows = [r for v in vocabularies for r in vocab_rows(cfg, v)] + [act.uncond_row(cfg)]
@@ -342,7 +342,7 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
            "frames": names, "scales": scales, "vocabularies": {}}
     result = {"doc": doc, "out": out, "trajectory": {}, "intents": {}, "ground_truth": {}, "frames": got,
               "action_stats": b.params["action_stats"]}
-    alternatives = [dict(getattr(source.labels.get(n), "alternatives", None) or {}) for n in names]
+    alternatives = [_alternatives(source, n) for n in names]
     offset = 0
     for v in vocabularies:
         n = act.vocabulary_size(cfg, v)
@@ -380,6 +380,12 @@ def run(workdir, *, split: str = "val", step: int | None = None, frames: str = "
                 f"{_iv(truth['labeller_on_gt'])} (the ceiling of adherence)")
     (out / "fanout.json").write_text(json.dumps(doc, indent=1, default=float))
     return result
+
+
+def _alternatives(source, name: str) -> dict:
+    """The alternative futures of frame ``name`` in the source's label sidecar ({} without an entry)."""
+    lab = source.labels.get(name)
+    return dict(lab.alternatives) if lab is not None else {}
 
 
 def _iv(e: dict, fmt: str = ".2f") -> str:

@@ -14,14 +14,15 @@ def synthetic_dir(tcfg: TrainConfig) -> Path:
     return Path(tcfg.cache_dir or tcfg.data_dir)
 
 
-def ensure_synthetic_data(tcfg: TrainConfig) -> Path:
-    """Generate the synthetic driving data (train split and the eval split) into the cache directory on first
-    use, with the model's cameras and image size (process 0 writes, the others wait). A split is complete
-    when the generator has written its ``stats.json`` (last), so an interrupted generation is redone."""
+def ensure_synthetic_data(tcfg: TrainConfig, splits: tuple[str, ...] | None = None) -> Path:
+    """Generate the synthetic driving data (``splits``: default the train split and the eval split) into the
+    cache directory on first use, with the model's cameras and image size (process 0 writes, the others wait).
+    A split is complete when the generator has written its ``stats.json`` (last), so an interrupted generation
+    is redone."""
     import jax
 
     root = synthetic_dir(tcfg)
-    splits = ("train", tcfg.eval_split)
+    splits = ("train", tcfg.eval_split) if splits is None else tuple(splits)
     stale = {sp: _stale(tcfg, root / sp / "stats.json", sp) for sp in splits}
     if any(stale.values()):
         if jax.process_index() == 0:

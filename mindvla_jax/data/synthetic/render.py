@@ -96,13 +96,13 @@ class CameraRig:
         self.sky = (SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * np.sqrt(elev * 2.5).clip(0, 1)).astype(np.float32)
         self._nav = {k: _arrow_mask(k, self.h, self.w) for k in NAV_COLOURS}
         self._ground = np.isfinite(self.t_ground)                       # [C, hs, ws] rays that hit the ground
-        self._ground_fog = [np.clip((self.t_ground[ci][self._ground[ci]] - 45.0) / 120.0, 0.0, 0.55)[:, None]
-                            for ci in range(len(self.cameras))]
         # per frame only the ground texture under the rays changes: the rays' ground points and their fog
         # weights (kept, sky) are gathered once here
+        fog = [np.clip((self.t_ground[ci][self._ground[ci]] - 45.0) / 120.0, 0.0, 0.55)[:, None]
+               for ci in range(len(self.cameras))]
         self._ground_pts = [self.ground_v[ci][self._ground[ci]] for ci in range(len(self.cameras))]
-        self._ground_keep = [1 - f for f in self._ground_fog]
-        self._ground_sky = [SKY_HORIZON * f for f in self._ground_fog]
+        self._ground_keep = [1 - f for f in fog]
+        self._ground_sky = [SKY_HORIZON * f for f in fog]
 
     def calibrations(self) -> list[CameraCalibration]:
         out = []

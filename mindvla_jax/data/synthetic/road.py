@@ -62,6 +62,16 @@ def right_normal(heading):
     return np.stack([np.sin(heading), -np.cos(heading)], -1)
 
 
+def _sq_dist(px: np.ndarray, py: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Squared distances of points (``px``, ``py`` [N, 1]) to ``xy`` [K, 2] or [N, K, 2]: ``dx^2 + dy^2``, in
+    place (the same sums as a dot product over the last axis, with half the temporaries)."""
+    dx, dy = px - xy[..., 0], py - xy[..., 1]
+    dx *= dx
+    dy *= dy
+    dx += dy
+    return dx
+
+
 class Path:
     """A polyline sampled every ``STEP`` metres: positions, heading and signed curvature (left > 0) per sample."""
 
@@ -134,19 +144,9 @@ class Path:
         # the projections of the replayed road users are the largest array work of a rollout, and this
         # halves their temporaries
         px, py = points[:, 0:1], points[:, 1:2]
-        seg = self.xy[i0:i1:4]
-        dx, dy = px - seg[:, 0], py - seg[:, 1]
-        dx *= dx
-        dy *= dy
-        dx += dy
-        cand = (np.argmin(dx, axis=1) * 4 + i0)[:, None] + np.arange(-4, 5)
+        cand = (np.argmin(_sq_dist(px, py, self.xy[i0:i1:4]), axis=1) * 4 + i0)[:, None] + np.arange(-4, 5)
         np.clip(cand, i0, i1 - 1, out=cand)
-        near = self.xy[cand]
-        dx, dy = px - near[..., 0], py - near[..., 1]
-        dx *= dx
-        dy *= dy
-        dx += dy
-        j = cand[np.arange(len(points)), np.argmin(dx, axis=1)]
+        j = cand[np.arange(len(points)), np.argmin(_sq_dist(px, py, self.xy[cand]), axis=1)]
         base = self.xy[j]
         h = self.heading[j]
         rx, ry = points[:, 0] - base[:, 0], points[:, 1] - base[:, 1]
