@@ -84,7 +84,10 @@ class _LoggedFuture(Policy):
 def test_tracking_the_logged_future_stays_on_the_logged_path():
     """The tracking controller on the world's vehicle model follows the expert's plans (replanned once a
     second, as the model is) to within 0.4 m of the logged path, 0.22 m on average, and 0.2 m/s of its speed."""
-    spec = ScenarioSpec(seed=0, index=288, frames=40)       # construction: a merge around the closure
+    # construction: a merge around the closure (3.4 m sideways in these 4 s). Generator 4's index 288 holds an
+    # 8 m/s^2 stop-guard brake instead, which a plan replanned once a second follows 1 m/s late; the claim here
+    # is tracking a manoeuvre, not an emergency stop
+    spec = ScenarioSpec(seed=0, index=300, frames=40)
     ref = simulate(make_scenario(spec))
     r = run_scenario(spec, _LoggedFuture(ref), replan=10)
     sl = slice(r.k0, r.k_end + 1)

@@ -138,10 +138,10 @@ def test_histogram_covers_the_producible_classes():
 
 @pytest.fixture(scope="module")
 def multi_lane_seq():
-    """Val sequence 7 (seed 0): two lanes, a box reached within its 10 s -- lane-change, turn and u-turn
-    alternatives (~6 s to generate with one 16x16 camera)."""
-    assert cluster_of(0, "val", 7) == "multi_lane_maneuver"
-    return generate_sequence(0, "val", 7, CameraRig(["FRONT"], (16, 16), 1), 100, keep_world=True)
+    """Val sequence 1 (seed 0, generator 4; was 7 before): two lanes, a box reached within its 10 s --
+    lane-change, turn and u-turn alternatives (~6 s to generate with one 16x16 camera)."""
+    assert cluster_of(0, "val", 1) == "multi_lane_maneuver"
+    return generate_sequence(0, "val", 1, CameraRig(["FRONT"], (16, 16), 1), 100, keep_world=True)
 
 
 def _lane_change_state_class(res, f: int) -> str:

@@ -23,7 +23,8 @@ from mindvla_jax.data.synthetic.road import GO_LEFT, GO_RIGHT, GO_STRAIGHT
 from mindvla_jax.metrics.bootstrap import Resampler, interval
 
 FRAMES = 150
-SEQUENCES = 16
+SEQUENCES = 24
+CONTROL_INTO_BOX_M = 8.0   # control frames reach this far into the box: the turn has begun
 
 
 @pytest.fixture(scope="module")
@@ -83,19 +84,29 @@ def _centroid_loso(x, y, seq):
 
 def _frame_sets(runs):
     """(features, choice, sequence) of the intent/memory probe frames and of the control frames: non-probe
-    frames within 40 m of a crossing's box, before it, where the driver already acts on its choice."""
+    frames within 40 m of a crossing's box, before it, where the driver already acts on its choice -- moving,
+    and past the last step at which every option's rollout still matches the log (``undecided_until``).
+
+    Why "acts" is checked and not assumed: generator 3's controls were cheatable partly through the approach's
+    drift (a route drifted left could not turn left, ``road.MAX_DRIFT``); generator 4 aligns every approach,
+    and its controls that do not yet act (stuck behind cross traffic, standing at a red start) are at chance."""
     sets = {"probe": ([], [], []), "control": ([], [], [])}
     for r in runs:
+        br, until = _Branches(r.scenario), {}
         for f, lab in enumerate(r.labels):
             k = r.steps[f]
             s_front = r.log.ego[k, 5] + EGO_FRONT
             _, it, _ = command(r.scenario.world, s_front)
-            if it is None or it.kind != "cross" or s_front >= it.s_entry:
+            if it is None or it.kind != "cross" or s_front >= it.s_entry + CONTROL_INTO_BOX_M:
                 continue
             p = lab["probes"]
             if p["intent"]:            # every memory probe of the cue is an intent probe too
                 key = "probe"
-            elif it.s_entry - s_front <= 40.0:
+            elif it.s_entry - s_front <= 40.0 and r.log.ego[k, 3] > 1.0:
+                if it.index not in until:
+                    until[it.index] = undecided_until(r.log, r.scenario, it, br.routes(it))
+                if k <= until[it.index]:
+                    continue
                 key = "control"
             else:
                 continue

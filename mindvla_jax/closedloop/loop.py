@@ -27,11 +27,11 @@ import numpy as np
 from mindvla_jax.closedloop.control import Tracker
 from mindvla_jax.data.schema import DrivingFrame
 from mindvla_jax.data.synthetic.frames import (BASE_TIME_US, SPLITS, cluster_of, command, jpeg, observed_past,
-                                               pose_matrix, sequence_id)
+                                               pose_matrix, scenario_of, sequence_id)
 from mindvla_jax.data.synthetic.objects import Furniture, frame_boxes
 from mindvla_jax.data.synthetic.planner import EGO_FRONT
 from mindvla_jax.data.synthetic.render import CameraRig
-from mindvla_jax.data.synthetic.scenario import Scenario, build_scenario
+from mindvla_jax.data.synthetic.scenario import Scenario
 from mindvla_jax.data.synthetic.simulate import DT, FRAME_STEPS, SimLog, Simulation, frame_step, sequence_duration
 from mindvla_jax.data.synthetic.texture import GroundTexture
 from mindvla_jax.geometry import relative_transform
@@ -79,8 +79,7 @@ def make_scenario(spec: ScenarioSpec) -> Scenario:
     (``generate_sequence`` draws it from the same seeded generator and duration)."""
     if spec.split not in SPLITS:
         raise ValueError(f"closed loop: split must be one of {list(SPLITS)}, got {spec.split!r}")
-    rng = np.random.default_rng([spec.seed, SPLITS[spec.split], spec.index, 0])
-    return build_scenario(rng, spec.cluster, sequence_duration(spec.frames))
+    return scenario_of(spec.seed, spec.split, spec.index, spec.frames)
 
 
 @dataclass

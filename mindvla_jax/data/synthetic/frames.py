@@ -53,7 +53,8 @@ from mindvla_jax.data.synthetic.rating import KINDS as RATED_KINDS
 from mindvla_jax.data.synthetic.rating import (HORIZON_STEPS, RATED_EVERY, barrier_boxes, rated_alternatives,
                                                to_waypoints)
 from mindvla_jax.data.synthetic.render import CameraRig
-from mindvla_jax.data.synthetic.road import GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms, road_lines
+from mindvla_jax.data.synthetic.road import (GO_LEFT, GO_RIGHT, GO_STRAIGHT, LANE_WIDTH, Intersection, kmh_to_ms,
+                                             road_lines)
 from mindvla_jax.data.synthetic.scenario import CLUSTERS, Scenario, build_scenario
 from mindvla_jax.data.synthetic.simulate import STATE_STEPS, SimLog, frame_step, sequence_duration, simulate
 from mindvla_jax.data.synthetic.texture import GroundTexture
@@ -78,6 +79,40 @@ def cluster_of(seed: int, split: str, index: int) -> str:
     """Clusters are dealt round-robin in a seeded order, so every cluster appears in small splits."""
     order = np.random.default_rng([seed, SPLITS[split], 99]).permutation(len(CLUSTERS))
     return CLUSTERS[int(order[index % len(CLUSTERS)])]
+
+
+FIRST_CHOICES = (GO_STRAIGHT, GO_LEFT, GO_RIGHT)
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """What the sequence index deals (not drawn), so that small splits are balanced: the cluster, the option
+    the route takes at the first box, and (``intersection`` cluster) whether the ego starts at a red light."""
+
+    cluster: str
+    first_choice: int
+    red_start: bool
+
+
+def sequence_plan(seed: int, split: str, index: int) -> SequencePlan:
+    """The plan of sequence ``index = 6 j + p`` (the j-th of its cluster; p its place in the deal): option
+    ``FIRST_CHOICES[(j + p) % 3]`` at the first box -- each cluster cycles through the three, and every six
+    consecutive sequences hold two of each -- and in the ``intersection`` cluster every second one (odd j)
+    starts at red, so j % 6 runs through all six (option, start) pairs. Why dealt: generator 3 drew the first
+    option and a 24-sequence train split had no right turn at all (docs/synthetic.md, "Coverage")."""
+    cluster = cluster_of(seed, split, index)
+    j, p = divmod(index, len(CLUSTERS))
+    return SequencePlan(cluster, FIRST_CHOICES[(j + p) % len(FIRST_CHOICES)],
+                        cluster == "intersection" and j % 2 == 1)
+
+
+def scenario_of(seed: int, split: str, index: int, frames: int) -> Scenario:
+    """The scenario of sequence ``index`` of ``split``: one place for the generator, the road files and the
+    closed loop, which must all see the same world (deterministic in (seed, split, index, frames))."""
+    plan = sequence_plan(seed, split, index)
+    rng = np.random.default_rng([seed, SPLITS[split], index, 0])
+    return build_scenario(rng, plan.cluster, sequence_duration(frames), first_choice=plan.first_choice,
+                          red_start=plan.red_start)
 
 
 @dataclass
@@ -335,8 +370,8 @@ def generate_sequence(seed: int, split: str, index: int, rig: CameraRig, frames:
     if rated_every < 1:
         raise ValueError(f"rated_every must be >= 1, got {rated_every}")
     key = [seed, SPLITS[split], index]
-    cluster = cluster_of(seed, split, index)
-    sc = build_scenario(np.random.default_rng(key + [0]), cluster, sequence_duration(frames))
+    sc = scenario_of(seed, split, index, frames)
+    cluster = sc.cluster
     log = simulate(sc)
     world = sc.world
     texture = GroundTexture(world, np.random.default_rng(key + [1]))
@@ -455,8 +490,7 @@ def sequence_road(seed: int, split: str, index: int, frames: int) -> SequenceRoa
     """The road of sequence ``index`` of ``split`` without rendering it: the same scenario and simulation as
     :func:`generate_sequence` (both deterministic in (seed, split, index)), for a cache written before
     ``roads.jsonl`` existed (``mindvla data roads``)."""
-    key = [seed, SPLITS[split], index]
-    sc = build_scenario(np.random.default_rng(key + [0]), cluster_of(seed, split, index), sequence_duration(frames))
+    sc = scenario_of(seed, split, index, frames)
     return _sequence_road(sc.world, simulate(sc), frames)
 
 

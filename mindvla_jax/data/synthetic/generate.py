@@ -40,7 +40,7 @@ ALL_CAMERAS = tuple(CAMERA_YAW_DEG)
 # 1.4x wider paired interval per sequence and lost nine tenths of the memory-probe frames.
 # Bumped whenever the world, the raters or the probes change what a seed generates, so that a cache written
 # by an older generator is regenerated rather than silently trained on (mindvla_jax.train.data).
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 DEFAULT_SEQUENCES = {"train": 24, "val": 480, "test": 480}
 DEFAULT_FRAMES = {"train": 200, "val": 100, "test": 100}
 DEFAULT_RATED_EVERY = {"train": 10, "val": 10, "test": 10}

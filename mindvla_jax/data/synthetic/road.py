@@ -29,6 +29,13 @@ STOP_OFFSET = 1.5         # stop line, m before the box
 ARM_LENGTH = 90.0         # drawn length of a side arm
 BRANCH_LENGTH = 160.0     # length of a branch path beyond its box (only for counterfactual rollouts)
 MAX_DRIFT = math.radians(100.0)
+# Every approach ends within ALIGN of its stretch's start heading (the heading out of the previous box; 0 for
+# the first): the curves of a stretch are undone by ALIGN_RADIUS arcs before its straight approach. Why: at the
+# first box both turns are then within MAX_DRIFT, so its options are the kind's (generator 3 drew the approach
+# heading freely, and at 70-75 % of first boxes one of the turns was excluded: no right turn in a 24-sequence
+# train split).
+ALIGN = math.radians(10.0)
+ALIGN_RADIUS = 90.0
 LIMITS_KMH = (30, 40, 50, 60)
 # When the driver acts on its choice at a junction, and when the navigation cue is shown, in seconds at the
 # approach's speed limit v (Intersection.d_* hold the distances, front bumper to the box edge, in m):
@@ -396,17 +403,20 @@ class RoadStyle:
 
 
 def build_world(rng: np.random.Generator, lanes: int, length: float, style: RoadStyle,
-                limits_kmh: list[int], first_sign_s: float, first_box_s: float) -> World:
+                limits_kmh: list[int], first_sign_s: float, first_box_s: float,
+                first_choice: int | None = None) -> World:
     """Draw a route of at least ``length`` m with its boxes and speed zones (``limits_kmh[k]`` in zone k, the
-    first sign at ``first_sign_s``); the first box comes after ``first_box_s``. Redrawn until nothing overlaps."""
+    first sign at ``first_sign_s``); the first box comes after ``first_box_s`` and, if ``first_choice`` is
+    given, the route takes that option there (a crossing where the drawn kind lacks it). Redrawn until nothing
+    overlaps."""
     for _ in range(50):
-        world = _draw_world(rng, lanes, length, style, limits_kmh, first_sign_s, first_box_s)
+        world = _draw_world(rng, lanes, length, style, limits_kmh, first_sign_s, first_box_s, first_choice)
         if not _overlaps(world):
             return world
     raise RuntimeError("could not draw a non-overlapping road layout in 50 attempts")
 
 
-def _draw_world(rng, lanes, length, style: RoadStyle, limits, first_sign_s, first_box_s) -> World:
+def _draw_world(rng, lanes, length, style: RoadStyle, limits, first_sign_s, first_box_s, first_choice=None) -> World:
     half = lanes * LANE_WIDTH + CORNER
     t = _Turtle()
     intersections: list[Intersection] = []
@@ -420,17 +430,23 @@ def _draw_world(rng, lanes, length, style: RoadStyle, limits, first_sign_s, firs
         last = k >= n_int
         if last:
             target = max(target, length - t.length)
-        _stretch(t, rng, target)
+        _stretch(t, rng, target, t.heading)
         if last:
             stretches.append((stretch_start, t.length))
             break
         stretches.append((stretch_start, t.length))
         kind = str(rng.choice(list(KINDS), p=_kind_probs(style.p_cross)))
+        if k == 0 and first_choice is not None and first_choice not in KINDS[kind]:
+            kind = "cross"
         drift = t.heading
         options = [o for o in KINDS[kind] if abs(drift + _TURN[o]) <= MAX_DRIFT]
         # uniform over the options: straight, left and right are equally likely (the T junctions' pairs are
-        # symmetric), so the intent and memory probes are balanced and no prior on the turn can be learned
+        # symmetric), so the intent and memory probes are balanced and no prior on the turn can be learned;
+        # the first box's choice is dealt by the sequence index (frames.sequence_plan), which balances it in
+        # small splits too (the draw is still made: the later boxes keep their random streams)
         choice = int(options[int(rng.integers(len(options)))])
+        if k == 0 and first_choice is not None:
+            choice = int(first_choice)
         centre = t.xy + half * np.array([math.cos(t.heading), math.sin(t.heading)]) + \
             (LANE_WIDTH / 2) * left_normal(t.heading)
         light = None
@@ -458,11 +474,18 @@ def _kind_probs(p_cross: float) -> list[float]:
     return [p_cross, q, q, q]
 
 
-def _stretch(t: _Turtle, rng, target: float) -> None:
-    """Straights and gentle curves, always ending in a straight approach of >= 35 m."""
+def _align_arc(dev: float) -> float:
+    """Length of the arc that brings a heading ``dev`` off its stretch's start heading back (0 within ALIGN)."""
+    return ALIGN_RADIUS * abs(dev) if abs(dev) > ALIGN else 0.0
+
+
+def _stretch(t: _Turtle, rng, target: float, h0: float) -> None:
+    """Straights and gentle curves, always ending in a straight approach of >= 35 m whose heading is within
+    ``ALIGN`` of ``h0`` (the heading the stretch starts with); the curve that undoes the drift counts in the
+    stretch's length, so the boxes stay where the cluster's style puts them."""
     start = t.length
     t.straight(rng.uniform(20.0, 35.0))
-    while t.length - start < target - 40.0:
+    while t.length - start + _align_arc(t.heading - h0) < target - 40.0:
         if rng.uniform() < 0.5:
             t.straight(rng.uniform(15.0, 45.0))
         else:
@@ -474,6 +497,9 @@ def _stretch(t: _Turtle, rng, target: float) -> None:
             angle = float(np.clip(t.heading + float(sgn) * angle, -bound, bound) - t.heading)
             if abs(angle) > math.radians(5.0):
                 t.arc(radius, angle)
+    dev = t.heading - h0
+    if abs(dev) > ALIGN:
+        t.arc(ALIGN_RADIUS, -dev)
     t.straight(max(35.0, target - (t.length - start)))
 
 

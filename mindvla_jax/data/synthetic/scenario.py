@@ -18,19 +18,21 @@ cluster                     what it adds
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from mindvla_jax.data.synthetic.agents import PED_COLOURS, VEHICLE_COLOURS, Agent, Pedestrian
-from mindvla_jax.data.synthetic.planner import DriverParams, LaneShift, MoverState, Route, route_for
+from mindvla_jax.data.synthetic.planner import EGO_FRONT, DriverParams, LaneShift, MoverState, Route, route_for
 from mindvla_jax.data.synthetic.road import (ARM_LENGTH, LANE_WIDTH, SHOULDER, STOP_OFFSET, Closure, Crosswalk,
                                              RoadStyle, World, arms, build_world, draw_limits, free_spot, kmh_to_ms,
                                              path_from_points, right_normal)
 
 CLUSTERS = ("intersection", "pedestrian", "cut_in", "multi_lane_maneuver", "single_lane_maneuver", "construction")
 EGO_START_S = 40.0
+WARMUP = 4.0              # s simulated before the first frame (its past states)
 
 # Approaches are long enough for the navigation cue (>= 110 m from box to box, the first box >= 60 m after the
 # first frame): the cue is shown from 10 s to 7.5 s (at the limit) before a box and the driver acts on its
@@ -59,39 +61,83 @@ class Scenario:
     duration: float
 
 
-def build_scenario(rng: np.random.Generator, cluster: str, duration: float) -> Scenario:
-    """Draw one sequence's world, ego and road users for ``cluster``, simulated for ``duration`` s."""
+def build_scenario(rng: np.random.Generator, cluster: str, duration: float, first_choice: int | None = None,
+                   red_start: bool = False) -> Scenario:
+    """Draw one sequence's world, ego and road users for ``cluster``, simulated for ``duration`` s.
+
+    ``first_choice`` (a WOD intent) is the option the route takes at the first box (drawn when None);
+    ``red_start`` starts the ego at rest at the first box's stop line while its light is red (only in the
+    ``intersection`` cluster, whose boxes are all signalised): see :func:`_red_start`."""
     if cluster not in CLUSTERS:
         raise ValueError(f"unknown cluster {cluster!r}; choose one of {CLUSTERS}")
+    if red_start and cluster != "intersection":
+        raise ValueError(f"red_start needs the intersection cluster's signalised boxes, got cluster {cluster!r}")
     lanes = {"intersection": int(rng.integers(1, 3)), "pedestrian": 1, "cut_in": int(rng.integers(1, 3)),
              "multi_lane_maneuver": 2, "single_lane_maneuver": 1, "construction": 2}[cluster]
+    if red_start:
+        # one lane per direction: on two, a left-turner waits in the left lane, and its lane would tell the
+        # turn on the frames that are meant to be intent probes (the cue is the only source there)
+        lanes = 1
     ego_params = DriverParams(a_max=rng.uniform(1.2, 1.8), headway=rng.uniform(1.2, 1.7),
                               speed_factor=rng.uniform(0.93, 1.0))
     limits = draw_limits(rng, 3)
-    v_init = kmh_to_ms(limits[0]) * ego_params.speed_factor
-    first_sign = EGO_START_S + 4.0 * v_init + rng.uniform(20.0, 45.0)
+    v_cruise = kmh_to_ms(limits[0]) * ego_params.speed_factor
+    first_sign = EGO_START_S + WARMUP * v_cruise + rng.uniform(20.0, 45.0)
     length = 17.0 * duration + 120.0
-    # the first box comes after the ego's position at the first frame (after the 4 s warm-up)
-    world = build_world(rng, lanes, length, _STYLES[cluster], limits, first_sign, EGO_START_S + 4.0 * v_init)
-    travel = v_init * duration          # a rough reach of the ego, for placing furniture
-    _add_furniture(rng, world, cluster, v_init, travel)
+    style = _STYLES[cluster]
+    if red_start:
+        # the first box right after the start (the shortest stretch a style allows: 55-70 m of road)
+        style = dataclasses.replace(style, first_stretch=(5.0, 10.0))
+        world = build_world(rng, lanes, length, style, limits, first_sign, EGO_START_S, first_choice)
+        s_ego, v_init = _red_start(rng, world, ego_params), 0.0
+    else:
+        # the first box comes after the ego's position at the first frame (after the 4 s warm-up)
+        world = build_world(rng, lanes, length, style, limits, first_sign, EGO_START_S + WARMUP * v_cruise,
+                            first_choice)
+        s_ego, v_init = EGO_START_S, v_cruise
+    travel = v_cruise * duration          # a rough reach of the ego, for placing furniture
+    _add_furniture(rng, world, cluster, v_cruise, travel, s_ego)
     route = route_for(world)
-    d0 = world.lane_plan(EGO_START_S) * LANE_WIDTH
-    x0, y0 = world.route.point(EGO_START_S, d0)
-    ego = MoverState(float(x0), float(y0), float(world.route.heading_at(EGO_START_S)), v_init, 0.0, EGO_START_S,
+    d0 = world.lane_plan(s_ego) * LANE_WIDTH
+    x0, y0 = world.route.point(s_ego, d0)
+    ego = MoverState(float(x0), float(y0), float(world.route.heading_at(s_ego)), v_init, 0.0, s_ego,
                      LaneShift(0.0, d0, d0, 1.0))
-    agents = _vehicles(rng, world, route, cluster, duration, v_init)
+    agents = _vehicles(rng, world, route, cluster, duration, v_cruise, s_ego, red_start)
     peds = _pedestrians(rng, world)
     return Scenario(cluster, world, route, ego, ego_params, agents, peds, duration)
+
+
+RED_LEFT_S = (6.0, 10.0)       # red still to run at the first frame of a red start
+RED_CROSS_GREEN_S = (10.0, 13.0)
+
+
+def _red_start(rng, world: World, params: DriverParams) -> float:
+    """Set up a stop-at-red start at the first box; returns the ego's start arc length (rear axle).
+
+    The ego stands where its planner stops (``s0_stop`` short of the stop line); the light is
+    red from before the warm-up until ``RED_LEFT_S`` s after the first frame (the cross road gets a long green,
+    ``RED_CROSS_GREEN_S``, so red outlasts warm-up + wait). So a sequence opens with ``waiting`` frames (< 1.5 m
+    in the next 5 s), then ``starting`` and the junction's manoeuvre -- the classes a moving start rarely shows
+    (generator 3: waiting 0.19 %, starting 0.75 % of val frames). The navigation cue is shown until the box
+    (``d_cue_end = 0``): the ego starts inside the range where it would have been hidden, and a navigation
+    display shows the turn while the car waits."""
+    it = world.intersections[0]
+    light = it.light
+    light.cross_green = float(rng.uniform(*RED_CROSS_GREEN_S))
+    red_left = float(rng.uniform(*RED_LEFT_S))
+    # red is p in [green + yellow, period): at the first frame (t = WARMUP) p = period - red_left
+    light.offset = float((light.period - red_left - WARMUP) % light.period)
+    it.d_cue_end = 0.0
+    return float(it.s_stop - params.s0_stop - EGO_FRONT)
 
 
 def _signs_s(world: World) -> list[float]:
     return [z.s_start for z in world.zones if z.sign_xy is not None]
 
 
-def _add_furniture(rng, world: World, cluster: str, v0: float, travel: float) -> None:
+def _add_furniture(rng, world: World, cluster: str, v0: float, travel: float, s_ego: float = EGO_START_S) -> None:
     """Crosswalks and lane closures, on straight parts of stretches away from boxes and signs."""
-    lo = EGO_START_S + 4.0 * v0 + 25.0
+    lo = s_ego + WARMUP * v0 + 25.0
     n_cw = {"pedestrian": int(rng.integers(2, 4))}.get(cluster, int(rng.uniform() < 0.3))
     taken = _signs_s(world)
     for k in range(n_cw):
@@ -123,7 +169,8 @@ def _route_agent(aid, kind, route: Route, s, d, v, params, rng, p_big: float = 0
     return ag
 
 
-def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0: float) -> list[Agent]:
+def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0: float,
+              s_ego: float = EGO_START_S, red_start: bool = False) -> list[Agent]:
     agents: list[Agent] = []
     nid = lambda: len(agents) + 1
     # The traffic ahead of the ego (leads, the pull-out, the cut-in) takes its own, independently drawn option
@@ -149,7 +196,9 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
     pair, single = int(rng.integers(1, 3)), int(rng.integers(0, 2))
     n_lead = {"single_lane_maneuver": 2, "multi_lane_maneuver": 1 + single, "pedestrian": pair - 1}.get(cluster,
                                                                                                          single)
-    s = EGO_START_S + rng.uniform(30.0, 70.0)
+    if red_start:
+        n_lead = 0        # the ego is first in the queue at the light
+    s = s_ego + rng.uniform(30.0, 70.0)
     for n in range(n_lead):
         p = DriverParams(speed_factor=rng.uniform(0.88, 1.05), headway=rng.uniform(1.2, 1.8))
         events = []
@@ -168,13 +217,14 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
         s += rng.uniform(30.0, 45.0)
     if rng.uniform() < 0.5:
         p = DriverParams(speed_factor=rng.uniform(1.0, 1.05))
-        agents.append(_route_agent(nid(), "follower", route, EGO_START_S - rng.uniform(20.0, 35.0),
-                                   world.lane_plan(EGO_START_S) * LANE_WIDTH, v0, p, rng))
+        # (at a red start: standing in the queue behind the ego)
+        agents.append(_route_agent(nid(), "follower", route, s_ego - rng.uniform(20.0, 35.0),
+                                   world.lane_plan(s_ego) * LANE_WIDTH, 0.0 if red_start else v0, p, rng))
     # parked cars and pull-outs on the shoulder
     taken = _signs_s(world) + [c.s for c in world.crosswalks]
     n_pull = 1 if cluster == "cut_in" else int(rng.uniform() < 0.15)
     n_park = int(rng.integers(1, 4))
-    s = EGO_START_S + 4.0 * v0 + rng.uniform(10.0, 40.0)
+    s = s_ego + WARMUP * v0 + rng.uniform(10.0, 40.0)
     for k in range(n_pull + n_park):
         s = free_spot(world, s, margin=20.0, avoid=taken, avoid_margin=15.0)
         if s is None or any(c.s_start - 30.0 < s < c.s_end + 10.0 for c in world.closures):
@@ -190,7 +240,7 @@ def _vehicles(rng, world: World, route: Route, cluster: str, duration: float, v0
     # a car cutting in from the adjacent lane
     if cluster == "cut_in" and world.lanes == 2:
         p = DriverParams(speed_factor=1.12)
-        agents.append(_route_agent(nid(), "cutin", traffic, EGO_START_S - rng.uniform(5.0, 15.0), 0.0, v0 * 1.1, p,
+        agents.append(_route_agent(nid(), "cutin", traffic, s_ego - rng.uniform(5.0, 15.0), 0.0, v0 * 1.1, p,
                                    rng, trigger=rng.uniform(8.0, 14.0), d_after=right_lane, factor_after=0.75))
     agents += _oncoming(rng, world, duration, nid())
     agents += _cross(rng, world, duration, len(agents) + 1)

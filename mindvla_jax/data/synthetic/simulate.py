@@ -16,12 +16,11 @@ import numpy as np
 
 from mindvla_jax.data.synthetic.agents import KIND_CODES, agent_step, make_snapshot
 from mindvla_jax.data.synthetic.planner import EGO_FRONT, EGO_LENGTH, EGO_WIDTH, OBSTACLES, MoverState, Snapshot, ego_step
-from mindvla_jax.data.synthetic.scenario import Scenario
+from mindvla_jax.data.synthetic.scenario import WARMUP, Scenario  # noqa: F401 (WARMUP: re-exported)
 
 DT = 0.05
 FRAME_STEPS = 2           # 10 Hz frames
 STATE_STEPS = 5           # 4 Hz states
-WARMUP = 4.0              # s simulated before the first frame (its past states)
 HORIZON = 5.0             # s simulated after the last frame (its future)
 
 
