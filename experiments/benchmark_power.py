@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from mindvla_jax.data.labels import find_labels, read_labels  # noqa: E402
 from mindvla_jax.data.synthetic.generate import (ALL_CAMERAS, DEFAULT_FRAMES, DEFAULT_RATED_EVERY,  # noqa: E402
-                                                  DEFAULT_SEQUENCES, generate)
+                                                  DEFAULT_SEQUENCES, GENERATOR_VERSION, generate)
 from mindvla_jax.data.synthetic.report import benchmark_power, format_power, rater_histogram  # noqa: E402
 from mindvla_jax.data.wod import read_shard, split_shards  # noqa: E402
 from mindvla_jax.metrics.rfs import NUM_RATERS, NUM_WAYPOINTS  # noqa: E402
@@ -88,14 +88,15 @@ def logged_future_rfs(frames: dict) -> float:
 
 
 def ensure_split(root: Path, seed: int, args) -> dict:
-    """The val split of ``seed`` under ``root``: reused when finished with the requested sizes, else generated.
+    """The val split of ``seed`` under ``root``: reused when finished by this generator version with the
+    requested sizes, else generated.
 
     The rendering options (cameras, image size, supersampling) do not enter the reuse test: the rated
     trajectories and their scores are a function of the world alone, so a split rendered with one small
     camera answers the power question as well as the 8-camera one (its stats say how it was rendered and
     how long it took)."""
     stats_path = root / "val" / "stats.json"
-    want = {"sequences": args.sequences or DEFAULT_SEQUENCES["val"],
+    want = {"generator_version": GENERATOR_VERSION, "sequences": args.sequences or DEFAULT_SEQUENCES["val"],
             "frames_per_sequence": args.frames or DEFAULT_FRAMES["val"],
             "rated_every": args.rated_every or DEFAULT_RATED_EVERY["val"]}
     if stats_path.is_file():
