@@ -114,7 +114,12 @@ def agent_step(ag: Agent, t: float, snap: Snapshot, leaders: np.ndarray, ego: Mo
     if ag.kind == "cutin" and not ag.triggered:
         gap = st.s - ag.length / 2 - ego_route_s_front
         ego_in_lane = abs(ego.shift.d_to - ag.d_after) < 0.5 and ego.shift.done(ego.s)
-        if gap > ag.trigger and ego_in_lane and gap < ag.trigger + 15.0:
+        # and room ahead in the target lane: cutting in 3 m behind a car there (a pull-out), it stopped half
+        # across the line, angled into the ego's lane beyond the ego's corridor test (generator 4, one val
+        # sequence in 480 collided so)
+        room = not len(leaders) or not np.any((np.abs(leaders[:, 1] - ag.d_after) < 2.5) &
+                                              (leaders[:, 0] > st.s - 5.0) & (leaders[:, 0] < st.s + 25.0))
+        if gap > ag.trigger and ego_in_lane and gap < ag.trigger + 15.0 and room:
             ag.triggered = True
             st.shift = LaneShift(st.s, st.d_ref(), ag.d_after, max(20.0, 1.8 * st.v))
             ag.params = DriverParams(**{**ag.params.__dict__, "speed_factor": ag.factor_after})

@@ -400,6 +400,9 @@ def stop_guard(st: MoverState, route: Route, front: float, t: float, v_new: floa
     return v_new
 
 
+LANE_WAIT_DECEL = 1.0      # m/s^2: how the ego eases off while the lane its plan wants is taken
+
+
 def lane_clear(st: MoverState, seen: Seen, d_target: float) -> bool:
     """No same-direction vehicle in the target lane from 18 m behind to 22 m ahead."""
     if not len(seen.veh):
@@ -419,10 +422,14 @@ def ego_step(st: MoverState, route: Route, t: float, snap: Snapshot, p: DriverPa
     path = route.path
     if seen is None:
         seen = perceive(path, snap, st.x, st.y, st.s)
+    blocked = False
     if route.lane_plan is not None and d_force is None:
         want = route.lane_plan(st.s) * LANE_WIDTH
-        if abs(want - st.shift.d_to) > 0.1 and st.shift.done(st.s) and lane_clear(st, seen, want):
-            st.shift = LaneShift(st.s, st.shift.d_to, want, max(25.0, 2.5 * st.v))
+        if abs(want - st.shift.d_to) > 0.1 and st.shift.done(st.s):
+            if lane_clear(st, seen, want):
+                st.shift = LaneShift(st.s, st.shift.d_to, want, max(25.0, 2.5 * st.v))
+            else:
+                blocked = True
     if d_force is not None and abs(st.shift.d_to - d_force) > 0.1:
         st.shift = LaneShift(st.s, st.d_ref(), d_force, max(20.0, 2.0 * st.v))
     a, kind = longitudinal(st, route, EGO_FRONT, t, snap, seen, p, ignore=ignore)
@@ -430,6 +437,11 @@ def ego_step(st: MoverState, route: Route, t: float, snap: Snapshot, p: DriverPa
     if "limits" not in ignore:
         v_new = min(v_new, route.limit(st.s + EGO_FRONT + st.v * dt))
     v_new = stop_guard(st, route, EGO_FRONT, t, v_new, dt, ignore)
+    if blocked:
+        # the lane it needs is taken beside it: ease off so the car there passes, instead of riding alongside
+        # into the junction in the wrong lane (generator 4 found a left turn made from the right lane across a
+        # car going straight in the left one, while a curve held both at the same speed)
+        v_new = min(v_new, max(0.0, st.v - LANE_WAIT_DECEL * dt))
     a = (v_new - st.v) / dt
     # pure pursuit on the offset path
     ld = min(max(2.0 + 0.8 * st.v, 4.0), 16.0)
