@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from mindvla_jax.closedloop.loop import (ConstantVelocityPolicy, ExpertPolicy, FixedPlanPolicy, Policy,
-                                         ScenarioSpec, make_scenario, run_scenario)
+from mindvla_jax.closedloop.loop import (FIRST_HELD_OUT, ConstantVelocityPolicy, ExpertPolicy, FixedPlanPolicy,
+                                         Policy, ScenarioSpec, make_scenario, run_scenario)
 from mindvla_jax.closedloop.metrics import scenario_metrics
 from mindvla_jax.data.synthetic.frames import _to_frame, ego_states, observed_past
 from mindvla_jax.data.synthetic.planner import DriverParams, LaneShift, MoverState, route_for
@@ -154,7 +154,7 @@ def test_a_planner_that_drives_through_a_red_light_is_a_violation():
 def test_the_score_and_table_aggregate_over_scenarios_with_paired_intervals():
     from mindvla_jax.closedloop import suite
 
-    specs = [ScenarioSpec(0, 288 + i, frames=20) for i in range(3)]
+    specs = [ScenarioSpec(0, FIRST_HELD_OUT + i, frames=20) for i in range(3)]
     _, metrics = suite.run_suite(specs, [ConstantVelocityPolicy()], replan=10)
     doc = suite.aggregate(metrics, replicates=200)
     cv, ex = doc["rows"]["constant velocity"], doc["rows"]["expert"]

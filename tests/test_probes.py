@@ -24,7 +24,7 @@ from mindvla_jax.metrics.bootstrap import Resampler, interval
 
 FRAMES = 150
 SEQUENCES = 24
-CONTROL_INTO_BOX_M = 8.0   # control frames reach this far into the box: the turn has begun
+CONTROL_INTO_BOX_M = 10.0  # control frames reach this far into the box: the turn has begun
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def _centroid_loso(x, y, seq):
 
 def _frame_sets(runs):
     """(features, choice, sequence) of the intent/memory probe frames and of the control frames: non-probe
-    frames within 40 m of a crossing's box, before it, where the driver already acts on its choice -- moving,
+    frames from 40 m before a crossing's box to CONTROL_INTO_BOX_M into it, where the driver already acts on its choice -- moving,
     and past the last step at which every option's rollout still matches the log (``undecided_until``).
 
     Why "acts" is checked and not assumed: generator 3's controls were cheatable partly through the approach's

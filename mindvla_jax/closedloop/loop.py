@@ -38,13 +38,10 @@ from mindvla_jax.geometry import relative_transform
 from mindvla_jax.metrics.baselines import constant_velocity
 
 # Held-out scenarios start at this sequence index of the val split, so the clusters are dealt exactly as val's
-# are (frames.cluster_of). No model is trained on a val sequence, and the main job evaluates val 0-47 only.
-# The benchmark's default val split grew from 288 to 480 sequences on 2026-12-25 (issue 14's power); the
-# index stayed, because it fixes the scenarios the study's closed-loop table was measured on. So scenarios
-# 288-479 are also sequences of that larger split: harmless, since val is only ever evaluated on (no
-# training, no model selection), but an open-loop score on those sequences is not independent of a
-# closed-loop score on the same worlds.
-FIRST_HELD_OUT = 288
+# are (frames.cluster_of), and just past the benchmark's default 480 val sequences, so no open-loop score is
+# computed on a closed-loop world. (It was 288, the old val size, until generator 4: every world changed then
+# and the study's closed-loop table has to be redone anyway.)
+FIRST_HELD_OUT = 480
 
 
 @dataclass(frozen=True)
