@@ -117,8 +117,7 @@ def agent_step(ag: Agent, t: float, snap: Snapshot, leaders: np.ndarray, ego: Mo
         # and room ahead in the target lane: cutting in 3 m behind a car there (a pull-out), it stopped half
         # across the line, angled into the ego's lane beyond the ego's corridor test (generator 4, one val
         # sequence in 480 collided so)
-        room = not len(leaders) or not np.any((np.abs(leaders[:, 1] - ag.d_after) < 2.5) &
-                                              (leaders[:, 0] > st.s - 5.0) & (leaders[:, 0] < st.s + 25.0))
+        room = not _lane_taken(leaders, ag.d_after, st.s - 5.0, st.s + 25.0)
         if gap > ag.trigger and ego_in_lane and gap < ag.trigger + 15.0 and room:
             ag.triggered = True
             st.shift = LaneShift(st.s, st.d_ref(), ag.d_after, max(20.0, 1.8 * st.v))
@@ -137,6 +136,13 @@ def agent_step(ag: Agent, t: float, snap: Snapshot, leaders: np.ndarray, ego: Mo
         ag.alive = False
 
 
+def _lane_taken(leaders: np.ndarray, d: float, s_lo: float, s_hi: float) -> bool:
+    """Whether a vehicle of ``leaders`` (path rows s, d, ...) is in the lane at offset ``d`` between ``s_lo``
+    and ``s_hi``: the one occupancy test of the cut-in and the closure merges."""
+    return bool(len(leaders)) and bool(np.any((np.abs(leaders[:, 1] - d) < 2.5) & (leaders[:, 0] > s_lo) &
+                                              (leaders[:, 0] < s_hi)))
+
+
 def _merge_around_closures(ag: Agent, leaders: np.ndarray) -> None:
     """Route vehicles in a closed lane merge into the lane next to it once that is clear, and back after."""
     st = ag.st
@@ -145,16 +151,12 @@ def _merge_around_closures(ag: Agent, leaders: np.ndarray) -> None:
     for c0, c1, dc in ag.route.closures:
         if abs(st.shift.d_to - dc) < 0.5 and c0 - 60.0 < st.s < c1:
             target = dc - 3.5
-            near = leaders[(np.abs(leaders[:, 1] - target) < 2.5) & (leaders[:, 0] > st.s - 15.0) &
-                           (leaders[:, 0] < st.s + 20.0)] if len(leaders) else leaders
-            if not len(near):
+            if not _lane_taken(leaders, target, st.s - 15.0, st.s + 20.0):
                 ag._return_d = dc
                 st.shift = LaneShift(st.s, st.d_ref(), target, max(25.0, 2.5 * st.v))
             return
         if ag._return_d is not None and st.s > c1 + 10.0 and abs(st.shift.d_to - (dc - 3.5)) < 0.5:
-            near = leaders[(np.abs(leaders[:, 1] - dc) < 2.5) & (leaders[:, 0] > st.s - 15.0) &
-                           (leaders[:, 0] < st.s + 20.0)] if len(leaders) else leaders
-            if not len(near):
+            if not _lane_taken(leaders, dc, st.s - 15.0, st.s + 20.0):
                 st.shift = LaneShift(st.s, st.d_ref(), ag._return_d, max(25.0, 2.5 * st.v))
                 ag._return_d = None
             return
